@@ -1,0 +1,1 @@
+"""ARCOS wire protocol: framing, commands, robot packets, units (pure, no I/O)."""

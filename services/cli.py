@@ -1,0 +1,63 @@
+"""`p3dx-rt` command line: one subcommand per module, imported only when it is used.
+
+Each subcommand module exposes `add_arguments(parser)` and `run(args) -> int`, and keeps
+heavy imports (numpy, matplotlib, zenoh) inside `run` so that `p3dx-rt --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "fake-robot": ("p3dx_rt.services.cmd_fake_robot", "run the fake P3-DX (ARCOS server) over TCP or a pty"),
+    "simulate": ("p3dx_rt.services.cmd_simulate", "offline closed-loop simulation of the controller"),
+    "run": ("p3dx_rt.services.cmd_run", "run the robot service"),
+    "config": ("p3dx_rt.services.cmd_config", "check or print the service configuration"),
+    "client": ("p3dx_rt.services.cmd_client", "remote client over Zenoh"),
+    "schema": ("p3dx_rt.services.cmd_schema", "print the JSON Schemas of every Zenoh payload"),
+    "demo": ("p3dx_rt.services.cmd_demo", "the README's demo on the fake robot"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    """Subcommands whose module exists (features land one issue at a time)."""
+    out = {}
+    for name, (mod, helptext) in SUBCOMMANDS.items():
+        if importlib.util.find_spec(mod) is not None:
+            out[name] = (mod, helptext)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="p3dx-rt", description="Pioneer 3-DX real-time driver service")
+    from p3dx_rt import __version__
+
+    parser.add_argument("--version", action="version", version=f"p3dx-rt {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (mod, helptext) in _available().items():
+        module = importlib.import_module(mod)
+        p = sub.add_parser(name, help=helptext, description=(module.__doc__ or helptext).strip().splitlines()[0])
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
