@@ -1,0 +1,296 @@
+"""Service configuration: one TOML file, environment overrides, validated with field-named errors.
+
+Precedence (highest first): explicit overrides (CLI flags) > environment `P3DX_RT_*` (nested with
+`__`, e.g. `P3DX_RT_LOOP__PERIOD_S=0.1`) > the TOML file > defaults. Unknown keys are errors, so a
+typo in the file is caught at start instead of silently using a default.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from p3dx_rt.safety import SafetyLimits, SafetyTimeouts
+
+__all__ = [
+    "ConfigError",
+    "LoopConfig",
+    "LimitsConfig",
+    "TimeoutsConfig",
+    "SafetyConfig",
+    "ReconnectConfig",
+    "ServiceConfig",
+    "load_config",
+    "example_toml",
+    "DEFAULT_CONFIG_PATH",
+]
+
+DEFAULT_CONFIG_PATH = Path("/etc/p3dx-rt/config.toml")
+ENV_PREFIX = "P3DX_RT_"
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the file and every bad field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LoopConfig(_Section):
+    period_s: float = Field(0.3, ge=0.05, le=1.0, description="control period T, s")
+    phase_lock: bool = Field(True, description="run ticks on SIP arrival inside a window around each deadline")
+    sip_window_s: float = Field(0.05, gt=0, le=0.2, description="phase-lock window half-width, s")
+    budget_warn_fraction: float = Field(0.1, gt=0, le=1.0, description="tick total over this x T: warning")
+    budget_error_fraction: float = Field(0.5, gt=0, le=1.0, description="tick total over this x T: deadline miss")
+    escalate_after_misses: int = Field(3, ge=1, le=1000, description="consecutive misses -> safe stop (FAULT)")
+    stats_window: int = Field(1000, ge=10, le=100_000, description="ticks in the rolling statistics")
+
+    @model_validator(mode="after")
+    def _check(self) -> LoopConfig:
+        if self.budget_warn_fraction > self.budget_error_fraction:
+            raise ValueError("budget_warn_fraction must not exceed budget_error_fraction")
+        return self
+
+    @property
+    def effective_window_s(self) -> float:
+        """The phase-lock window actually used: never more than 0.4 T, so windows never overlap."""
+        return min(self.sip_window_s, 0.4 * self.period_s)
+
+
+class LimitsConfig(_Section):
+    max_speed_m_s: float = Field(0.75, gt=0, le=2.0)
+    max_accel_m_s2: float = Field(1.0, gt=0, le=5.0)
+    max_turn_rate_deg_s: float = Field(100.0, gt=0, le=360.0)
+    max_turn_accel_deg_s2: float = Field(300.0, gt=0, le=2000.0)
+    rest_speed_m_s: float = Field(0.01, ge=0, le=0.1, description="|v| below this counts as standing still")
+    rest_turn_rate_deg_s: float = Field(2.0, ge=0, le=10.0)
+
+    def to_safety(self) -> SafetyLimits:
+        return SafetyLimits(
+            max_speed_m_s=self.max_speed_m_s,
+            max_accel_m_s2=self.max_accel_m_s2,
+            max_turn_rate_rad_s=math.radians(self.max_turn_rate_deg_s),
+            max_turn_accel_rad_s2=math.radians(self.max_turn_accel_deg_s2),
+            rest_speed_m_s=self.rest_speed_m_s,
+            rest_turn_rate_rad_s=math.radians(self.rest_turn_rate_deg_s),
+        )
+
+
+class TimeoutsConfig(_Section):
+    teleop_setpoint_s: float = Field(0.5, gt=0, le=10.0, description="teleop stream silent -> latched stop")
+    lease_s: float = Field(1.0, gt=0, le=60.0, description="trajectory owner heartbeat timeout -> latched stop")
+    stale_state_s: float = Field(0.35, gt=0, le=10.0, description="no SIP for this long -> zero velocity, FAULT")
+    stop_settle_s: float = Field(3.0, gt=0, le=30.0, description="STOPPING waits at most this long for rest")
+    keepalive_s: float = Field(0.5, gt=0, le=1.5, description="driver PULSE interval (firmware watchdog is 2 s)")
+    shutdown_s: float = Field(0.6, gt=0, le=5.0, description="budget for the orderly stop on SIGTERM")
+
+
+class ReconnectConfig(_Section):
+    initial_s: float = Field(0.2, gt=0, le=10.0, description="first reconnect delay")
+    max_s: float = Field(5.0, gt=0, le=120.0, description="backoff cap")
+    factor: float = Field(2.0, ge=1.0, le=10.0)
+    connect_timeout_s: float = Field(3.0, gt=0, le=60.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> ReconnectConfig:
+        if self.initial_s > self.max_s:
+            raise ValueError("initial_s must not exceed max_s")
+        return self
+
+
+class SafetyConfig(_Section):
+    stop_on_stall: bool = True
+    stop_on_bumper: bool = True
+    battery_low_v: float = Field(11.5, ge=0, le=30.0)
+    battery_hysteresis_v: float = Field(0.3, ge=0, le=5.0)
+
+
+_toml_data: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("p3dx_rt_toml_data", default={})
+
+
+class _TomlDictSource(PydanticBaseSettingsSource):
+    """Feeds the already-parsed TOML (set by `load_config`) into pydantic-settings."""
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover - unused
+        return _toml_data.get().get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(_toml_data.get())
+
+
+class ServiceConfig(BaseSettings):
+    """Everything `p3dx-rt run` needs. See `p3dx-rt config example` for a commented file."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter="__",
+        extra="forbid",
+        frozen=True,
+        case_sensitive=False,
+    )
+
+    robot_id: str = Field("p3dx", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    port: str = Field("fake://", min_length=1, description="fake://, tcp://host:8101, serial:///dev/x?baud=N or /dev/x")
+    controller_preset: Literal["paper", "tuned", "arcos"] = "arcos"
+    zenoh_config: Path | None = Field(None, description="Zenoh JSON5 config file; none = loopback-only default")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    loop: LoopConfig = LoopConfig()
+    limits: LimitsConfig = LimitsConfig()
+    timeouts: TimeoutsConfig = TimeoutsConfig()
+    reconnect: ReconnectConfig = ReconnectConfig()
+    safety: SafetyConfig = SafetyConfig()
+
+    @field_validator("port")
+    @classmethod
+    def _port_scheme(cls, v: str) -> str:
+        if v.startswith("/dev/") or "://" in v and v.split("://", 1)[0] in ("fake", "tcp", "serial"):
+            return v
+        raise ValueError("must be fake://..., tcp://host[:port], serial:///dev/... or a /dev/... path")
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, _TomlDictSource(settings_cls))
+
+    # -------------------------------------------------------------- derived
+    @property
+    def period_s(self) -> float:
+        return self.loop.period_s
+
+    @property
+    def warn_s(self) -> float:
+        return self.loop.budget_warn_fraction * self.loop.period_s
+
+    @property
+    def error_s(self) -> float:
+        return self.loop.budget_error_fraction * self.loop.period_s
+
+    def safety_timeouts(self) -> SafetyTimeouts:
+        t = self.timeouts
+        return SafetyTimeouts(
+            teleop_setpoint_s=t.teleop_setpoint_s,
+            lease_s=t.lease_s,
+            stale_state_s=t.stale_state_s,
+            stop_settle_s=t.stop_settle_s,
+            battery_low_v=self.safety.battery_low_v,
+            battery_hysteresis_v=self.safety.battery_hysteresis_v,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON-safe view published in status."""
+        return self.model_dump(mode="json")
+
+
+def _format_validation(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration ({source}):"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown setting (typo?)"
+        got = e.get("input")
+        got_s = "" if isinstance(got, dict) or e["type"] == "missing" else f" (got {got!r})"
+        lines.append(f"  {loc}: {msg}{got_s}")
+    return "\n".join(lines)
+
+
+def load_config(
+    path: str | Path | None = None, *, use_default_path: bool = False, **overrides: Any
+) -> ServiceConfig:
+    """Read TOML (if any), apply env and explicit overrides, validate. Raises ConfigError.
+
+    `use_default_path` reads /etc/p3dx-rt/config.toml when it exists and no path is given.
+    Overrides whose value is None are ignored (unset CLI flags).
+    """
+    if path is None and use_default_path and DEFAULT_CONFIG_PATH.is_file():
+        path = DEFAULT_CONFIG_PATH
+    data: dict[str, Any] = {}
+    source = "defaults + environment"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from None
+        except OSError as e:
+            raise ConfigError(f"{p}: cannot read: {e}") from None
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    token = _toml_data.set(data)
+    try:
+        return ServiceConfig(**clean)
+    except ValidationError as e:
+        raise ConfigError(_format_validation(e, source)) from None
+    finally:
+        _toml_data.reset(token)
+
+
+def example_toml() -> str:
+    """A complete, commented config whose values are the defaults (it round-trips)."""
+    return _EXAMPLE
+
+
+_EXAMPLE = """\
+# p3dx-rt service configuration (/etc/p3dx-rt/config.toml).
+# Every key is optional; the values shown are the defaults. Environment variables override the file:
+# P3DX_RT_<KEY> for top-level keys, P3DX_RT_<SECTION>__<KEY> inside sections
+# (e.g. P3DX_RT_PORT=tcp://127.0.0.1:8101, P3DX_RT_LOOP__PERIOD_S=0.1).
+
+robot_id = "p3dx"                 # Zenoh key space p3dx/<robot_id>/...
+port = "fake://"                  # fake:// | tcp://host:8101 | serial:///dev/p3dx?baud=9600 | /dev/p3dx
+controller_preset = "arcos"       # paper | tuned | arcos
+# zenoh_config = "/etc/p3dx-rt/zenoh.json5"   # unset: loopback-only default (tcp/127.0.0.1:7447)
+log_level = "INFO"
+
+[loop]
+period_s = 0.3                    # control period T, 0.05 .. 1.0 s
+phase_lock = true                 # tick on SIP arrival within +-sip_window_s of each deadline
+sip_window_s = 0.05                # (capped at 0.4 T)
+budget_warn_fraction = 0.1        # tick total > 0.1 T: warning
+budget_error_fraction = 0.5       # tick total > 0.5 T (or a skipped tick): deadline miss
+escalate_after_misses = 3         # consecutive misses -> zero velocity, FAULT
+stats_window = 1000
+
+[limits]
+max_speed_m_s = 0.75
+max_accel_m_s2 = 1.0
+max_turn_rate_deg_s = 100.0
+max_turn_accel_deg_s2 = 300.0
+rest_speed_m_s = 0.01
+rest_turn_rate_deg_s = 2.0
+
+[timeouts]
+teleop_setpoint_s = 0.5           # teleop stream silent -> zero velocity, latched stop
+lease_s = 1.0                     # trajectory owner heartbeat missing -> zero velocity, latched stop
+stale_state_s = 0.35              # no SIP -> zero velocity, FAULT
+stop_settle_s = 3.0
+keepalive_s = 0.5                 # PULSE interval; the firmware watchdog (2 s) must never fire
+shutdown_s = 0.6
+
+[reconnect]
+initial_s = 0.2
+max_s = 5.0
+factor = 2.0
+connect_timeout_s = 3.0
+
+[safety]
+stop_on_stall = true
+stop_on_bumper = true
+battery_low_v = 11.5
+battery_hysteresis_v = 0.3
+"""

@@ -1,0 +1,97 @@
+"""ServiceConfig: TOML + env overrides + CLI overrides, and field-named validation errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from p3dx_rt.config import ConfigError, ServiceConfig, example_toml, load_config
+
+
+@pytest.fixture(autouse=True)
+def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    for k in list(os.environ):
+        if k.startswith("P3DX_RT_"):
+            monkeypatch.delenv(k)
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "config.toml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults() -> None:
+    c = load_config()
+    assert c.port == "fake://" and c.loop.period_s == 0.3 and c.controller_preset == "arcos"
+    assert c.timeouts.teleop_setpoint_s == 0.5 and c.zenoh_config is None
+    assert c.error_s == pytest.approx(0.15) and c.warn_s == pytest.approx(0.03)
+
+
+def test_example_round_trips_to_the_defaults(tmp_path: Path) -> None:
+    assert load_config(write(tmp_path, example_toml())) == load_config()
+
+
+def test_file_then_env_then_overrides(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = write(tmp_path, 'robot_id = "r1"\nport = "tcp://127.0.0.1:8101"\n[loop]\nperiod_s = 0.2\nescalate_after_misses = 5\n')
+    c = load_config(p)
+    assert (c.robot_id, c.port, c.loop.period_s, c.loop.escalate_after_misses) == ("r1", "tcp://127.0.0.1:8101", 0.2, 5)
+    monkeypatch.setenv("P3DX_RT_LOOP__PERIOD_S", "0.1")
+    monkeypatch.setenv("P3DX_RT_ROBOT_ID", "r2")
+    c = load_config(p)
+    # env wins per field, the rest of the section still comes from the file
+    assert (c.robot_id, c.loop.period_s, c.loop.escalate_after_misses) == ("r2", 0.1, 5)
+    c = load_config(p, robot_id="r3", port=None)
+    assert c.robot_id == "r3" and c.port == "tcp://127.0.0.1:8101"
+
+
+@pytest.mark.parametrize("text,field", [
+    ("[loop]\nperiod_s = 2.0\n", "loop.period_s"),
+    ("[loop]\nperiod_s = 0.01\n", "loop.period_s"),
+    ("[limits]\nmax_speed_m_s = -1\n", "limits.max_speed_m_s"),
+    ("[loop]\nperod_s = 0.3\n", "loop.perod_s"),
+    ('port = "http://x"\n', "port"),
+    ('controller_preset = "fast"\n', "controller_preset"),
+    ('robot_id = "a/b"\n', "robot_id"),
+    ("[timeouts]\nteleop_setpoint_s = 0\n", "timeouts.teleop_setpoint_s"),
+    ("[reconnect]\ninitial_s = 9\nmax_s = 1\n", "reconnect"),
+    ("[loop]\nbudget_warn_fraction = 0.6\nbudget_error_fraction = 0.5\n", "loop"),
+])
+def test_errors_name_the_bad_field(tmp_path: Path, text: str, field: str) -> None:
+    p = write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    msg = str(ei.value)
+    assert str(p) in msg
+    assert any(line.strip().startswith(field + ":") for line in msg.splitlines()), msg
+
+
+def test_env_errors_name_the_field(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("P3DX_RT_LOOP__PERIOD_S", "fast")
+    with pytest.raises(ConfigError, match=r"loop\.period_s"):
+        load_config()
+
+
+def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[loop\n"))
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_config_is_frozen_and_summary_is_json() -> None:
+    import json
+
+    c = load_config()
+    with pytest.raises(Exception):
+        c.robot_id = "x"  # type: ignore[misc]
+    assert json.loads(json.dumps(c.summary()))["loop"]["period_s"] == 0.3
+    assert isinstance(c, ServiceConfig)
+
+
+def test_phase_lock_window_capped_for_short_periods() -> None:
+    assert load_config(loop={"period_s": 0.05}).loop.effective_window_s == pytest.approx(0.02)
+    assert load_config().loop.effective_window_s == pytest.approx(0.05)
