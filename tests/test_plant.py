@@ -101,3 +101,208 @@ def test_theta_keeps_unwrapped_and_torque_clamp_optional() -> None:
     cl = TorquePlant(P, clamp_torque=True)
     cl.step(10.0, -10.0, T)
     assert cl.applied_torques == (-P.max_wheel_torque_nm, P.max_wheel_torque_nm)
+
+
+# ------------------------------------------------------------------------------------------------
+# ServoPlant
+# ------------------------------------------------------------------------------------------------
+
+
+def _run(plant: ServoPlant, seconds: float, dt: float = 0.01) -> list[tuple[float, float, float, float, float]]:
+    """(t, v, omega, setpoint v, setpoint omega) after each dt."""
+    out = []
+    for _ in range(int(round(seconds / dt))):
+        plant.advance(dt)
+        out.append((plant.t, plant.v, plant.omega, *plant.setpoint))
+    return out
+
+
+def _time_to(rows: list[tuple[float, ...]], idx: int, pred) -> float:
+    for r in rows:
+        if pred(r[idx]):
+            return r[0]
+    return math.inf
+
+
+def test_servo_ramps_with_accel_limits_and_reaches_steady_state() -> None:
+    pl = ServoPlant(P, MassSchedule.constant(12))
+    pl.set_velocity(0.6, 1.0)
+    rows = _run(pl, 6.0)
+    dt = 0.01
+    sp_acc = max(abs(b[3] - a[3]) / dt for a, b in zip(rows, rows[1:]))
+    sp_racc = max(abs(b[4] - a[4]) / dt for a, b in zip(rows, rows[1:]))
+    assert sp_acc == pytest.approx(0.3, rel=1e-6)
+    assert sp_racc == pytest.approx(math.radians(100), rel=1e-6)
+    # the servo follows the ramp: true acceleration (over 0.1 s) stays near the limit
+    acc = max(abs(rows[i + 10][1] - rows[i][1]) / 0.1 for i in range(len(rows) - 10))
+    assert 0.25 < acc < 0.3 * 1.2
+    # ramp takes 2 s; afterwards the speed settles
+    assert pl.v == pytest.approx(0.6, abs=1e-3)
+    assert pl.omega == pytest.approx(1.0, abs=1e-3)
+    wl, wr = pl.wheel_speeds
+    assert wl == pytest.approx(0.6 - 0.25, abs=2e-3) and wr == pytest.approx(0.6 + 0.25, abs=2e-3)
+    # the wheels enforce (5): velocity is along the heading
+    assert lateral_speed(pl.state) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_decel_limit_is_separate_from_accel() -> None:
+    pl = ServoPlant(P.model_copy(update={"trans_decel_m_s2": 0.6}))
+    pl.set_velocity(0.3, 0.0)
+    _run(pl, 3.0)
+    pl.stop()
+    rows = _run(pl, 1.0)
+    assert rows[0][3] == pytest.approx(0.3 - 0.6 * 0.01, abs=1e-9)
+    assert _time_to(rows, 3, lambda v: v == 0.0) == pytest.approx(3.0 + 0.5, abs=0.011)
+
+
+def test_reversal_passes_through_zero() -> None:
+    pl = ServoPlant(P)
+    pl.set_velocity(0.3, 0.0)
+    _run(pl, 2.0)
+    pl.set_velocity(-0.3, 0.0)
+    rows = _run(pl, 3.0)
+    sps = [r[3] for r in rows]
+    assert min(sps) == pytest.approx(-0.3) and 0.0 in sps
+    assert max(abs(b - a) for a, b in zip(sps, sps[1:])) <= 0.3 * 0.01 + 1e-12
+
+
+def test_torque_clamp_makes_heavier_robot_slower() -> None:
+    fast_limits = P.model_copy(update={"trans_accel_m_s2": 50.0})
+    t90 = {}
+    for m in (12.0, 16.0):
+        pl = ServoPlant(fast_limits, MassSchedule.constant(m))
+        pl.set_velocity(1.0, 0.0)
+        pl.advance(0.05)
+        assert pl.saturated == (True, True)
+        assert pl.applied_torques == (P.max_wheel_torque_nm, P.max_wheel_torque_nm)
+        rows = _run(pl, 2.0, dt=0.005)
+        t90[m] = _time_to(rows, 1, lambda v: v >= 0.9)
+        # while clamped the acceleration is exactly 2 tau_max / (m r)
+        acc = max((b[1] - a[1]) / 0.005 for a, b in zip(rows, rows[1:]))
+        assert acc == pytest.approx(2 * P.max_wheel_torque_nm / (m * P.wheel_radius_m), rel=1e-6)
+    assert t90[16.0] / t90[12.0] == pytest.approx(16 / 12, rel=0.08)
+
+
+def test_heavier_payload_lags_more_under_normal_limits() -> None:
+    lag = {}
+    for m in (12.0, 16.0):
+        pl = ServoPlant(P, MassSchedule.constant(m))
+        pl.set_velocity(0.6, 0.0)
+        rows = _run(pl, 1.5)
+        lag[m] = max(r[3] - r[1] for r in rows)
+    assert lag[16.0] > 1.2 * lag[12.0] > 0
+
+
+def test_estop_stops_much_faster_than_normal_decel() -> None:
+    times = {}
+    for how in ("stop", "estop"):
+        pl = ServoPlant(P, MassSchedule.constant(12))
+        pl.set_velocity(0.5, 0.0)
+        _run(pl, 3.0)
+        getattr(pl, how)()
+        rows = _run(pl, 3.0, dt=0.005)
+        times[how] = _time_to(rows, 1, lambda v: abs(v) < 0.01) - 3.0
+        assert pl.estopped == (how == "estop")
+        assert abs(pl.v) < 0.01
+    assert times["stop"] == pytest.approx(0.5 / 0.3, abs=0.15)
+    assert times["estop"] < 0.25 * times["stop"]
+    # a new motion command clears the e-stop
+    pl.set_velocity(0.1, 0.0)
+    assert not pl.estopped
+
+
+def test_noise_is_seeded_and_reproducible() -> None:
+    def run(seed: int) -> tuple[float, ...]:
+        pl = ServoPlant(P, config=ServoConfig(speed_noise_std_m_s=0.01, seed=seed))
+        pl.set_velocity(0.4, 0.3)
+        _run(pl, 3.0)
+        return (*pl.odometry, *pl.state, *pl.measured_wheel_speeds)
+
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+def test_odometry_matches_truth_without_noise_and_drifts_with_slip() -> None:
+    clean = ServoPlant(P, MassSchedule.parse("12:16:10"))
+    clean.set_velocity(0.4, 0.5)
+    _run(clean, 10.0)
+    ox, oy, oth = clean.odometry
+    x, y, th = clean.state[:3]
+    assert math.hypot(ox - x, oy - y) < 1e-4 and abs(oth - th) < 1e-4
+    # left encoder over-reads by 10 %: the servo holds the *measured* speed, so the real left wheel
+    # is slower and the robot curves left while the odometry believes it goes straight
+    slip = ServoPlant(P, config=ServoConfig(slip_left=0.1))
+    slip.set_velocity(0.4, 0.0)
+    _run(slip, 5.0)
+    ox, oy, oth = slip.odometry
+    x, y, th = slip.state[:3]
+    assert abs(oy) < 1e-3 and abs(oth) < 1e-3
+    assert th > 0.1 and y > 0.05
+    wl, wr = slip.wheel_speeds
+    ml, mr = slip.measured_wheel_speeds
+    assert ml == pytest.approx(1.1 * wl, rel=1e-3) and mr == pytest.approx(wr, rel=1e-3)
+
+
+def test_torque_loss_slows_the_response() -> None:
+    res = {}
+    for loss in (0.0, 0.5):
+        pl = ServoPlant(P, config=ServoConfig(torque_loss_fraction=loss))
+        pl.set_velocity(0.6, 0.0)
+        rows = _run(pl, 1.0)
+        res[loss] = max(r[3] - r[1] for r in rows)
+    assert res[0.5] > 1.5 * res[0.0]
+
+
+def test_wheel_command_and_projection_and_time() -> None:
+    pl = ServoPlant(P, state=PAPER_IC_RAW)
+    assert lateral_speed(pl.state) == pytest.approx(0.0, abs=1e-15)
+    assert pl.v == pytest.approx(-0.364, abs=1e-3)
+    pl.reset()
+    pl.set_wheels(0.2, 0.4)
+    assert pl.command == pytest.approx((0.3, 0.4))
+    pl.advance(0.0123)
+    assert pl.t == pytest.approx(0.0123, abs=1e-12)
+    _run(pl, 5.0)
+    wl, wr = pl.wheel_speeds
+    assert wl == pytest.approx(0.2, abs=1e-3) and wr == pytest.approx(0.4, abs=1e-3)
+    # commands beyond the max speeds are clamped
+    pl.set_velocity(5.0, -100.0)
+    assert pl.command == pytest.approx((1.2, -math.radians(300)))
+
+
+def test_bad_input_rejected_and_changes_nothing() -> None:
+    pl = ServoPlant(P)
+    pl.set_velocity(0.2, 0.1)
+    with pytest.raises(ValueError, match="finite"):
+        pl.set_velocity(float("nan"), 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        pl.set_wheels(0.1, float("inf"))
+    with pytest.raises(ValueError, match="rot_accel"):
+        pl.set_limits(trans_accel=0.5, rot_accel=-1.0)
+    assert pl.trans_accel == 0.3  # nothing applied
+    with pytest.raises(ValueError, match="dt"):
+        pl.advance(-0.1)
+    assert pl.command == (0.2, 0.1) and pl.t == 0.0
+    with pytest.raises(ValueError, match="unstable"):
+        ServoPlant(P, MassSchedule.constant(0.5), ServoConfig(servo_dt_s=0.05, kp_nm_per_m_s=50.0))
+
+
+def test_disabled_motors_give_no_torque() -> None:
+    pl = ServoPlant(P)
+    pl.set_velocity(0.3, 0.0)
+    _run(pl, 2.0)
+    pl.set_enabled(False)
+    v = pl.v
+    _run(pl, 1.0)
+    assert pl.applied_torques == (0.0, 0.0)
+    assert pl.v == pytest.approx(v)  # model (1) has no friction: it coasts
+    assert pl.command == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("mass", [3.0, 8.0, 12.0, 16.0, 30.0])
+@pytest.mark.parametrize("dt", [0.005, 0.01])
+def test_servo_stable_across_masses_and_steps(mass: float, dt: float) -> None:
+    pl = ServoPlant(P, MassSchedule.constant(mass), ServoConfig(servo_dt_s=dt))
+    pl.set_velocity(0.5, -1.5)
+    _run(pl, 12.0, dt=0.02)
+    assert pl.v == pytest.approx(0.5, abs=2e-3) and pl.omega == pytest.approx(-1.5, abs=2e-3)
