@@ -117,9 +117,27 @@ def test_parser_inter_byte_timeout_with_injected_time() -> None:
     # 150 ms of silence: the partial frame is discarded, and the tail alone is junk.
     assert p.feed(VEL300[5:] + ENABLE1, now=11.150) == [Frame(0x04, bytes.fromhex("3B0100"))]
     assert p.stats.timeouts == 1
-    assert p.expire(20.0) is False
+    assert p.expire(20.0) == [] and p.stats.timeouts == 1
     p.feed(VEL300[:3], now=21.0)
-    assert p.expire(21.2) is True and p.pending == 0 and p.stats.timeouts == 2
+    assert p.expire(21.05) == [] and p.pending == 3
+    assert p.expire(21.2) == [] and p.pending == 0 and p.stats.timeouts == 2
+
+
+def test_timeout_recovers_frame_behind_corrupt_count() -> None:
+    # A corrupt header claims 200 bytes; the real ENABLE frame after it is complete but held
+    # back. When the line goes quiet for > 100 ms the stale header is given up and the frame found.
+    p = StreamParser(None)
+    assert p.feed(b"\xfa\xfb\xc8" + ENABLE1, now=1.0) == []
+    assert p.feed(b"", now=1.05) == []
+    assert p.feed(VEL300, now=1.2) == [Frame(0x04, bytes.fromhex("3B0100")), Frame(0x0B, bytes.fromhex("3B2C01"))]
+    assert p.stats.timeouts == 1 and p.pending == 0
+
+
+def test_flush_at_end_of_stream() -> None:
+    p = StreamParser(None)
+    assert p.feed(b"\xfa\xfb\xc8" + ENABLE1 + b"\xfa") == []
+    assert p.flush() == [Frame(0x04, bytes.fromhex("3B0100"))]
+    assert p.pending == 0 and p.stats.junk_bytes == 4 and p.stats.timeouts == 0
 
 
 def test_parser_without_now_never_times_out() -> None:

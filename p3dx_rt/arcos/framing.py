@@ -141,13 +141,29 @@ class StreamParser:
         self._buf.clear()
         self._last_rx = None
 
-    def expire(self, now: float) -> bool:
-        """Discard a partial frame older than the inter-byte timeout; True if one was dropped."""
+    def expire(self, now: float) -> list[Frame]:
+        """Apply the inter-byte timeout at time ``now``.
+
+        If the held partial frame is older than ``timeout_s`` it is abandoned: its FA is dropped
+        and the held bytes are rescanned (a short real frame may sit behind a corrupt count byte).
+        Returns the frames recovered that way (usually none).
+        """
         if self._buf and self._last_rx is not None and now - self._last_rx > self.timeout_s:
-            self._buf.clear()
             self.stats.timeouts += 1
-            return True
-        return False
+            return self.flush()
+        return []
+
+    def flush(self) -> list[Frame]:
+        """End of stream: give up every partial frame, rescanning what follows each dropped FA."""
+        out: list[Frame] = []
+        try:
+            while self._buf:
+                del self._buf[:1]
+                self.stats.junk_bytes += 1
+                out += self._feed(b"", None)
+        except Exception:  # pragma: no cover - defensive, as in feed
+            self._buf.clear()
+        return out
 
     def feed(self, data: bytes | bytearray | memoryview, now: float | None = None) -> list[Frame]:
         """Add received bytes and return every frame completed by them, in stream order."""
@@ -159,14 +175,20 @@ class StreamParser:
 
     def _feed(self, data: bytes | bytearray | memoryview, now: float | None) -> list[Frame]:
         stats = self.stats
+        out: list[Frame] = []
         if now is not None:
-            self.expire(now)
+            if self._buf:
+                out = self.expire(now)
             if data:
                 self._last_rx = now
-        buf = self._buf
-        buf += data
+        held = self._buf
+        if held:
+            held += data
+            buf: bytes | bytearray = held
+        else:
+            # Common case (nothing pending): scan the caller's bytes without copying them first.
+            buf = data if isinstance(data, (bytes, bytearray)) else bytes(data)
         stats.bytes_in += len(data)
-        out: list[Frame] = []
         end_buf = len(buf)
         pos = 0
         known = self.known_types
@@ -217,8 +239,11 @@ class StreamParser:
                     continue
             out.append(Frame(ptype, bytes(buf[i + 4:body_end])))
         stats.junk_bytes += junk
-        if pos:
-            del buf[:pos]
+        if buf is held:
+            if pos:
+                del held[:pos]
+        elif pos < end_buf:
+            held += buf[pos:]
         return out
 
 
