@@ -1,0 +1,840 @@
+"""The robot service: one asyncio loop that owns the link, the tick, the safety state and systemd.
+
+Concurrency model
+- One event loop owns all state. SIPs arrive as transport callbacks (`_on_sip`); commands arrive as
+  plain method calls on the loop (Zenoh callbacks must hop over with `call_soon_threadsafe`).
+- The tick is a task sleeping until an absolute deadline (`p3dx_rt.schedule`). The controller step
+  runs on a small daemon worker thread so that the loop stays free during a tick: an e-stop that
+  arrives while a tick is computing is written to the wire at once, and a hung controller cannot
+  hang the loop (the tick gives up at its error budget, commands zero and counts a miss).
+- Every velocity passes `SafetySupervisor.gate()`; every transition out of RUNNING writes zero
+  velocity immediately, not at the next tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from p3dx_rt.config import ServiceConfig
+from p3dx_rt.loopstats import LoopStats, TickStats
+from p3dx_rt.safety import (
+    CommandRejected,
+    SafetySupervisor,
+    ServiceState,
+    StopReason,
+    Transition,
+)
+from p3dx_rt.schedule import TickScheduler, TickTiming
+
+__all__ = ["RobotService", "CommandRejected", "ServiceState", "LISTENER_KINDS"]
+
+log = logging.getLogger("p3dx_rt.service")
+
+LISTENER_KINDS = ("telemetry", "odom", "state", "event")
+S = ServiceState
+
+
+class _Worker:
+    """One daemon thread running the controller step; results come back as loop futures.
+
+    A daemon thread (not a ThreadPoolExecutor) so that a controller stuck for ever cannot block
+    process exit after SIGTERM.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self._q: queue.SimpleQueue[tuple[Callable[[], Any], asyncio.Future[Any]] | None] = queue.SimpleQueue()
+        self.busy = False
+        self._thread = threading.Thread(target=self._run, name="p3dx-controller", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fn, fut = item
+            try:
+                res = fn()
+            except BaseException as exc:  # noqa: BLE001 - forwarded to the loop
+                self.loop.call_soon_threadsafe(self._done, fut, None, exc)
+            else:
+                self.loop.call_soon_threadsafe(self._done, fut, res, None)
+
+    def _done(self, fut: asyncio.Future[Any], res: Any, exc: BaseException | None) -> None:
+        self.busy = False
+        if fut.done():
+            return
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(res)
+
+    def submit(self, fn: Callable[[], Any]) -> asyncio.Future[Any]:
+        fut = self.loop.create_future()
+        self.busy = True
+        self._q.put((fn, fut))
+        return fut
+
+    def close(self) -> None:
+        self._q.put(None)
+
+
+class _Trajectory:
+    """A started trajectory: the built sampler plus its bookkeeping."""
+
+    def __init__(self, spec: Any, built: Any, k0: int, owner: str | None) -> None:
+        self.spec = spec
+        self.built = built
+        self.k0 = k0
+        self.owner = owner
+        dur = getattr(built, "duration", None)
+        if dur is None:
+            dur = getattr(spec, "duration", None)
+        if dur is None:
+            dur = getattr(spec, "duration_s", None)
+        self.duration: float | None = float(dur) if isinstance(dur, (int, float)) and math.isfinite(dur) else None
+        self.type = getattr(spec, "type", type(spec).__name__)
+
+
+def _build_trajectory(spec: Any) -> tuple[Any, Any]:
+    """Validate a TrajectorySpec (or a dict / JSON of one) and return (spec, sampler)."""
+    from pydantic import ValidationError
+
+    from p3dx_rt import trajectories as tr
+
+    try:
+        spec = tr.parse_trajectory(spec)
+    except ValidationError as e:
+        first = e.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(spec)"
+        raise CommandRejected(f"invalid trajectory: {loc}: {first['msg']}") from None
+    built = spec.build()
+    return spec, built
+
+
+def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
+    """The configured controller preset at the loop's period, plus its velocity mapper."""
+    from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
+    from p3dx_rt.mapping import MappingConfig, VelocityMapper
+    from p3dx_rt.params import RobotParams
+
+    T = config.loop.period_s
+    base = PRESETS[config.controller_preset]
+    # keep the preset's dimensionless error-dynamics gains delta*T when T changes
+    overrides: dict[str, Any] = {"T": T}
+    for key in ("delta1", "delta2"):
+        overrides[key] = base[key] * base["T"] / T
+    ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
+    params = RobotParams()
+    ctl = SlidingModeController(ccfg, params)
+    lim = config.limits
+    mcfg = MappingConfig(mode=ccfg.mapping, v_max_m_s=lim.max_speed_m_s, omega_max_deg_s=lim.max_turn_rate_deg_s)
+    mapper = VelocityMapper(mcfg, T=T, alpha_n=ctl.alpha_n, pi_n=ctl.pi_n)
+    return ctl, mapper
+
+
+class RobotService:
+    """Loop + safety + driver + controller + systemd notify for one robot.
+
+    Commands (`arm`, `disarm`, `start_trajectory`, `teleop`, `stop`, `estop`, `reset`, `heartbeat`,
+    `owner_lost`) are synchronous, must be called on the service's event loop, return a small dict
+    and raise `CommandRejected(reason)` when refused (nothing changes then).
+    """
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        controller_factory: Callable[[ServiceConfig], tuple[Any, Any]] | None = None,
+        client_factory: Callable[..., Any] | None = None,
+        notifier: Any | None = None,
+    ) -> None:
+        self.config = config
+        self.clock = clock
+        self.T = config.loop.period_s
+        self._controller_factory = controller_factory or _default_controller
+        self._client_factory = client_factory
+        if notifier is None:
+            from p3dx_rt.services.sdnotify import SdNotifier
+
+            notifier = SdNotifier(clock=clock)
+        self.notifier = notifier
+        self._listeners: dict[str, list[Callable[[dict[str, Any]], None]]] = {k: [] for k in LISTENER_KINDS}
+        self.listener_errors = 0
+        self.safety = SafetySupervisor(
+            config.limits.to_safety(),
+            config.safety_timeouts(),
+            clock=clock,
+            on_transition=self._on_transition,
+            on_event=self._on_safety_event,
+            stop_on_stall=config.safety.stop_on_stall,
+            stop_on_bumper=config.safety.stop_on_bumper,
+        )
+        self.stats = LoopStats(
+            warn_s=config.warn_s,
+            error_s=config.error_s,
+            escalate_after=config.loop.escalate_after_misses,
+            window=config.loop.stats_window,
+        )
+        self.scheduler: TickScheduler | None = None
+        self.client: Any | None = None
+        self.latest: Any | None = None  # freshest RobotState
+        self.identity: Any | None = None
+        self.connects = 0
+        self.connect_failures = 0
+        self.commands_written = 0
+        self.write_errors = 0
+        self.estop_writes = 0
+        self.last_command: tuple[int, int] = (0, 0)
+        self.last_telemetry: dict[str, Any] | None = None
+        self._traj: _Trajectory | None = None
+        self._controller: Any | None = None
+        self._mapper: Any | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._worker: _Worker | None = None
+        self._shutdown = asyncio.Event()
+        self._link_changed = asyncio.Event()
+        self._sip_waiter: asyncio.Future[Any] | None = None
+        self._last_used_seq: int | None = None
+        self._last_cmd_t: float | None = None
+        self._check_timer: asyncio.TimerHandle | None = None
+        self._check_at = math.inf
+        self._started_at = clock()
+        self._ready_notified = False
+        self._compute_inflight: asyncio.Future[Any] | None = None
+        self.compute_timeouts = 0
+        self.compute_errors = 0
+        self._miss_flag = False
+        self.exit_clean: bool | None = None
+
+    # ================================================================= public API
+    @property
+    def state(self) -> ServiceState:
+        return self.safety.state
+
+    def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
+        """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
+        if kind not in self._listeners:
+            raise ValueError(f"unknown listener kind {kind!r}; choose one of {LISTENER_KINDS}")
+        self._listeners[kind].append(callback)
+        return lambda: self._listeners[kind].remove(callback) if callback in self._listeners[kind] else None
+
+    def request_shutdown(self) -> None:
+        """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
+        self._shutdown.set()
+
+    def arm(self) -> dict[str, Any]:
+        st = self.state
+        res = self.safety.arm()
+        if st is not S.READY:
+            self._send_enable(True)
+        self._reset_motion()
+        return res
+
+    def disarm(self) -> dict[str, Any]:
+        was = self.state
+        res = self.safety.disarm()
+        if was is S.READY:
+            self._write_zero()
+            self._send_enable(False)
+        return res
+
+    def start_trajectory(self, spec: Any, owner: str | None = None) -> dict[str, Any]:
+        # refuse on state first (cheap, clearer reason), then validate, then commit
+        self.safety.check_can_start("start_trajectory")
+        try:
+            spec, built = _build_trajectory(spec)
+        except CommandRejected as e:
+            raise self.safety.reject("start_trajectory", e.reason) from None
+        except (ValueError, TypeError) as e:
+            raise self.safety.reject("start_trajectory", f"invalid trajectory: {e}") from None
+        if self._controller is None:
+            self._controller, self._mapper = self._controller_factory(self.config)
+        self._reset_motion()
+        k0 = self.scheduler.k if self.scheduler is not None else 0
+        res = self.safety.start_trajectory(owner)
+        self._traj = _Trajectory(spec, built, k0, owner)
+        self._schedule_check()
+        res.update({"trajectory": str(self._traj.type), "duration_s": self._traj.duration})
+        return res
+
+    def teleop(self, v_m_s: float, omega_rad_s: float, owner: str | None = None) -> dict[str, Any]:
+        res = self.safety.teleop(v_m_s, omega_rad_s, owner)
+        self._traj = None
+        # write at once (setpoint latency), through the same gate and limiter as the tick
+        now = self.clock()
+        dt = self.T if self._last_cmd_t is None else min(self.T, max(0.0, now - self._last_cmd_t))
+        v, w = self.safety.gate(v_m_s, omega_rad_s, dt)
+        self._write_velocity(v, w)
+        self._schedule_check()
+        return res
+
+    def stop(self) -> dict[str, Any]:
+        res = self.safety.stop("operator stop")
+        self._write_zero()
+        return res
+
+    def estop(self, source: str = "local") -> dict[str, Any]:
+        """E_STOP on the wire first (synchronously), then latch. Works in every state."""
+        self._write_estop()
+        res = self.safety.estop(source)
+        self._traj = None
+        return res
+
+    def reset(self) -> dict[str, Any]:
+        res = self.safety.reset()
+        self._traj = None
+        self._write_zero()
+        self._send_enable(False)
+        return res
+
+    def heartbeat(self, owner: str) -> dict[str, Any]:
+        return self.safety.heartbeat(owner)
+
+    def owner_lost(self, owner: str) -> dict[str, Any]:
+        return self.safety.owner_lost(owner)
+
+    def status(self) -> dict[str, Any]:
+        st = self.latest
+        now = self.clock()
+        traj = self._traj
+        client = self.client
+        return {
+            "robot_id": self.config.robot_id,
+            "state": self.state.value,
+            "t": now,
+            "uptime_s": now - self._started_at,
+            "pid": os.getpid(),
+            "safety": self.safety.status(),
+            "loop": {"period_s": self.T, "phase_lock": self.config.loop.phase_lock, **self.stats.summary(),
+                     "compute_timeouts": self.compute_timeouts, "compute_errors": self.compute_errors},
+            "connection": {
+                "port": self.config.port,
+                "linked": self.safety.linked,
+                "connects": self.connects,
+                "connect_failures": self.connect_failures,
+                "identity": _jsonable(getattr(client, "identity", None)) if client is not None else None,
+                "sip_age_s": None if st is None else now - st.t,
+            },
+            "pose": None if st is None else {"x": st.x, "y": st.y, "theta": st.theta},
+            "trajectory": None if traj is None else {"type": str(traj.type), "owner": traj.owner,
+                                                     "duration_s": traj.duration},
+            "commands": {"written": self.commands_written, "write_errors": self.write_errors,
+                         "estop_writes": self.estop_writes, "last": list(self.last_command)},
+            "history": [t.as_dict() for t in self.safety.history[-20:]],
+            "systemd": {"enabled": bool(getattr(self.notifier, "enabled", False)),
+                        "sent": getattr(self.notifier, "sent", 0),
+                        "watchdog_s": getattr(self.notifier, "watchdog_s", None)},
+            "listener_errors": self.listener_errors,
+            "config": self.config.summary(),
+        }
+
+    # ================================================================= run
+    async def run(self) -> None:
+        """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
+        self._loop = asyncio.get_running_loop()
+        self._worker = _Worker(self._loop)
+        now = self.clock()
+        lc = self.config.loop
+        self.scheduler = TickScheduler(self.T, origin=now + self.T, phase_lock=lc.phase_lock,
+                                       window_s=lc.effective_window_s)
+        conn = asyncio.create_task(self._connection_task(), name="p3dx-connection")
+        tick = asyncio.create_task(self._tick_task(), name="p3dx-tick")
+        try:
+            await self._shutdown.wait()
+        finally:
+            await self._shutdown_sequence(conn, tick)
+
+    async def _shutdown_sequence(self, conn: asyncio.Task[None], tick: asyncio.Task[None]) -> None:
+        t0 = self.clock()
+        budget = self.config.timeouts.shutdown_s
+        self.safety.begin_shutdown()
+        self.notifier.stopping(self.state.value)
+        for task in (tick, conn):
+            task.cancel()
+        for task in (tick, conn):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(task, timeout=max(0.05, budget / 4))
+        clean = True
+        client = self.client
+        if client is not None and self.safety.linked:
+            try:
+                # VEL 0, RVEL 0, ENABLE 0, CLOSE (the driver's disconnect does exactly this order)
+                await asyncio.wait_for(client.disconnect(), timeout=max(0.05, budget - (self.clock() - t0)))
+            except Exception as exc:  # noqa: BLE001 - we are leaving anyway; say why
+                clean = False
+                log.error("orderly disconnect failed: %r", exc)
+                with contextlib.suppress(Exception):
+                    client.close() if hasattr(client, "close") else None
+        elif client is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(client.disconnect(), timeout=0.1)
+        self.safety.finish_shutdown()
+        if self._check_timer is not None:
+            self._check_timer.cancel()
+        if self._worker is not None:
+            self._worker.close()
+        self.exit_clean = clean
+        log.info("service stopped in %.3f s (clean=%s)", self.clock() - t0, clean)
+
+    # ================================================================= connection
+    def _make_client(self) -> Any:
+        if self._client_factory is not None:
+            return self._client_factory(self.config.port, clock=self.clock)
+        from p3dx_rt.drivers.client import ArcosClient
+
+        return ArcosClient(self.config.port, keepalive_s=self.config.timeouts.keepalive_s, clock=self.clock)
+
+    async def _connection_task(self) -> None:
+        rc = self.config.reconnect
+        backoff = rc.initial_s
+        while not self._shutdown.is_set():
+            self.safety.on_connecting()
+            client = None
+            try:
+                client = self._make_client()
+                await asyncio.wait_for(client.connect(), timeout=rc.connect_timeout_s)
+                self._attach(client)
+                first = await self._wait_first_state(client, rc.connect_timeout_s)
+                if first is None:
+                    raise TimeoutError("no SIP after connecting")
+            except asyncio.CancelledError:
+                if client is not None and self.client is not client:
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(client.disconnect(), timeout=0.2)
+                raise
+            except Exception as exc:  # noqa: BLE001 - any failure: back off and retry
+                self.connect_failures += 1
+                self._detach()
+                if client is not None:
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(client.disconnect(), timeout=0.2)
+                self.safety.on_connect_failed(_describe(exc))
+                self._event("connect_failed", {"error": _describe(exc), "retry_in_s": backoff})
+                log.warning("connect to %s failed: %s (retry in %.2f s)", self.config.port, _describe(exc), backoff)
+                await self._sleep_or_shutdown(backoff)
+                backoff = min(rc.max_s, backoff * rc.factor)
+                continue
+            self.connects += 1
+            backoff = rc.initial_s
+            self._link_changed.clear()
+            self.safety.on_connected()
+            self._write_zero()
+            self._send_enable(False)
+            if self.safety.estop_latched:
+                self._write_estop()
+            if not self._ready_notified:
+                self._ready_notified = True
+                self.notifier.ready(self.state.value)
+            log.info("connected to %s (%s)", self.config.port, getattr(client, "identity", None))
+            # wait for link loss (or shutdown)
+            lost = asyncio.ensure_future(self._link_changed.wait())
+            stop = asyncio.ensure_future(self._shutdown.wait())
+            try:
+                await asyncio.wait({lost, stop}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                lost.cancel()
+                stop.cancel()
+            if self._shutdown.is_set():
+                return
+            self._detach()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(client.disconnect(), timeout=0.2)
+            await self._sleep_or_shutdown(backoff)
+            backoff = min(rc.max_s, backoff * rc.factor)
+
+    async def _sleep_or_shutdown(self, delay: float) -> None:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._shutdown.wait(), timeout=delay)
+
+    async def _wait_first_state(self, client: Any, timeout: float) -> Any:
+        deadline = self.clock() + timeout
+        while self.clock() < deadline:
+            st = getattr(client, "latest", None)
+            if st is not None:
+                if self.latest is None or self.latest is not st:
+                    self._on_sip(st)
+                return st
+            await asyncio.sleep(0.01)
+        return None
+
+    def _attach(self, client: Any) -> None:
+        self.client = client
+        self.latest = None
+        self._last_used_seq = None
+        cbs = getattr(client, "on_state", None)
+        if isinstance(cbs, list):
+            cbs.append(self._on_sip)
+        for name in ("on_link_lost", "on_lost"):
+            cb = getattr(client, name, None)
+            if isinstance(cb, list):
+                cb.append(self._on_link_lost)
+                break
+        else:
+            ev = getattr(client, "link_lost", None)
+            if isinstance(ev, asyncio.Event):
+                asyncio.ensure_future(self._watch_event(client, ev))
+
+    async def _watch_event(self, client: Any, ev: asyncio.Event) -> None:
+        await ev.wait()
+        if self.client is client:
+            self._on_link_lost(None)
+
+    def _detach(self) -> None:
+        client = self.client
+        if client is not None:
+            cbs = getattr(client, "on_state", None)
+            if isinstance(cbs, list) and self._on_sip in cbs:
+                cbs.remove(self._on_sip)
+        self.client = None
+        self.latest = None
+
+    def _on_link_lost(self, exc: BaseException | None = None) -> None:
+        if self._shutdown.is_set() or self.client is None:
+            return
+        self.safety.on_link_lost(_describe(exc) if exc else "connection closed")
+        self.latest = None
+        self._link_changed.set()
+        waiter = self._sip_waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    # ================================================================= SIPs
+    def _on_sip(self, st: Any) -> None:
+        """Every decoded SIP: update safety, publish odom, release a phase-locked tick."""
+        self.latest = st
+        sup = self.safety
+        sup.on_robot_state(
+            st.t,
+            v=st.v,
+            omega=st.omega,
+            stall=bool(st.stall_left or st.stall_right),
+            bumpers=(int(st.bumpers_front) << 8) | int(st.bumpers_rear),
+            battery_v=float(st.battery_v),
+            estop_pressed=bool(st.estop_pressed),
+        )
+        if sup.state is S.STOPPING and not sup.shutting_down:
+            sup.check(st.t)
+        waiter = self._sip_waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(st)
+        if self._listeners["odom"]:
+            self._publish("odom", st.as_dict() if hasattr(st, "as_dict") else dict(vars(st)))
+        self._schedule_check()
+
+    # ================================================================= safety timer
+    def _next_check(self) -> float:
+        sup, to = self.safety, self.safety.timeouts
+        cands = []
+        if sup.last_sip_t is not None and sup.linked and sup.state is not S.FAULT:
+            cands.append(sup.last_sip_t + to.stale_state_s)
+        m = sup.motion
+        if sup.state is S.RUNNING and m is not None:
+            if m.kind == "teleop":
+                cands.append(m.last_setpoint + to.teleop_setpoint_s)
+            if sup.lease is not None and sup.lease.owner is not None:
+                cands.append(sup.lease.last_seen + to.lease_s)
+        return min(cands) if cands else math.inf
+
+    def _schedule_check(self) -> None:
+        """Keep one timer armed at the earliest safety deadline, so timeouts don't wait for a tick."""
+        if self._loop is None:
+            return
+        # lazily: deadlines only move later on refresh; re-arm when the new one is earlier
+        at = self._next_check()
+        if at >= self._check_at - 1e-4 and self._check_timer is not None:
+            return
+        if self._check_timer is not None:
+            self._check_timer.cancel()
+        self._check_at = at
+        if math.isfinite(at):
+            delay = max(0.0, at - self.clock()) + 0.001
+            self._check_timer = self._loop.call_later(delay, self._run_check)
+        else:
+            self._check_timer = None
+
+    def _run_check(self) -> None:
+        self._check_timer = None
+        self._check_at = math.inf
+        self.safety.check(self.clock())
+        self._schedule_check()
+
+    # ================================================================= the tick
+    async def _tick_task(self) -> None:
+        sched = self.scheduler
+        assert sched is not None
+        loop = asyncio.get_running_loop()
+        while True:
+            delay = sched.wake_at() - self.clock()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            woke = self.clock()
+            sip_t: float | None = None
+            if sched.phase_lock and self.client is not None and self.safety.linked:
+                st = self.latest
+                if not (st is not None and st.seq != self._last_used_seq and sched.sip_in_window(st.t)):
+                    st = await self._wait_sip(loop, sched.window_end())
+                if st is not None and st.seq != self._last_used_seq and sched.sip_in_window(st.t):
+                    sip_t = st.t
+            started = self.clock()
+            if not sched.phase_lock:
+                ref_t = sched.wake_at()
+            elif sip_t is not None:
+                ref_t = sip_t
+            else:
+                ref_t = min(started, sched.window_end())
+            timing = sched.begin(woke, started, sip_t=sip_t)
+            self._miss_flag = False
+            try:
+                await self._tick(timing, ref_t)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # noqa: BLE001 - a bug in one tick must not end the loop
+                log.exception("tick %d failed", timing.k)
+                self._write_zero()
+            sched.finish(self.clock())
+
+    async def _wait_sip(self, loop: asyncio.AbstractEventLoop, until: float) -> Any:
+        fut = loop.create_future()
+        self._sip_waiter = fut
+        timeout = until - self.clock()
+        handle = loop.call_later(max(0.0, timeout), lambda: fut.done() or fut.set_result(None))
+        try:
+            return await fut
+        finally:
+            handle.cancel()
+            self._sip_waiter = None
+
+    async def _tick(self, timing: TickTiming, ref_t: float) -> None:
+        """One control step; `ref_t` is when it was due (deadline, or the triggering SIP's arrival)."""
+        sup = self.safety
+        now = timing.started
+        sup.check(now)
+        st = self.latest if sup.linked else None
+        if st is not None:
+            self._last_used_seq = st.seq
+        v_cmd = w_cmd = 0.0
+        ref = None
+        out = None
+        traj = self._traj
+        if sup.state is S.RUNNING and sup.motion is not None:
+            if sup.motion.kind == "trajectory" and traj is not None and st is not None:
+                tt = (timing.k - traj.k0) * self.T
+                if traj.duration is not None and tt > traj.duration:
+                    sup.latch_stop(StopReason.TRAJECTORY_DONE)
+                    self._traj = None
+                else:
+                    res = await self._compute(traj, st, tt, ref_t)
+                    if res is not None:
+                        out, ref, v_cmd, w_cmd = res
+            elif sup.motion.kind == "teleop":
+                v_cmd, w_cmd = sup.motion.v, sup.motion.omega
+        t_c = self.clock()
+        v, w = sup.gate(v_cmd, w_cmd, self.T)
+        if sup.linked:
+            self._write_velocity(v, w)
+        t_w = self.clock()
+        total = t_w - ref_t
+        tick = TickStats(
+            k=timing.k,
+            t=now,
+            trigger=timing.trigger,
+            wake_lateness=timing.wake_lateness,
+            sip_age=None if st is None else now - st.t,
+            sip_seq=None if st is None else st.seq,
+            compute=t_c - now,
+            write=t_w - t_c,
+            total=total,
+            skipped_before=timing.skipped_before,
+        )
+        verdict = self.stats.record(tick, failed=self._miss_flag)
+        if verdict.escalate:
+            log.error("deadline escalation: %d consecutive misses", verdict.consecutive_misses)
+            self._event("deadline_escalation", {"consecutive_misses": verdict.consecutive_misses})
+            sup.on_deadline_escalation(verdict.consecutive_misses)
+            self._write_zero()
+        elif verdict.miss:
+            self._event("deadline_miss", {"k": timing.k, "total_s": total, "budget_s": self.stats.error_s})
+        healthy = not verdict.miss and timing.skipped_before == 0
+        if healthy:
+            self.notifier.watchdog(t_w)
+        self.notifier.status(self.state.value)
+        if self._listeners["telemetry"]:
+            self._publish("telemetry", self._telemetry(tick, st, ref, out, v, w))
+
+    async def _compute(self, traj: _Trajectory, st: Any, tt: float, ref_t: float) -> tuple[Any, Any, float, float] | None:
+        """Controller step on the worker thread, bounded by what is left of the error budget."""
+        worker = self._worker
+        ctl, mapper, T = self._controller, self._mapper, self.T
+        if worker is None or ctl is None:
+            return None
+        if worker.busy:
+            # the previous step is still running (a hung controller): zero this tick, count it
+            self.compute_timeouts += 1
+            self._force_miss()
+            return None
+        c, s = math.cos(st.theta), math.sin(st.theta)
+        x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
+        sampler = traj.built
+
+        def job() -> tuple[Any, Any, float, float]:
+            r0, r1, r2 = sampler.sample(tt), sampler.sample(tt + T), sampler.sample(tt + 2 * T)
+            out = ctl.step(x, r0, r1, r2)
+            vc, wc = mapper.limit(*mapper.setpoint(st.v, st.omega, out))
+            return out, r0, vc, wc
+
+        budget = self.stats.error_s - (self.clock() - ref_t)
+        fut = worker.submit(job)
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout=max(0.001, budget))
+        except TimeoutError:
+            self.compute_timeouts += 1
+            self._force_miss()
+            return None
+        except Exception as exc:  # noqa: BLE001 - a controller error stops motion, not the service
+            self.compute_errors += 1
+            log.error("controller step failed: %r", exc)
+            self._event("controller_error", {"error": repr(exc)})
+            self.safety.latch_stop("controller error", detail=repr(exc))
+            return None
+
+    def _force_miss(self) -> None:
+        """Make the current tick count as a miss even if its wall time was short (no result)."""
+        self._miss_flag = True
+
+    # ================================================================= wire
+    def _write_velocity(self, v: float, w: float) -> None:
+        from p3dx_rt.mapping import quantise_velocity
+
+        cmd = quantise_velocity(v, w)
+        client = self.client
+        if client is None or not self.safety.linked:
+            return
+        try:
+            client.set_velocity(cmd.v_mm_s, cmd.omega_deg_s)
+        except Exception as exc:  # noqa: BLE001 - the link-loss path handles the rest
+            self.write_errors += 1
+            log.warning("velocity write failed: %r", exc)
+            return
+        self.commands_written += 1
+        self.last_command = (cmd.v_mm_s, cmd.omega_deg_s)
+        self._last_cmd_t = self.clock()
+
+    def _write_zero(self) -> None:
+        self.safety.limiter.reset()
+        self._write_velocity(0.0, 0.0)
+
+    def _write_estop(self) -> None:
+        client = self.client
+        if client is None:
+            return
+        try:
+            client.estop()
+            self.estop_writes += 1
+        except Exception as exc:  # noqa: BLE001
+            self.write_errors += 1
+            log.error("E_STOP write failed: %r", exc)
+
+    def _send_enable(self, on: bool) -> None:
+        client = self.client
+        if client is None or not self.safety.linked:
+            return
+        try:
+            from p3dx_rt.arcos import commands as C
+
+            client.send(C.enable(on))
+        except Exception as exc:  # noqa: BLE001
+            self.write_errors += 1
+            log.warning("ENABLE %d write failed: %r", int(on), exc)
+
+    def _reset_motion(self) -> None:
+        self._traj = None
+        if self._controller is not None:
+            self._controller.reset()
+        if self._mapper is not None:
+            self._mapper.reset()
+        self.safety.limiter.reset()
+
+    # ================================================================= publishing
+    def _on_transition(self, tr: Transition) -> None:
+        log.info("state %s -> %s (%s)", tr.old.value, tr.new.value, tr.reason)
+        if tr.old is S.RUNNING and tr.new is not S.RUNNING:
+            self._traj = None
+            if tr.new is not S.ESTOP:
+                self._write_zero()  # now, not at the next tick
+        self._publish("state", tr.as_dict())
+        with contextlib.suppress(Exception):
+            self.notifier.status(tr.new.value)
+
+    def _on_safety_event(self, kind: str, payload: dict[str, Any]) -> None:
+        if kind in ("fault", "estop", "warning"):
+            log.warning("%s: %s", kind, payload)
+        self._event(kind, payload)
+
+    def _event(self, kind: str, payload: dict[str, Any]) -> None:
+        self._publish("event", {"kind": kind, "t": self.clock(), "state": self.state.value, **payload})
+
+    def _publish(self, kind: str, payload: dict[str, Any]) -> None:
+        for cb in tuple(self._listeners[kind]):
+            try:
+                cb(payload)
+            except Exception:  # noqa: BLE001 - a listener bug must not hurt the loop
+                self.listener_errors += 1
+                log.exception("%s listener failed", kind)
+
+    def _telemetry(self, tick: TickStats, st: Any, ref: Any, out: Any, v: float, w: float) -> dict[str, Any]:
+        pose = None if st is None else {"x": st.x, "y": st.y, "theta": st.theta}
+        reference = None if ref is None else {"x": ref.x, "y": ref.y, "theta": ref.theta}
+        err = None
+        if st is not None and ref is not None:
+            err = math.hypot(st.x - ref.x, st.y - ref.y)
+        d: dict[str, Any] = {
+            "t": tick.t,
+            "k": tick.k,
+            "state": self.state.value,
+            "pose": pose,
+            "velocity": None if st is None else {"v": st.v, "omega": st.omega},
+            "reference": reference,
+            "position_error_m": err,
+            "command": {"v_m_s": v, "omega_rad_s": w, "v_mm_s": self.last_command[0],
+                        "omega_deg_s": self.last_command[1]},
+            "tick": tick.as_dict(),
+            "battery_v": None if st is None else st.battery_v,
+            "misses": self.stats.misses,
+        }
+        if out is not None:
+            d["controller"] = {k: out_v for k, out_v in out.as_dict().items()
+                               if isinstance(out_v, (int, float, str))}
+        return d
+
+
+def _describe(exc: BaseException | None) -> str:
+    if exc is None:
+        return "closed"
+    text = str(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _jsonable(obj: Any) -> Any:
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        return obj
+    if hasattr(obj, "_asdict"):
+        return {k: _jsonable(v) for k, v in obj._asdict().items()}
+    if hasattr(obj, "__dataclass_fields__"):
+        return {k: _jsonable(getattr(obj, k)) for k in obj.__dataclass_fields__}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    return str(obj)
