@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import random
+import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import given
@@ -17,6 +19,9 @@ from p3dx_rt.arcos.framing import (
     frame,
     make_frame,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.fuzz_parser import reference_parse  # noqa: E402  (independent byte-by-byte oracle)
 
 # Worked examples of the reference, section 3.
 WORKED = [
@@ -213,3 +218,19 @@ def test_parser_never_raises(chunks: list[bytes]) -> None:
     s = p.stats
     assert s.bytes_in == sum(map(len, chunks))
     assert p.pending <= 3 + 249
+
+
+@given(bodies, st.binary(max_size=300), st.binary(max_size=300), st.integers(1, 64))
+def test_frame_in_arbitrary_junk_matches_oracle_and_is_found(body: bytes, before: bytes, after: bytes,
+                                                              chunk: int) -> None:
+    # Junk on both sides may contain FA FB and count bytes. Compared with the independent
+    # byte-by-byte oracle of the fuzzer; the embedded frame itself must be among the frames
+    # (unless junk happens to form a valid frame overlapping it: chance ~2^-16 per header).
+    stream = before + frame(body) + after
+    p = StreamParser(None)
+    got: list[Frame] = []
+    for i in range(0, len(stream), chunk):
+        got += p.feed(stream[i:i + chunk])
+    got += p.flush()
+    assert [(f.type, f.data) for f in got] == reference_parse(stream)
+    assert Frame(body[0], body[1:]) in got
