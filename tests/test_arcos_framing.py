@@ -151,6 +151,14 @@ def test_parser_without_now_never_times_out() -> None:
     assert len(p.feed(VEL300[5:])) == 1 and p.stats.timeouts == 0
 
 
+def test_parser_rejects_non_bytes_and_accepts_memoryview() -> None:
+    p = StreamParser(None)
+    with pytest.raises(TypeError):
+        p.feed("FAFB")  # type: ignore[arg-type]
+    assert p.feed(memoryview(bytearray(VEL300))) == [Frame(0x0B, bytes.fromhex("3B2C01"))]
+    assert p.feed(bytearray(VEL300[:4])) == [] and p.feed(memoryview(VEL300[4:])) != []
+
+
 def test_parser_config_validation() -> None:
     with pytest.raises(ValueError):
         StreamParser(max_count=2)

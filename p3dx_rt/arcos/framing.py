@@ -166,7 +166,12 @@ class StreamParser:
         return out
 
     def feed(self, data: bytes | bytearray | memoryview, now: float | None = None) -> list[Frame]:
-        """Add received bytes and return every frame completed by them, in stream order."""
+        """Add received bytes and return every frame completed by them, in stream order.
+
+        Any byte content is fine; only a non-bytes argument (a programming error) raises TypeError.
+        """
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise TypeError(f"StreamParser.feed needs bytes, got {type(data).__name__}")
         try:
             return self._feed(data, now)
         except Exception:  # pragma: no cover - defensive: the hot path must never take the link down
