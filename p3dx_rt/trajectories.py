@@ -61,7 +61,21 @@ class Trajectory(Protocol):
 
     def sample(self, t: float) -> RefSample: ...
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray: ...
+    def sample_many(self, ts: np.ndarray, unwrap: bool = False) -> np.ndarray: ...
+
+
+class _Sampler:
+    """Shared batch interface: subclasses provide ``_many`` (wrapped theta)."""
+
+    def _many(self, ts: np.ndarray) -> np.ndarray:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def sample_many(self, ts: np.ndarray, unwrap: bool = False) -> np.ndarray:
+        """Rows (x, y, theta, vx, vy, omega) at each t; ``unwrap=True`` makes theta continuous."""
+        out = self._many(np.asarray(ts, dtype=float).ravel())
+        if unwrap and len(out):
+            out[:, 2] = np.unwrap(out[:, 2])
+        return out
 
 
 def _wrap_np(a: np.ndarray) -> np.ndarray:
@@ -107,7 +121,7 @@ class Circle(_Spec):
         return CircleTrajectory(self)
 
 
-class CircleTrajectory:
+class CircleTrajectory(_Sampler):
     duration: float | None = None
 
     def __init__(self, spec: Circle) -> None:
@@ -124,7 +138,7 @@ class CircleTrajectory:
         return RefSample(sp.center_x + sp.radius * c, sp.center_y + sp.radius * s,
                          wrap_angle(phi + self._half), -rw * s, rw * c, self._w)
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray:
+    def _many(self, ts: np.ndarray) -> np.ndarray:
         sp = self.spec
         phi = sp.phase + self._w * np.asarray(ts, dtype=float)
         c, s = np.cos(phi), np.sin(phi)
@@ -161,7 +175,7 @@ class Line(_Spec):
         return LineTrajectory(self)
 
 
-class LineTrajectory:
+class LineTrajectory(_Sampler):
     def __init__(self, spec: Line) -> None:
         self.spec = spec
         self._c, self._s = math.cos(spec.heading), math.sin(spec.heading)
@@ -179,7 +193,7 @@ class LineTrajectory:
         d = sp.speed * t
         return RefSample(sp.start_x + d * self._c, sp.start_y + d * self._s, self._th, v * self._c, v * self._s, 0.0)
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray:
+    def _many(self, ts: np.ndarray) -> np.ndarray:
         sp = self.spec
         ts = np.asarray(ts, dtype=float)
         v = np.full_like(ts, sp.speed)
@@ -228,7 +242,7 @@ class Figure8(_Spec):
         return Figure8Trajectory(self)
 
 
-class Figure8Trajectory:
+class Figure8Trajectory(_Sampler):
     duration: float | None = None
 
     def __init__(self, spec: Figure8) -> None:
@@ -263,7 +277,7 @@ class Figure8Trajectory:
         return RefSample(sp.center_x + co * x - so * y, sp.center_y + so * x + co * y,
                          math.atan2(rvy, rvx), rvx, rvy, om)
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray:
+    def _many(self, ts: np.ndarray) -> np.ndarray:
         sp = self.spec
         w = self._w
         x, y, dx, dy, ddx, ddy = self._local(sp.phase + w * np.asarray(ts, dtype=float), np)
@@ -310,7 +324,7 @@ class Waypoints(_Spec):
         return WaypointsTrajectory(self)
 
 
-class WaypointsTrajectory:
+class WaypointsTrajectory(_Sampler):
     def __init__(self, spec: Waypoints) -> None:
         self.spec = spec
         pts = [(float(x), float(y)) for x, y in spec.points]
@@ -435,9 +449,47 @@ class WaypointsTrajectory:
         kappa = (px * qy - py * qx) / (n2 * n)
         return RefSample(x, y, math.atan2(ty, tx), sd * tx, sd * ty, kappa * sd)
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray:
+    def _many(self, ts: np.ndarray) -> np.ndarray:
+        """Vectorised :meth:`sample` (same table bracket and Newton iterations, on arrays)."""
         ts = np.asarray(ts, dtype=float)
-        return np.array([self.sample(float(t)) for t in ts.ravel()], dtype=float).reshape(-1, 6)
+        if not hasattr(self, "_np"):
+            self._np = (np.array(self._coef), np.array(self._tab_s), np.array(self._tab_seg), np.array(self._tab_u))
+        coef, tab_s, tab_seg, tab_u = self._np
+        ta, tc, a, vp = self._ta, self._tc, self._acc, self._vpk
+        s_a = 0.5 * a * ta * ta
+        td = ts - ta - tc
+        s = np.select(
+            [ts <= 0.0, ts < ta, ts < ta + tc, td < ta],
+            [0.0, 0.5 * a * ts * ts, s_a + vp * (ts - ta), s_a + vp * tc + vp * td - 0.5 * a * td * td],
+            self.length,
+        )
+        sd = np.select([ts <= 0.0, ts < ta, ts < ta + tc, td < ta], [0.0, a * ts, vp, vp - a * td], 0.0)
+        s = np.minimum(s, self.length)
+        k = np.clip(np.searchsorted(tab_s, s, side="right") - 1, 0, len(tab_seg) - 1)
+        seg, u_lo, s_lo = tab_seg[k], tab_u[k], tab_s[k]
+        piece = tab_s[k + 1] - s_lo
+        u = u_lo + np.where(piece > 0, (s - s_lo) / np.where(piece > 0, piece, 1.0), 0.0) / _TABLE_PER_SEG
+        c = coef[seg]
+        bx, cx, dx, by, cy, dy = c[:, 1], c[:, 2], c[:, 3], c[:, 5], c[:, 6], c[:, 7]
+
+        def speed(uu: np.ndarray) -> np.ndarray:
+            px, py = bx + uu * (2 * cx + 3 * dx * uu), by + uu * (2 * cy + 3 * dy * uu)
+            return np.sqrt(px * px + py * py)
+
+        for _ in range(4):
+            h = u - u_lo
+            arc = sum(wg * speed(u_lo + h * xg) for xg, wg in zip(_GL_X, _GL_W)) * h
+            u = u - (arc - (s - s_lo)) / speed(u)
+        ax, ay = c[:, 0], c[:, 4]
+        x = ax + u * (bx + u * (cx + u * dx))
+        y = ay + u * (by + u * (cy + u * dy))
+        px, py = bx + u * (2 * cx + 3 * dx * u), by + u * (2 * cy + 3 * dy * u)
+        qx, qy = 2 * cx + 6 * dx * u, 2 * cy + 6 * dy * u
+        n2 = px * px + py * py
+        n = np.sqrt(n2)
+        tx, ty = px / n, py / n
+        kappa = (px * qy - py * qx) / (n2 * n)
+        return np.column_stack([x, y, np.arctan2(ty, tx), sd * tx, sd * ty, kappa * sd])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -475,7 +527,7 @@ def _arc_pose(x: float, y: float, th: float, v: float, om: float, dt: float) -> 
     return x + r * (math.sin(th1) - math.sin(th)), y - r * (math.cos(th1) - math.cos(th)), th1
 
 
-class VelocityTrajectory:
+class VelocityTrajectory(_Sampler):
     #: how many past command segments are kept for sampling in the past
     HISTORY = 1024
 
@@ -515,7 +567,7 @@ class VelocityTrajectory:
         k = bisect.bisect_right(self._t_starts, t) - 1
         return self._seg[max(k, 0)]
 
-    def sample_many(self, ts: np.ndarray) -> np.ndarray:
+    def _many(self, ts: np.ndarray) -> np.ndarray:
         ts = np.asarray(ts, dtype=float)
         return np.array([self.sample(float(t)) for t in ts.ravel()], dtype=float).reshape(-1, 6)
 

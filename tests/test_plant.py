@@ -6,6 +6,8 @@ import math
 import random
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from p3dx_rt.model import PAPER_IC_PROJECTED, PAPER_IC_RAW, lateral_speed
 from p3dx_rt.params import MassSchedule, RobotParams
@@ -306,3 +308,38 @@ def test_servo_stable_across_masses_and_steps(mass: float, dt: float) -> None:
     pl.set_velocity(0.5, -1.5)
     _run(pl, 12.0, dt=0.02)
     assert pl.v == pytest.approx(0.5, abs=2e-3) and pl.omega == pytest.approx(-1.5, abs=2e-3)
+
+
+_cmd = st.one_of(
+    st.tuples(st.just("vel"), st.floats(-2, 2), st.floats(-6, 6)),
+    st.tuples(st.just("wheels"), st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)),
+    st.tuples(st.just("stop"), st.just(0.0), st.just(0.0)),
+    st.tuples(st.just("estop"), st.just(0.0), st.just(0.0)),
+)
+
+
+@settings(max_examples=60)
+@given(st.lists(st.tuples(_cmd, st.floats(0.0, 0.4)), min_size=1, max_size=12), st.sampled_from(["10", "12:16:5", "16"]))
+def test_servo_invariants_under_random_commands(steps: list, mass: str) -> None:
+    pl = ServoPlant(P, MassSchedule.parse(mass), ServoConfig(speed_noise_std_m_s=0.005, seed=1))
+    lim = P.max_wheel_torque_nm
+    t_expected = 0.0
+    for (kind, a, b), dt in steps:
+        if kind == "vel":
+            pl.set_velocity(a, b)
+        elif kind == "wheels":
+            pl.set_wheels(a, b)
+        else:
+            getattr(pl, kind)()
+        v_cmd, w_cmd = pl.command
+        assert abs(v_cmd) <= P.trans_vel_max_m_s and abs(w_cmd) <= P.rot_vel_max_rad_s + 1e-12
+        sp_before = pl.setpoint
+        pl.advance(dt)
+        t_expected += dt
+        tl, tr = pl.applied_torques
+        assert abs(tl) <= lim and abs(tr) <= lim
+        rate = max(pl.config.estop_decel_m_s2, P.trans_accel_m_s2)
+        assert abs(pl.setpoint[0] - sp_before[0]) <= rate * dt + 1e-9
+        assert lateral_speed(pl.state) == pytest.approx(0.0, abs=1e-12)
+        assert all(math.isfinite(v) for v in pl.state)
+    assert pl.t == pytest.approx(t_expected, abs=1e-9)

@@ -214,3 +214,12 @@ def test_json_nan_and_garbage_rejected() -> None:
         parse_trajectory("{not json")
     with pytest.raises(ValidationError):
         parse_trajectory(42)
+
+
+def test_sample_many_unwrap_gives_continuous_heading() -> None:
+    ts = np.linspace(0, 100, 1001)
+    th = Circle().build().sample_many(ts, unwrap=True)[:, 2]
+    assert np.allclose(np.diff(th), 0.2 * 0.1)
+    assert th[-1] == pytest.approx(math.pi / 2 + 20.0)
+    wrapped = Circle().build().sample_many(ts)[:, 2]
+    assert wrapped.max() <= math.pi and wrapped.min() > -math.pi
