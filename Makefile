@@ -21,5 +21,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench
 
+fuzz: $(STAMP)
+	$(BIN)/python -m bench.fuzz_parser
+
 clean:
 	rm -rf $(VENV) demo-output build *.egg-info
