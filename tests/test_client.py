@@ -1,0 +1,372 @@
+"""ArcosClient against the in-process fake robot (fake://) and scripted robots; timers with an injected clock."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+
+import pytest
+
+from p3dx_rt.arcos import commands as C
+from p3dx_rt.arcos.framing import StreamParser, frame
+from p3dx_rt.arcos.packets import SyncReply, encode_sync_reply
+from p3dx_rt.drivers.client import ArcosClient, ClientState
+from p3dx_rt.drivers.errors import (ArcosConnectionError, ArcosHandshakeError, ArcosProtocolError,
+                                    ArcosTimeoutError)
+from p3dx_rt.drivers.fake_robot import Conn, FakeRobot, FakeRobotServer, register, unregister
+from p3dx_rt.drivers.transports import PortSpec, Transport, open_transport
+
+pytestmark = pytest.mark.timeout(30)
+
+
+class FakeClock:
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+async def robot():
+    """A registered in-process fake robot, reachable as fake://bot."""
+    server = FakeRobotServer(FakeRobot())
+    register("bot", server)
+    yield server.robot
+    unregister("bot")
+    await server.aclose()
+
+
+def names(robot: FakeRobot) -> list[str]:
+    return robot.command_names()
+
+
+# ---- the normal path -------------------------------------------------------------------------
+
+async def test_connect_identity_config_stream_and_clean_disconnect(robot: FakeRobot) -> None:
+    client = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client.connect()
+        assert client.state is ClientState.CONNECTED
+        assert client.identity is not None and client.identity.subclass == "p3dx-sh"
+        assert client.identity.name == "FakeP3DX" and client.identity.robot_class == "Pioneer"
+        assert client.units is not None and client.units.dist_conv == 1.0
+        assert client.config is not None and client.config.trans_vel_max > 0
+        assert "CONFIG received" in client.config_note
+        assert robot.streaming and not robot.motors_enabled
+        first = await client.wait_for(lambda s: True, 1.0)
+        assert not first.motors_enabled
+        await client.enable_motors(True)
+        assert client.latest is not None and client.latest.motors_enabled
+        client.set_velocity(300, 0)
+        await asyncio.sleep(1.2)
+        assert client.latest.v > 0.2
+        await client.disconnect()
+    assert client.state is ClientState.CLOSED
+    tail = names(robot)[-4:]
+    assert tail == ["VEL", "RVEL", "ENABLE", "CLOSE"]
+    assert robot.received_commands[-2][1].int_arg == 0      # ENABLE 0
+    assert robot.conn is Conn.WAIT and not robot.connected
+    s = client.stats()
+    assert s["sips"] >= 10 and s["parser"]["bad_checksums"] == 0
+    assert 7 <= s["sip_rate_hz"] <= 13
+
+
+async def test_second_connect_after_disconnect_works(robot: FakeRobot) -> None:
+    for _ in range(2):
+        client = ArcosClient("fake://bot")
+        async with asyncio.timeout(5):
+            await client.connect()
+            await client.wait_for(lambda s: True, 1.0)
+            await client.disconnect()
+    assert robot.sessions == 2
+
+
+async def test_states_iterator_in_order_and_ends_on_disconnect(robot: FakeRobot) -> None:
+    client = ArcosClient("fake://bot")
+    seen: list[int] = []
+    cb: list[int] = []
+    client.on_state.append(lambda s: cb.append(s.seq))
+    async with asyncio.timeout(5):
+        await client.connect()
+
+        async def consume() -> None:
+            async for st in client.states():
+                seen.append(st.seq)
+                if len(seen) == 5:
+                    await client.disconnect()
+
+        await consume()
+    # the loop ended by itself after disconnect (SIPs that arrived while closing may still come out)
+    assert 5 <= len(seen) <= 8
+    assert seen == list(range(seen[0], seen[0] + len(seen)))
+    assert set(seen) <= set(cb)
+
+
+async def test_estop_is_on_the_wire_when_the_call_returns(robot: FakeRobot) -> None:
+    client = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client.connect()
+        await client.enable_motors()
+        client.set_velocity(400, 0)
+        await asyncio.sleep(0.3)
+        client.estop()
+        assert names(robot)[-1] == "E_STOP"          # no await in between
+        assert robot.estop_hold
+        client.check_timers(client.clock() + 10)     # keep-alive refreshes zero, not 400
+        assert robot.received_commands[-2][1].int_arg == 0 or names(robot)[-1] in ("PULSE", "RVEL")
+        await client.disconnect()
+
+
+# ---- handshake edge cases ------------------------------------------------------------------
+
+def factory_with(prepare: Callable[[FakeRobot, float], None]):
+    async def factory(url, *, on_bytes, on_lost):
+        tr = await open_transport(url, on_bytes=on_bytes, on_lost=on_lost)
+        robot: FakeRobot = tr.robot  # type: ignore[attr-defined]
+        prepare(robot, robot.clock())
+        return tr
+    return factory
+
+
+async def test_robot_still_open_from_earlier_session_gets_close_and_retry(robot: FakeRobot) -> None:
+    def still_open(r: FakeRobot, now: float) -> None:
+        # the previous client died without CLOSE: the robot is OPEN and streaming
+        for n in range(3):
+            r.feed(C.sync(n), now)
+        r.feed(C.open_(1), now)
+        assert r.streaming
+
+    async def factory(url, *, on_bytes, on_lost):
+        tr = await factory_with(still_open)(url, on_bytes=on_bytes, on_lost=on_lost)
+        await asyncio.sleep(0.35)       # SIPs are queued before the client says anything
+        return tr
+
+    client = ArcosClient("fake://bot", transport_factory=factory, close_quiet_s=0.15)
+    async with asyncio.timeout(8):
+        await client.connect()
+    assert client.stats_.handshake_closes >= 1
+    assert any("still open" in line for line in client.handshake_log)
+    assert "CLOSE" in names(robot) and robot.sessions == 2
+    await client.disconnect()
+
+
+async def test_lost_echo_restarts_at_sync0(robot: FakeRobot) -> None:
+    robot.faults.drop_sync_replies = 1
+    client = ArcosClient("fake://bot", step_timeout_s=0.2)
+    async with asyncio.timeout(5):
+        await client.connect()
+    assert client.handshake_log[0].startswith("no reply to SYNC0")
+    assert client.stats_.handshake_attempts == 4
+    await client.disconnect()
+
+
+async def test_junk_before_the_first_echo_is_tolerated(robot: FakeRobot) -> None:
+    robot.faults.junk_before_reply = b"\x00\xff\xfa\x13garbage\xfa\xfb"
+    client = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client.connect()
+    assert client.stats()["parser"]["junk_bytes"] >= 12
+    assert client.stats_.handshake_attempts == 3
+    await client.disconnect()
+
+
+async def test_bad_checksums_mid_stream_are_counted_and_the_stream_continues(robot: FakeRobot) -> None:
+    robot.faults.corrupt_sip_every = 3
+    client = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client.connect()
+        await asyncio.sleep(1.0)
+        s = client.stats()
+        assert s["parser"]["bad_checksums"] >= 2
+        assert s["sips"] >= 5 and client.connected
+        await client.disconnect()
+
+
+class ScriptedTransport(Transport):
+    """A robot made of one reply function (body -> reply bytes), for protocol violations."""
+
+    kind = "fake"
+
+    def __init__(self, reply: Callable[[int, bytes], bytes], on_bytes, on_lost) -> None:
+        super().__init__(PortSpec("fake", "scripted://"), on_bytes, on_lost)
+        self.reply = reply
+        self.parser = StreamParser(known_types=None)
+        self.sent: list[int] = []
+
+    def _write(self, data: bytes) -> None:
+        for f in self.parser.feed(data):
+            self.sent.append(f.type)
+            out = self.reply(f.type, f.data)
+            if out:
+                asyncio.get_running_loop().call_soon(self._deliver, out)
+
+    def _close(self) -> None:
+        asyncio.get_running_loop().call_soon(self._lost, None)
+
+
+def scripted(reply: Callable[[int, bytes], bytes]):
+    made: list[ScriptedTransport] = []
+
+    async def factory(url, *, on_bytes, on_lost):
+        tr = ScriptedTransport(reply, on_bytes, on_lost)
+        made.append(tr)
+        return tr
+    return factory, made
+
+
+async def test_silent_robot_gives_handshake_error_saying_so() -> None:
+    factory, made = scripted(lambda t, d: b"")
+    client = ArcosClient("scripted://", transport_factory=factory, step_timeout_s=0.05, max_silent=3)
+    with pytest.raises(ArcosHandshakeError, match="silent.*3 SYNC packets"):
+        async with asyncio.timeout(3):
+            await client.connect()
+    assert client.state is ClientState.CLOSED and made[0].closed
+
+
+async def test_wrong_echo_restarts_and_gives_up_after_bounded_attempts() -> None:
+    factory, made = scripted(lambda t, d: frame(b"\x00"))   # always answers like SYNC0
+    client = ArcosClient("scripted://", transport_factory=factory, max_attempts=7)
+    with pytest.raises(ArcosHandshakeError, match="instead of the SYNC1 echo"):
+        async with asyncio.timeout(3):
+            await client.connect()
+    assert made[0].sent == [0, 1, 0, 1, 0, 1, 0]           # restart at SYNC0 after every mismatch
+
+
+async def test_unknown_subclass_is_a_protocol_error() -> None:
+    def reply(t: int, d: bytes) -> bytes:
+        if t in (0, 1) and not d:
+            return frame(bytes((t,)))
+        if t == 2 and not d:
+            return encode_sync_reply(SyncReply("Amy", "Pioneer", "amigo"))
+        return b""
+    factory, _ = scripted(reply)
+    client = ArcosClient("scripted://", transport_factory=factory)
+    with pytest.raises(ArcosProtocolError, match="amigo"):
+        async with asyncio.timeout(3):
+            await client.connect()
+
+
+async def test_missing_config_is_tolerated_and_reported_or_required() -> None:
+    client = ArcosClient("fake://?config=0", config_timeout_s=0.3, config_retry_s=0.1)
+    async with asyncio.timeout(5):
+        await client.connect()
+        assert client.config is None and "no CONFIG packet within 0.3 s" in client.config_note
+        assert client.transport.robot.command_names().count("CONFIG") == 3  # type: ignore[union-attr]
+        assert client.sip_cycle_s == 0.1
+        await client.disconnect()
+    strict = ArcosClient("fake://?config=0", config_timeout_s=0.2, require_config=True)
+    with pytest.raises(ArcosTimeoutError, match="no CONFIG"):
+        async with asyncio.timeout(5):
+            await strict.connect()
+
+
+async def test_enable_timeout_when_motors_refuse(robot: FakeRobot) -> None:
+    client = ArcosClient("fake://bot", confirm_timeout_s=0.3)
+    async with asyncio.timeout(5):
+        await client.connect()
+        robot._handle_open = lambda cmd, now: b""  # type: ignore[method-assign]  # a robot ignoring ENABLE
+        with pytest.raises(ArcosTimeoutError, match="motors did not turn on"):
+            await client.enable_motors(True)
+        await client.disconnect()
+
+
+# ---- timers with an injected clock -------------------------------------------------------------
+
+async def test_link_loss_after_three_sip_cycles_injected_clock(robot: FakeRobot) -> None:
+    clock = FakeClock()
+    client = ArcosClient("fake://bot", clock=clock)
+    lost: list[Exception] = []
+    client.on_link_lost.append(lost.append)
+    async with asyncio.timeout(5):
+        await client.connect()
+        await client.wait_for(lambda s: True, 1.0)
+        robot.faults.sips_paused = True
+        await asyncio.sleep(0.25)                   # let any SIP in flight arrive
+        t_last = client._last_sip_t                 # noqa: SLF001 - the reference instant
+        clock.t = t_last + 0.299
+        client.check_timers()
+        assert client.connected and not lost
+        clock.t = t_last + 0.301
+        client.check_timers()
+    assert client.state is ClientState.LOST and client.link_lost.is_set()
+    assert len(lost) == 1 and "no SIP for 0.301 s (3 SIP cycles of 100 ms)" in str(lost[0])
+    with pytest.raises(ArcosConnectionError, match="link lost"):
+        async for _ in client.states():
+            pass
+    with pytest.raises(ArcosConnectionError):
+        client.set_velocity(100, 0)
+
+
+async def test_link_loss_cycles_configurable(robot: FakeRobot) -> None:
+    clock = FakeClock()
+    client = ArcosClient("fake://bot", clock=clock, sip_timeout_cycles=5)
+    async with asyncio.timeout(5):
+        await client.connect()
+        robot.faults.sips_paused = True
+        await asyncio.sleep(0.25)
+        t_last = client._last_sip_t                 # noqa: SLF001
+        clock.t = t_last + 0.45
+        client.check_timers()
+        assert client.connected
+        clock.t = t_last + 0.51
+        client.check_timers()
+        assert client.state is ClientState.LOST
+
+
+async def test_keepalive_pulses_when_idle_and_refreshes_motion(robot: FakeRobot) -> None:
+    clock = FakeClock()
+    # link loss is kept out of this test: the frozen clock makes real SIPs look old
+    client = ArcosClient("fake://bot", clock=clock, timer_period_s=0.05, sip_timeout_cycles=10_000)
+    async with asyncio.timeout(5):
+        await client.connect()
+        n0 = len(robot.received_commands)
+        t0 = client._last_tx                        # noqa: SLF001
+        clock.t = t0 + 0.40
+        client.check_timers()
+        assert len(robot.received_commands) == n0   # not yet
+        clock.t = t0 + 0.46
+        client.check_timers()
+        assert names(robot)[-1] == "PULSE" and client.stats_.pulses_sent == 1
+        await client.enable_motors()
+        client.set_velocity(150, -10)
+        clock.t += 0.46
+        client.check_timers()
+        assert names(robot)[-2:] == ["VEL", "RVEL"]
+        assert robot.received_commands[-1][1].int_arg == -10
+        assert client.stats_.motion_refreshes == 1 and client.stats_.pulses_sent == 1
+        client.set_wheels(-100, 100)
+        clock.t += 0.46
+        client.check_timers()
+        assert names(robot)[-1] == "VEL2"
+        await client.disconnect()
+
+
+async def test_reset_packet_and_transport_loss_drop_the_link(robot: FakeRobot) -> None:
+    client = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client.connect()
+        client.transport._deliver(frame(b"\xff"))   # type: ignore[union-attr]  # noqa: SLF001
+    assert client.state is ClientState.LOST and "controller-reset packet (type 0xff)" in str(client.lost_error)
+    assert client.stats_.reset_packets == 1
+    client2 = ArcosClient("fake://bot")
+    async with asyncio.timeout(5):
+        await client2.connect()
+        client2.transport._lost(OSError("cable pulled"))  # type: ignore[union-attr]  # noqa: SLF001
+    assert client2.state is ClientState.LOST and "cable pulled" in str(client2.lost_error)
+
+
+def test_constructor_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError, match="sip_timeout_cycles"):
+        ArcosClient("fake://", sip_timeout_cycles=0)
+    with pytest.raises(ValueError, match="keepalive_s"):
+        ArcosClient("fake://", keepalive_s=0)
+    with pytest.raises(ValueError, match="hostbaud"):
+        ArcosClient("fake://", hostbaud=12345)
+
+
+async def test_bad_url_is_a_value_error_and_changes_nothing() -> None:
+    client = ArcosClient("nonsense")
+    with pytest.raises(ValueError, match="no scheme"):
+        await client.connect()
+    assert client.state is ClientState.CLOSED and client.transport is None
