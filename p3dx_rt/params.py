@@ -153,7 +153,7 @@ class MassSchedule(BaseModel):
         """
         if not isinstance(text, str):
             raise ValueError(f"mass schedule must be text, got {type(text).__name__}")
-        s = text.strip()
+        s = re.sub(r"\s*([:,@])\s*", r"\1", text.strip())
         try:
             if re.fullmatch(_NUM, s):
                 return cls.constant(float(s))

@@ -66,6 +66,7 @@ def test_constant_ramp_steps_values() -> None:
     assert r.mass_at(0) == 12 and r.mass_at(45) == pytest.approx(14) and r.mass_at(90) == 16 and r.mass_at(200) == 16
     r2 = MassSchedule.parse("12:16:90")
     assert r2 == r
+    assert MassSchedule.parse(" 12 : 16 : 90 ") == r
     s = MassSchedule.parse("10, 12@30, 16@60")
     assert s.kind == "steps"
     assert [s.mass_at(t) for t in (0, 29.99, 30, 59, 60, 1000)] == [10, 10, 12, 12, 16, 16]

@@ -343,3 +343,16 @@ def test_servo_invariants_under_random_commands(steps: list, mass: str) -> None:
         assert lateral_speed(pl.state) == pytest.approx(0.0, abs=1e-12)
         assert all(math.isfinite(v) for v in pl.state)
     assert pl.t == pytest.approx(t_expected, abs=1e-9)
+
+
+@settings(max_examples=40)
+@given(
+    st.tuples(*[st.floats(-2, 2)] * 2, st.floats(-10, 10), *[st.floats(-1, 1)] * 2, st.floats(-3, 3)),
+    st.floats(-2, 2), st.floats(-2, 2), st.floats(0, 100), st.floats(0.01, 0.5),
+)
+def test_fast_matches_rk4_on_random_single_samples(x0: tuple, tr: float, tl: float, t0: float, dt: float) -> None:
+    sched = MassSchedule.parse("12:16:90")
+    a = integrate_zoh_fast(x0, tr, tl, t0, dt, P, sched)
+    b = integrate_zoh_rk4(x0, tr, tl, t0, dt, P, sched, h=2.5e-4)
+    # at the extremes (omega ~ 80 rad/s after 0.5 s of 4 N m) the RK4 reference itself is off ~1e-8
+    assert max(abs(u - v) for u, v in zip(a, b)) < 1e-7
