@@ -65,6 +65,7 @@ class ControllerConfig(BaseModel):
     )
     kappa: float = Field(1.5, gt=0.0, description="heading-gain factor: 1 = Euler model, 1.5 = ZOH torques")
     vd_max: float | None = Field(None, ge=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
+    estimate_only: bool = Field(False, description="diagnostic: never take the robust branches")
     mapping: Literal["nominal", "estimated"] = Field(
         "nominal", description="velocity-command mapping (ARCOS plant) through nominal or estimated alpha, pi"
     )
@@ -117,7 +118,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # not help on the ARCOS plant, see docs/controller.md).
     "arcos": dict(
         T=0.3, delta1=0.25 / 0.3, delta2=0.25 / 0.3, mu=0.0, rho_A=0.8, rho_P=0.8, dA_max=20.0, dP_max=0.5,
-        p0_A=0.0, p0_P=0.0, lam=0.95, kappa=1.5, vd_max=0.6, mapping="nominal",
+        p0_A=0.0, p0_P=0.0, lam=0.95, kappa=1.5, vd_max=None, mapping="nominal",
     ),
 }
 
@@ -200,6 +201,7 @@ class SlidingModeController:
         self._dP_max = c.dP_max
         self._kT2 = c.kappa * c.T * c.T
         self._vd_max = c.vd_max
+        self._robust_ok = not c.estimate_only
         self.rls_A = ScalarRLS(self.alpha_n, p0=c.p0_A, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.alpha_n)
         self.rls_P = ScalarRLS(self.pi_n, p0=c.p0_P, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.pi_n)
         self.reset()
@@ -291,7 +293,7 @@ class SlidingModeController:
         u_comp = wrap_angle(thd2 + mu * A1 - x3p - T * x6) / (kT2 * alpha_n)
         # 8. angular sliding component
         band = abs(S_A) / kT2 - self._dA_max * abs(u_comp)
-        if band > 0.0:
+        if band > 0.0 and self._robust_ok:
             branch_A: Branch = "robust"
             u_sm = self._rho_A * (1.0 if S_A >= 0.0 else -1.0) * band / (alpha_n + self._dA_max)
         else:
@@ -301,7 +303,7 @@ class SlidingModeController:
         # 9. linear input
         aSP = abs(S_P)
         aSt = abs(St_P)
-        if aSP > aSt:
+        if aSP > aSt and self._robust_ok:
             branch_P: Branch = "robust"
             u_P = -(1.0 if St_P >= 0.0 else -1.0) * self._rho_P * (aSP - aSt) * abs(c) / (T * (pi_n + self._dP_max))
         else:

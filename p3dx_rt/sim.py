@@ -1,0 +1,320 @@
+"""Offline closed loop: the sliding-mode controller against the torque plant or the ARCOS plant.
+
+- ``torque``: model (1) driven by the controller's wheel torques, held over each sample
+  (``plant.TorquePlant``, semi-analytic integrator by default, RK4 at 1 ms on request);
+- ``arcos``: the torques are turned into VEL/RVEL set-points (``mapping``), quantised to integer
+  mm/s and deg/s, and sent to an ARCOS-like velocity servo with acceleration and torque limits
+  (``plant.ServoPlant``) on the same dynamics.
+
+Both follow a payload ``MassSchedule``. A diverged run is a result: it stops at the first sample
+where the error, the torque or the state is out of bounds and records when.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from p3dx_rt.controller import ControllerConfig, SlidingModeController
+from p3dx_rt.mapping import MappingConfig, VelocityMapper, quantise_velocity
+from p3dx_rt.model import PAPER_IC_PROJECTED, PAPER_IC_RAW, lateral_speed, wrap_angle
+from p3dx_rt.params import MassSchedule, RobotParams
+from p3dx_rt.plant import ServoConfig, ServoPlant, TorquePlant
+
+__all__ = ["SimConfig", "SimResult", "simulate", "initial_state", "compute_metrics", "IC_CHOICES"]
+
+IC_CHOICES = ("paper", "paper-raw", "reference", "reference-rest")
+
+
+class SimConfig(BaseModel):
+    """One simulated run. ``trajectory`` is a ``trajectories.TrajectorySpec`` (or anything with ``sample``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig.preset("tuned"))
+    plant: Literal["torque", "arcos"] = "torque"
+    trajectory: Any
+    duration_s: float = Field(90.0, gt=0.0, le=24 * 3600.0)
+    mass: MassSchedule = Field(default_factory=lambda: MassSchedule.constant(10.0))
+    ic: str | tuple[float, float, float, float, float, float] = "paper"
+    params: RobotParams = Field(default_factory=RobotParams)
+    mapping: MappingConfig | None = Field(None, description="ARCOS plant only; default from the controller preset")
+    servo: ServoConfig = Field(default_factory=ServoConfig)
+    integrator: Literal["fast", "rk4"] = "fast"
+    seed: int | None = None
+    max_error_m: float = Field(50.0, gt=0.0, description="divergence: |position error| above this")
+    max_torque_nm: float = Field(1.0e3, gt=0.0, description="divergence: |wheel torque| above this")
+
+    @field_validator("ic")
+    @classmethod
+    def _check_ic(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            if v not in IC_CHOICES:
+                raise ValueError(f"ic must be one of {IC_CHOICES} or 6 numbers, got {v!r}")
+            return v
+        vals = tuple(float(a) for a in v)
+        if len(vals) != 6 or not all(math.isfinite(a) for a in vals):
+            raise ValueError(f"explicit ic must be 6 finite numbers (x, y, theta, vx, vy, omega), got {v!r}")
+        return vals
+
+    @field_validator("trajectory")
+    @classmethod
+    def _check_traj(cls, v: Any) -> Any:
+        _build_trajectory(v)
+        return v
+
+    def mapping_config(self) -> MappingConfig:
+        if self.mapping is not None:
+            return self.mapping
+        p = self.params
+        return MappingConfig(
+            mode=self.controller.mapping,
+            v_max_m_s=p.trans_vel_max_m_s,
+            omega_max_deg_s=p.rot_vel_max_deg_s,
+            track_m=p.axle_distance_m,
+        )
+
+    def summary(self, x0: Sequence[float] | None = None) -> dict[str, Any]:
+        """JSON-friendly description for metrics.json."""
+        traj = self.trajectory
+        if isinstance(traj, BaseModel):
+            traj_d: Any = traj.model_dump(mode="json")
+        else:
+            traj_d = repr(traj)
+        return {
+            "plant": self.plant,
+            "duration_s": self.duration_s,
+            "controller": self.controller.model_dump(mode="json"),
+            "trajectory": traj_d,
+            "mass": self.mass.model_dump(mode="json"),
+            "ic": self.ic if isinstance(self.ic, str) else list(self.ic),
+            "initial_state": list(x0 if x0 is not None else initial_state(self)),
+            "params": self.params.model_dump(mode="json"),
+            "mapping": self.mapping_config().model_dump(mode="json") if self.plant == "arcos" else None,
+            "servo": self.servo.model_dump(mode="json") if self.plant == "arcos" else None,
+            "integrator": self.integrator if self.plant == "torque" else None,
+            "seed": self.seed,
+        }
+
+
+def _build_trajectory(spec: Any) -> Any:
+    """A sampler (``sample(t) -> RefSample``) from a spec or an already built trajectory."""
+    if hasattr(spec, "sample"):
+        return spec
+    build = getattr(spec, "build", None)
+    if callable(build):
+        built = build()
+        if hasattr(built, "sample"):
+            return built
+    raise ValueError(f"trajectory must have sample(t) or build() -> trajectory, got {type(spec).__name__}")
+
+
+def initial_state(cfg: SimConfig, trajectory: Any = None) -> tuple[float, ...]:
+    """``paper``: the printed state projected onto (5); ``paper-raw``: as printed (0.4 m/s sideslip);
+    ``reference``: on the reference with its velocity; ``reference-rest``: on it, at rest."""
+    ic = cfg.ic
+    if not isinstance(ic, str):
+        return tuple(ic)
+    if ic == "paper":
+        return tuple(PAPER_IC_PROJECTED)
+    if ic == "paper-raw":
+        return tuple(PAPER_IC_RAW)
+    r = (trajectory if trajectory is not None else _build_trajectory(cfg.trajectory)).sample(0.0)
+    if ic == "reference":
+        return (r.x, r.y, r.theta, r.vx, r.vy, r.omega)
+    return (r.x, r.y, r.theta, 0.0, 0.0, 0.0)
+
+
+_SERIES = (
+    "t", "x", "y", "theta", "vx", "vy", "omega", "x_ref", "y_ref", "theta_ref",
+    "e1", "e2", "e_pos", "e_heading", "u_A", "u_P", "tau_r", "tau_l", "S_A", "S_P", "St_P",
+    "alpha_hat", "pi_hat", "alpha_true", "pi_true", "mass", "robust_A", "robust_P",
+    "v_cmd", "omega_cmd", "tau_applied_max",
+)
+
+
+@dataclass
+class SimResult:
+    """Metrics (JSON-ready), the run's time series (numpy arrays, one entry per sample) and timing."""
+
+    config: SimConfig
+    metrics: dict[str, Any]
+    series: dict[str, np.ndarray] = field(repr=False)
+    wall_s: float = 0.0
+
+    @property
+    def diverged(self) -> bool:
+        return bool(self.metrics["diverged"])
+
+
+def _settle_time(t: np.ndarray, e: np.ndarray, thr: float) -> float | None:
+    """First sample time after which |e| stays below ``thr`` to the end; None if it never does."""
+    if e.size == 0 or e[-1] >= thr:
+        return None
+    above = np.nonzero(e >= thr)[0]
+    if above.size == 0:
+        return float(t[0])
+    return float(t[above[-1] + 1])
+
+
+def compute_metrics(series: dict[str, np.ndarray], duration_s: float, diverged_at: float | None) -> dict[str, Any]:
+    """Error metrics on the sampled run; RMS figures over the last half of the *planned* duration."""
+    t, e = series["t"], series["e_pos"]
+    diverged = diverged_at is not None
+    half = t >= 0.5 * duration_s
+    if diverged or not half.any():
+        rms_pos: float | None = None
+        rms_head: float | None = None
+    else:
+        rms_pos = float(np.sqrt(np.mean(e[half] ** 2)))
+        rms_head = float(np.sqrt(np.mean(series["e_heading"][half] ** 2)))
+    taus = np.concatenate([np.abs(series["tau_r"]), np.abs(series["tau_l"])])
+    applied = series["tau_applied_max"]
+    finite = taus[np.isfinite(taus)]
+    return {
+        "rms_position_error_m": rms_pos,
+        "max_position_error_m": float(np.max(e)) if e.size else None,
+        "final_position_error_m": float(e[-1]) if e.size else None,
+        "rms_heading_error_rad": rms_head,
+        "settle_time_5cm_s": None if diverged else _settle_time(t, e, 0.05),
+        "settle_time_1cm_s": None if diverged else _settle_time(t, e, 0.01),
+        # what the wheels got: the controller's torques on the torque plant, the servo's on the ARCOS plant
+        "peak_wheel_torque_nm": float(np.nanmax(applied)) if np.isfinite(applied).any() else None,
+        "peak_controller_torque_nm": float(np.max(finite)) if finite.size else None,
+        "robust_fraction_A": float(np.mean(series["robust_A"])) if t.size else None,
+        "robust_fraction_P": float(np.mean(series["robust_P"])) if t.size else None,
+        "final_alpha_hat": float(series["alpha_hat"][-1]) if t.size else None,
+        "final_pi_hat": float(series["pi_hat"][-1]) if t.size else None,
+        "final_alpha_true": float(series["alpha_true"][-1]) if t.size else None,
+        "final_pi_true": float(series["pi_true"][-1]) if t.size else None,
+        "diverged": diverged,
+        "diverged_at_s": diverged_at,
+        "samples": int(t.size),
+    }
+
+
+def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) -> SimResult:
+    """Run the closed loop; ``progress(fraction)`` is called every few percent."""
+    p = cfg.params
+    ctl_cfg = cfg.controller
+    T = ctl_cfg.T
+    traj = _build_trajectory(cfg.trajectory)
+    n = int(round(cfg.duration_s / T))
+    refs = [traj.sample(k * T) for k in range(n + 2)]
+    ctl = SlidingModeController(ctl_cfg, p)
+    x0 = initial_state(cfg, traj)
+    sched = cfg.mass
+    torque = cfg.plant == "torque"
+    if torque:
+        plant: Any = TorquePlant(p, sched, x0, method=cfg.integrator)
+        mapper = None
+        quantise = False
+    else:
+        servo = cfg.servo if cfg.seed is None or cfg.servo.seed is not None else cfg.servo.model_copy(update={"seed": cfg.seed})
+        plant = ServoPlant(p, sched, servo, x0)
+        mcfg = cfg.mapping_config()
+        mapper = VelocityMapper(mcfg, T=T, alpha_n=p.alpha, pi_n=p.pi)
+        quantise = mcfg.quantise
+        h_servo = servo.servo_dt_s
+        n_servo = max(1, int(round(T / h_servo)))
+        h_servo = T / n_servo
+    cols: dict[str, list[float]] = {k: [] for k in _SERIES}
+    ap = {k: v.append for k, v in cols.items()}
+    max_e = cfg.max_error_m
+    max_tau = cfg.max_torque_nm
+    diverged_at: float | None = None
+    every = max(1, n // 50)
+    t_wall = time.perf_counter()
+    for k in range(n):
+        t = round(k * T, 9)
+        x = plant.state
+        r0 = refs[k]
+        e1, e2 = x[0] - r0.x, x[1] - r0.y
+        e_pos = math.hypot(e1, e2)
+        if not all(math.isfinite(v) for v in x) or not e_pos <= max_e:
+            diverged_at = t
+            break
+        out = ctl.step(x, r0, refs[k + 1], refs[k + 2])
+        tr, tl = out.tau_r, out.tau_l
+        if not (abs(tr) <= max_tau and abs(tl) <= max_tau):
+            diverged_at = t
+            big = max(abs(tr), abs(tl)) if torque else math.nan  # non-finite compares as not <= max_tau
+            _record(ap, t, x, r0, out, sched, p, math.nan, math.nan, big)
+            break
+        if torque:
+            plant.step(tr, tl, T)
+            v_cmd = w_cmd = math.nan
+            applied = max(abs(tr), abs(tl))
+        else:
+            assert mapper is not None
+            v_meas = x[3] * math.cos(x[2]) + x[4] * math.sin(x[2])
+            v_cmd, w_cmd = mapper.limit(*mapper.setpoint(v_meas, x[5], out))
+            if quantise:
+                q = quantise_velocity(v_cmd, w_cmd)
+                v_cmd, w_cmd = q.v_m_s, q.omega_rad_s
+            plant.set_velocity(v_cmd, w_cmd)
+            applied = 0.0
+            for _ in range(n_servo):
+                plant.advance(h_servo)
+                a = plant.applied_torques
+                m = abs(a[0]) if abs(a[0]) > abs(a[1]) else abs(a[1])
+                if m > applied:
+                    applied = m
+        _record(ap, t, x, r0, out, sched, p, v_cmd, w_cmd, applied)
+        if progress is not None and k % every == 0:
+            progress(k / n)
+    wall = time.perf_counter() - t_wall
+    if progress is not None:
+        progress(1.0)
+    series = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+    metrics = compute_metrics(series, cfg.duration_s, diverged_at)
+    sim_time = (series["t"][-1] + T) if series["t"].size else 0.0
+    metrics["wall_time_s"] = wall
+    metrics["real_time_factor"] = (sim_time / wall) if wall > 0 else None
+    metrics["initial_lateral_speed_m_s"] = lateral_speed(x0)  # type: ignore[arg-type]
+    metrics["config"] = cfg.summary(x0)
+    return SimResult(cfg, metrics, series, wall)
+
+
+def _record(
+    ap: dict[str, Callable[[float], None]], t: float, x: Sequence[float], r: Any, out: Any,
+    sched: MassSchedule, p: RobotParams, v_cmd: float, w_cmd: float, applied: float,
+) -> None:
+    m = sched.mass_at(t)
+    ap["t"](t)
+    ap["x"](x[0])
+    ap["y"](x[1])
+    ap["theta"](x[2])
+    ap["vx"](x[3])
+    ap["vy"](x[4])
+    ap["omega"](x[5])
+    ap["x_ref"](r.x)
+    ap["y_ref"](r.y)
+    ap["theta_ref"](r.theta)
+    ap["e1"](out.e1)
+    ap["e2"](out.e2)
+    ap["e_pos"](math.hypot(out.e1, out.e2))
+    ap["e_heading"](wrap_angle(x[2] - r.theta))
+    ap["u_A"](out.u_A)
+    ap["u_P"](out.u_P)
+    ap["tau_r"](out.tau_r)
+    ap["tau_l"](out.tau_l)
+    ap["S_A"](out.S_A)
+    ap["S_P"](out.S_P)
+    ap["St_P"](out.St_P)
+    ap["alpha_hat"](out.alpha_hat)
+    ap["pi_hat"](out.pi_hat)
+    ap["alpha_true"](p.alpha_for_mass(m))
+    ap["pi_true"](p.pi_for_mass(m))
+    ap["mass"](m)
+    ap["robust_A"](1.0 if out.branch_A == "robust" else 0.0)
+    ap["robust_P"](1.0 if out.branch_P == "robust" else 0.0)
+    ap["v_cmd"](v_cmd)
+    ap["omega_cmd"](w_cmd)
+    ap["tau_applied_max"](applied)

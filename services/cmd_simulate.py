@@ -1,0 +1,332 @@
+"""Offline closed-loop simulation of the sliding-mode controller; writes metrics.json and PNG plots.
+
+Example (the paper's experiment, corrected controller):
+  p3dx-rt simulate --preset tuned --plant torque --trajectory circle --radius 1 --omega 0.2 \
+      --duration 90 --mass 12:16 --ic paper --out out/tuned
+
+A diverged run is a result, not an error: it exits 0, plots up to the divergence and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+PRESETS = ("paper", "tuned", "arcos")
+TRAJECTORIES = ("circle", "line", "figure8", "waypoints", "velocity")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("run")
+    g.add_argument("--preset", choices=PRESETS, default="tuned", help="controller constants (default: tuned)")
+    g.add_argument("--plant", choices=("torque", "arcos"), default="torque",
+                   help="torque: model (1) with held torques; arcos: velocity servo + VEL/RVEL quantisation")
+    g.add_argument("--duration", type=float, default=90.0, help="seconds (default 90)")
+    g.add_argument("--mass", default="12:16",
+                   help="payload schedule: '10' constant, '12:16' ramp over the run, '12:16:60' ramp over 60 s, "
+                        "'10,12@30' steps (default 12:16)")
+    g.add_argument("--ic", default="paper",
+                   help="initial state: paper (printed state projected onto the constraint), paper-raw (as printed, "
+                        "with 0.4 m/s sideslip), reference, reference-rest, or 'x,y,theta,vx,vy,omega'")
+    g.add_argument("--T", type=float, default=None, help="sampling period, s (default: the preset's 0.3)")
+    g.add_argument("--seed", type=int, default=None, help="seed for the ARCOS plant's sensor noise")
+    g.add_argument("--noise", type=float, default=0.0, help="ARCOS plant: wheel-speed noise std, m/s (default 0)")
+    g.add_argument("--integrator", choices=("fast", "rk4"), default="fast",
+                   help="torque plant integrator: fast (semi-analytic) or rk4 (1 ms reference, slow)")
+    g.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable)")
+    g.add_argument("--out", type=Path, default=Path("sim-out"), help="output directory (default ./sim-out)")
+    g.add_argument("--no-plots", action="store_true", help="write metrics.json only")
+    g.add_argument("--quiet", action="store_true", help="no progress or summary output")
+    t = parser.add_argument_group("trajectory")
+    t.add_argument("--trajectory", choices=TRAJECTORIES, default="circle")
+    t.add_argument("--radius", type=float, help="circle radius, m (default 1)")
+    t.add_argument("--omega", type=float, help="circle angular rate, rad/s (default 0.2)")
+    t.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), help="circle/figure8 centre, m")
+    t.add_argument("--direction", choices=("ccw", "cw"), help="circle direction")
+    t.add_argument("--phase", type=float, help="circle/figure8 phase, rad")
+    t.add_argument("--speed", type=float, help="line speed / waypoints speed limit, m/s")
+    t.add_argument("--heading", type=float, help="line heading, rad")
+    t.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), help="line/velocity start point, m")
+    t.add_argument("--size", type=float, help="figure8 half-width, m")
+    t.add_argument("--period", type=float, help="figure8 period, s")
+    t.add_argument("--shape", choices=("gerono", "bernoulli"), help="figure8 shape")
+    t.add_argument("--waypoints", type=Path, metavar="FILE",
+                   help="JSON: a list of [x, y] points, or a full trajectory spec object")
+    t.add_argument("--v", type=float, help="velocity mode: linear speed, m/s")
+    t.add_argument("--w", type=float, help="velocity mode: angular speed, rad/s")
+
+
+def _given(**kw: Any) -> dict[str, Any]:
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def build_trajectory_spec(args: argparse.Namespace) -> Any:
+    """The validated trajectory spec the options describe (raises ValueError on bad input)."""
+    from p3dx_rt import trajectories as tr
+
+    kind = args.trajectory
+    cx, cy = args.center if args.center else (None, None)
+    sx, sy = args.start if args.start else (None, None)
+    if kind == "circle":
+        return tr.Circle(**_given(radius=args.radius, omega=args.omega, center_x=cx, center_y=cy,
+                                  direction=args.direction, phase=args.phase))
+    if kind == "line":
+        return tr.Line(**_given(speed=args.speed, heading=args.heading, start_x=sx, start_y=sy))
+    if kind == "figure8":
+        return tr.Figure8(**_given(size=args.size, period=args.period, shape=args.shape, center_x=cx,
+                                   center_y=cy, phase=args.phase))
+    if kind == "velocity":
+        return tr.VelocityMode(**_given(v=args.v, omega=args.w, start_x=sx, start_y=sy))
+    if args.waypoints is None:
+        raise ValueError("--trajectory waypoints needs --waypoints FILE")
+    try:
+        data = json.loads(args.waypoints.read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read {args.waypoints}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{args.waypoints} is not valid JSON: {exc}") from None
+    if isinstance(data, list):
+        return tr.Waypoints(points=data, **_given(speed=args.speed))
+    if isinstance(data, dict):
+        return tr.parse_trajectory(data)
+    raise ValueError(f"{args.waypoints}: expected a list of [x, y] points or a trajectory spec object")
+
+
+def _parse_value(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("none", "null", "off"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def build_config(args: argparse.Namespace) -> Any:
+    """SimConfig from the command line (raises ValueError naming the bad option)."""
+    from p3dx_rt.controller import ControllerConfig
+    from p3dx_rt.params import MassSchedule
+    from p3dx_rt.plant import ServoConfig
+    from p3dx_rt.sim import IC_CHOICES, SimConfig
+
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
+    overrides: dict[str, Any] = {}
+    for item in args.overrides:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--set expects NAME=VALUE, got {item!r}")
+        overrides[name.strip()] = _parse_value(value)
+    if args.T is not None:
+        overrides["T"] = args.T
+    controller = ControllerConfig.preset(args.preset, **overrides)
+    mass = MassSchedule.parse(args.mass, args.duration)
+    if args.ic in IC_CHOICES:
+        ic: Any = args.ic
+    else:
+        try:
+            ic = tuple(float(v) for v in args.ic.split(","))
+        except ValueError:
+            raise ValueError(f"--ic must be one of {', '.join(IC_CHOICES)} or 6 comma-separated numbers, "
+                             f"got {args.ic!r}") from None
+    servo = ServoConfig(speed_noise_std_m_s=args.noise, seed=args.seed)
+    return SimConfig(controller=controller, plant=args.plant, trajectory=build_trajectory_spec(args),
+                     duration_s=args.duration, mass=mass, ic=ic, servo=servo, integrator=args.integrator,
+                     seed=args.seed)
+
+
+class _Progress:
+    """Shows progress only for runs that last: a rich bar on a terminal, plain lines otherwise."""
+
+    def __init__(self, enabled: bool, delay_s: float = 1.0) -> None:
+        self.enabled = enabled
+        self.delay_s = delay_s
+        self.t0 = time.monotonic()
+        self.tty = sys.stdout.isatty()
+        self._bar: Any = None
+        self._task: Any = None
+        self._last_plain = -1
+
+    def __call__(self, fraction: float) -> None:
+        if not self.enabled or time.monotonic() - self.t0 < self.delay_s:
+            return
+        if self.tty:
+            if self._bar is None:
+                from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+                self._bar = Progress(TextColumn("simulating"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                                     TimeRemainingColumn(), transient=True)
+                self._bar.start()
+                self._task = self._bar.add_task("sim", total=1.0)
+            self._bar.update(self._task, completed=fraction)
+        else:
+            step = int(fraction * 4)
+            if step > self._last_plain:
+                self._last_plain = step
+                print(f"simulating: {fraction * 100:.0f}%", flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> list[Path]:
+    """path.png (the paper's Fig. 3), errors.png, estimates.png, inputs.png; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    s = result.series
+    m = result.metrics
+    cfg = result.config
+    t = s["t"]
+    title = (f"{label}, " if label else "") + f"{cfg.plant} plant, {getattr(cfg.trajectory, 'type', 'trajectory')}"
+    if m["diverged"]:
+        title += f" - DIVERGED at t = {m['diverged_at_s']:.1f} s"
+    paths: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p, dpi=dpi)
+        plt.close(fig)
+        paths.append(p)
+
+    # reference drawn over the whole planned run, the robot up to where it stopped
+    traj = cfg.trajectory.build() if hasattr(cfg.trajectory, "build") else cfg.trajectory
+    tt = np.linspace(0.0, cfg.duration_s, 600)
+    ref = np.array([[r.x, r.y] for r in (traj.sample(float(v)) for v in tt)])
+    fig, ax = plt.subplots(figsize=(5.5, 5.0))
+    ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.0, label="reference")
+    ax.plot(s["x"], s["y"], "C0", lw=1.2, label="robot")
+    if t.size:
+        ax.plot(s["x"][0], s["y"][0], "C0o", ms=5, label="start")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    save(fig, "path.png")
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
+    a1.semilogy(t, np.maximum(s["e_pos"], 1e-6), "C0")
+    for thr in (0.05, 0.01):
+        a1.axhline(thr, color="0.6", lw=0.8, ls=":")
+    a1.set_ylabel("|position error| [m]")
+    rms = m["rms_position_error_m"]
+    a1.set_title(title + (f"; RMS (last half) {rms * 1000:.2f} mm" if rms is not None else ""), fontsize=9)
+    a1.grid(True, which="both", alpha=0.3)
+    a2.plot(t, np.degrees(s["e_heading"]), "C1")
+    a2.set_ylabel("heading error [deg]")
+    a2.set_xlabel("t [s]")
+    a2.grid(True, alpha=0.3)
+    save(fig, "errors.png")
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
+    a1.plot(t, s["alpha_true"], "k--", lw=1.0, label="true alpha")
+    a1.plot(t, s["alpha_hat"], "C0", label="alpha^ (estimate)")
+    a1.set_ylabel("alpha [1/(kg m)]")
+    a1.legend(fontsize=8)
+    a1.grid(True, alpha=0.3)
+    a2.plot(t, s["pi_true"], "k--", lw=1.0, label="true pi")
+    a2.plot(t, s["pi_hat"], "C1", label="pi^ (estimate)")
+    a2.set_ylabel("pi [1/(kg m)]")
+    a2.set_xlabel("t [s]")
+    a2.legend(fontsize=8)
+    a2.grid(True, alpha=0.3)
+    a1.set_title(title + ("; ARCOS plant: estimates measure the servo gain" if cfg.plant == "arcos" else ""),
+                 fontsize=9)
+    save(fig, "estimates.png")
+
+    rows = 2 if cfg.plant == "arcos" else 1
+    fig, axes = plt.subplots(rows + 1, 1, figsize=(7.0, 2.4 * (rows + 1)), sharex=True)
+    axes[0].plot(t, s["tau_r"], "C0", lw=1.0, label="tau_r")
+    axes[0].plot(t, s["tau_l"], "C1", lw=1.0, label="tau_l")
+    axes[0].set_ylabel("controller torque [N m]")
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(title, fontsize=9)
+    axes[1].step(t, s["robust_A"] + 0.02, "C2", where="post", lw=0.8, label="S_A robust branch")
+    axes[1].step(t, s["robust_P"] - 0.02, "C3", where="post", lw=0.8, label="S_P robust branch")
+    axes[1].set_ylabel("robust = 1")
+    axes[1].set_ylim(-0.2, 1.2)
+    axes[1].legend(fontsize=8)
+    if cfg.plant == "arcos":
+        ax = axes[2]
+        ax.plot(t, s["v_cmd"], "C0", lw=1.0, label="VEL [m/s]")
+        ax2 = ax.twinx()
+        ax2.plot(t, np.degrees(s["omega_cmd"]), "C1", lw=1.0, label="RVEL [deg/s]")
+        ax.set_ylabel("VEL [m/s]")
+        ax2.set_ylabel("RVEL [deg/s]")
+        ax.legend(loc="upper left", fontsize=8)
+        ax2.legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    save(fig, "inputs.png")
+    return paths
+
+
+def _fmt(v: Any, scale: float = 1.0, unit: str = "") -> str:
+    return "-" if v is None else f"{v * scale:.4g}{unit}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    try:
+        cfg = build_config(args)
+    except (ValueError, ValidationError) as exc:
+        print(f"p3dx-rt simulate: error: {exc}", file=sys.stderr)
+        return 2
+    from p3dx_rt.sim import simulate
+
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"p3dx-rt simulate: error: cannot create {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    progress = _Progress(enabled=not args.quiet)
+    try:
+        result = simulate(cfg, progress=progress)
+    finally:
+        progress.close()
+    metrics = dict(result.metrics)
+    metrics["preset"] = args.preset
+    (out / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
+    plots = [] if args.no_plots else write_plots(result, out, label=f"preset {args.preset}")
+    if not args.quiet:
+        m = metrics
+        if m["diverged"]:
+            print(f"DIVERGED at t = {m['diverged_at_s']:.2f} s (a result, not an error); plots stop there")
+        print(f"preset {args.preset}, {cfg.plant} plant, {args.trajectory}, {cfg.duration_s:g} s, mass {args.mass}")
+        print(f"  RMS position error (last half): {_fmt(m['rms_position_error_m'], 1000, ' mm')}")
+        print(f"  max position error:             {_fmt(m['max_position_error_m'], 1000, ' mm')}")
+        print(f"  RMS heading error (last half):  {_fmt(m['rms_heading_error_rad'], 180 / math.pi, ' deg')}")
+        print(f"  settle 5 cm / 1 cm:             {_fmt(m['settle_time_5cm_s'], 1, ' s')} / "
+              f"{_fmt(m['settle_time_1cm_s'], 1, ' s')}")
+        print(f"  peak wheel torque:              {_fmt(m['peak_wheel_torque_nm'], 1, ' N m')}"
+              + (f" (servo; the controller asked for {_fmt(m['peak_controller_torque_nm'], 1, ' N m')})"
+                 if cfg.plant == "arcos" else ""))
+        print(f"  speed: {_fmt(m['real_time_factor'], 1, 'x')} real time")
+        print(f"wrote {out / 'metrics.json'}" + (f" and {len(plots)} plots" if plots else ""))
+    return 0
