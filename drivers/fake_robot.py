@@ -868,6 +868,10 @@ class _PtyServer:
         self.master, self.slave = os.openpty()
         for fd in (self.master, self.slave):
             tty.setraw(fd)
+        # the line starts at the robot's default speed (a pty's own default is 38400)
+        attrs = termios.tcgetattr(self.slave)
+        attrs[4] = attrs[5] = getattr(termios, f"B{robot.config.serial_baud}")
+        termios.tcsetattr(self.slave, termios.TCSANOW, attrs)
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self.slave)
         self.dropped_out = 0

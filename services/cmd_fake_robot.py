@@ -1,0 +1,106 @@
+"""Run the fake P3-DX (ARCOS server with a simulated plant) over TCP or a pty.
+
+``p3dx-rt fake-robot --listen tcp://127.0.0.1:8101`` serves one ARCOS client at a time, like
+MobileSim; ``p3dx-rt fake-robot --pty`` creates a pseudo-terminal and prints its path as the first
+line on stdout (nothing else goes to stdout), for clients that expect a serial port. Logs go to
+stderr. SIGTERM / SIGINT stop it cleanly (exit status 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--listen", metavar="URL", default=None,
+                       help="tcp://HOST:PORT to listen on (default tcp://127.0.0.1:8101; port 0 picks a free "
+                            "one and prints the URL on stdout)")
+    where.add_argument("--pty", action="store_true", help="serve on a new pty; its path is the first stdout line")
+    parser.add_argument("--subclass", choices=("p3dx-sh", "p3dx"), default="p3dx-sh",
+                        help="SYNC2 subclass: p3dx-sh reports mm, p3dx 0.485 mm units (default p3dx-sh)")
+    parser.add_argument("--name", default="FakeP3DX", help="robot name in the SYNC2 reply")
+    parser.add_argument("--mass-schedule", metavar="SPEC", default=None,
+                        help="payload mass in kg over wall time: '12', '12:16:90' (ramp over 90 s), '10,12@30,16@60'")
+    parser.add_argument("--sip-ms", type=int, default=100, help="SIP cycle in ms (default 100)")
+    parser.add_argument("--watchdog-ms", type=int, default=2000, help="ARCOS watchdog in ms (default 2000)")
+    parser.add_argument("--seed", type=int, default=None, help="seed for noise")
+    parser.add_argument("--noise", type=float, default=0.0, metavar="MM", help="sonar range noise sigma in mm")
+    parser.add_argument("--odom-noise", type=float, default=0.0, metavar="M_S",
+                        help="encoder speed noise sigma in m/s (odometry drift)")
+    parser.add_argument("--slip", type=float, default=0.0, metavar="FRACTION",
+                        help="wheel slip: torque lost and left encoder over-reading (e.g. 0.02)")
+    parser.add_argument("--map", metavar="FILE", default=None,
+                        help="walls for the sonar: lines 'line x1 y1 x2 y2' / 'box x1 y1 x2 y2' in mm")
+    parser.add_argument("--trans-accel", type=int, default=300, help="mm/s^2 (default 300, MobileSim-like)")
+    parser.add_argument("--rot-accel", type=int, default=100, help="deg/s^2 (default 100, MobileSim-like)")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    import signal
+    import sys
+
+    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.drivers.transports import parse_port_url
+
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, args.log_level),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    log = logging.getLogger("p3dx_rt.fake_robot")
+    try:
+        config = FakeRobotConfig(
+            name=args.name, subclass=args.subclass, sip_ms=args.sip_ms, watchdog_ms=args.watchdog_ms,
+            mass=args.mass_schedule, seed=args.seed, sonar_noise_mm=args.noise, slip=args.slip,
+            odom_noise=args.odom_noise, map_path=args.map, trans_accel=args.trans_accel,
+            trans_decel=args.trans_accel, rot_accel=args.rot_accel, rot_decel=args.rot_accel)
+        host, port = "127.0.0.1", 8101
+        if not args.pty and args.listen is not None:
+            spec = parse_port_url(args.listen) if "://" in args.listen else None
+            if spec is None or spec.kind != "tcp":
+                raise ValueError(f"--listen needs tcp://HOST:PORT, got {args.listen!r}")
+            host = spec.host
+            # parse_port_url refuses port 0 for clients; a server may ask for any free port
+            port = 0 if args.listen.rstrip("/").endswith(":0") else spec.port
+    except (ValueError, OSError) as exc:
+        print(f"p3dx-rt fake-robot: {exc}", file=sys.stderr)
+        return 2
+
+    async def main() -> int:
+        robot = FakeRobot(config)
+        server = FakeRobotServer(robot)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        try:
+            if args.pty:
+                path = await server.serve_pty()
+                sys.stdout.write(path + "\n")
+                sys.stdout.flush()
+                log.info("fake robot %s (%s) on pty %s", config.name, config.subclass, path)
+            else:
+                h, p = await server.serve_tcp(host, port)
+                if port == 0:
+                    sys.stdout.write(f"tcp://{h}:{p}\n")
+                    sys.stdout.flush()
+                log.info("fake robot %s (%s) listening on tcp://%s:%d", config.name, config.subclass, h, p)
+        except OSError as exc:
+            log.error("cannot start: %s", exc)
+            await server.aclose()
+            return 1
+        try:
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(stop.wait(), 10.0)
+                except TimeoutError:
+                    s = robot.stats()
+                    log.info("sessions=%d sips=%d watchdog_trips=%d mass=%.2f kg state=%s", s["sessions"],
+                             s["sips_sent"], s["watchdog_trips"], robot.plant.mass_kg, s["conn"])
+        finally:
+            log.info("stopping")
+            await server.aclose()
+        return 0
+
+    return asyncio.run(main())

@@ -1,0 +1,188 @@
+"""Client <-> fake robot over a real pty (os.openpty, pyserial on the slave), as over a serial cable."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from p3dx_rt.drivers.client import ArcosClient, ClientState
+from p3dx_rt.drivers.fake_robot import Conn, FakeRobot, FakeRobotConfig, FakeRobotServer
+
+pytestmark = pytest.mark.timeout(60)
+
+
+async def drive_and_check(client: ArcosClient, robot: FakeRobot) -> dict[str, float]:
+    """The common scenario: handshake done; enable, drive straight, turn, stop, disconnect."""
+    assert client.identity is not None and client.identity.subclass == robot.config.subclass
+    assert robot.streaming and not robot.motors_enabled
+    await client.enable_motors(True)
+    assert robot.motors_enabled
+    start = await client.wait_for(lambda s: True, 1.0)
+    n0 = client.stats_.sips
+    t0 = asyncio.get_running_loop().time()
+    client.set_velocity(300, 0)
+    await asyncio.sleep(2.5)
+    st = client.latest
+    assert st is not None
+    dt = st.t - start.t
+    expected = 0.3 * dt - 0.3**2 / (2 * 0.3)          # v t minus what the 300 mm/s^2 ramp costs
+    dist = math.hypot(st.x - start.x, st.y - start.y)
+    assert abs(dist - expected) < 0.08, (dist, expected)
+    assert abs(st.y - start.y) < 0.02
+    assert st.v == pytest.approx(0.3, abs=0.01)
+    assert abs(st.x - robot.pose[0]) < 0.04            # the client's odometry is the robot's
+    client.set_velocity(0, 25)
+    await asyncio.sleep(1.5)
+    st2 = client.latest
+    assert st2.theta > st.theta + math.radians(10)     # + RVEL = counter-clockwise
+    elapsed = asyncio.get_running_loop().time() - t0
+    rate = (client.stats_.sips - n0) / elapsed
+    assert 7 <= rate <= 13, rate
+    assert robot.watchdog_trips == 0
+    await client.disconnect()
+    assert client.state is ClientState.CLOSED
+    for _ in range(50):                                # the fake reads the last bytes on its own time
+        if robot.conn is Conn.WAIT:
+            break
+        await asyncio.sleep(0.02)
+    assert robot.command_names()[-4:] == ["VEL", "RVEL", "ENABLE", "CLOSE"]
+    assert robot.conn is Conn.WAIT and not robot.motors_enabled
+    for _ in range(40):                                # decelerating to a standstill after CLOSE
+        if robot.standing_still:
+            break
+        await asyncio.sleep(0.1)
+    assert robot.standing_still
+    return {"sip_rate_hz": rate}
+
+
+@pytest.fixture
+async def pty_robot():
+    server = FakeRobotServer(FakeRobot(FakeRobotConfig()))
+    path = await server.serve_pty()
+    yield server, path
+    await server.aclose()
+
+
+async def test_pty_handshake_drive_disconnect_and_reconnect(pty_robot) -> None:
+    server, path = pty_robot
+    robot = server.robot
+    assert path.startswith("/dev/pts/")
+    client = ArcosClient(f"serial://{path}")
+    async with asyncio.timeout(20):
+        await client.connect()
+        assert client.transport is not None and client.transport.kind == "serial"
+        await drive_and_check(client, robot)
+        # the pty survives the client closing it; a second session works and starts at pose 0
+        again = ArcosClient(path)
+        await again.connect()
+        st = await again.wait_for(lambda s: True, 1.0)
+        assert abs(st.x) < 0.01 and abs(st.y) < 0.01
+        await again.disconnect()
+    assert robot.sessions == 2
+
+
+async def test_pty_client_died_without_close_then_reconnects(pty_robot) -> None:
+    server, path = pty_robot
+    robot = server.robot
+    async with asyncio.timeout(20):
+        first = ArcosClient(path)
+        await first.connect()
+        await first.wait_for(lambda s: True, 1.0)
+        first._timer_task.cancel()               # noqa: SLF001 - the process "dies": no CLOSE, port closed
+        first.transport.close()                   # type: ignore[union-attr]
+        await asyncio.sleep(0.3)
+        assert robot.streaming                    # a serial robot does not notice
+        second = ArcosClient(path, close_quiet_s=0.15)
+        await second.connect()
+        assert second.stats_.handshake_closes >= 1
+        assert any("still open" in line for line in second.handshake_log)
+        await second.wait_for(lambda s: True, 1.0)
+        await second.disconnect()
+
+
+@pytest.mark.slow
+async def test_pty_watchdog_real_time_halts_2s_after_client_goes_silent(pty_robot) -> None:
+    server, path = pty_robot
+    robot = server.robot
+    async with asyncio.timeout(20):
+        client = ArcosClient(path)
+        await client.connect()
+        await client.enable_motors()
+        client.set_velocity(200, 0)
+        await asyncio.sleep(1.2)
+        assert robot.speeds[0] > 0.15
+        client._timer_task.cancel()              # noqa: SLF001 - client alive but silent
+        last_rx = robot.received_commands[-1][0]
+        await asyncio.sleep(2.4)
+        halts = [t for t, e in robot.events if e == "watchdog:halt"]
+        assert len(halts) == 1
+        # SIP-cycle granularity of the fake's timer plus loop scheduling on a shared machine
+        assert 2.0 <= halts[0] - last_rx <= 2.25
+        assert robot.watchdog_tripped
+        await asyncio.sleep(1.0)
+        assert robot.speeds[0] < 0.02              # halted
+        client.transport.write(b"\xfa\xfb\x03\x00\x00\x00")   # type: ignore[union-attr]  # PULSE: packets are back
+        await asyncio.sleep(0.3)
+        assert not robot.watchdog_tripped          # resumes the commanded VEL 200, as ARCOS does
+        await asyncio.sleep(1.0)
+        assert robot.speeds[0] > 0.1
+        client.transport.close()                   # type: ignore[union-attr]
+
+
+async def test_pty_hostbaud_switch_up_and_fall_back() -> None:
+    async with asyncio.timeout(20):
+        async with FakeRobotServer(FakeRobot()) as server:
+            path = await server.serve_pty()
+            client = ArcosClient(path, hostbaud=115200)
+            await client.connect()
+            assert client.stats_.baud_switch == "switched 9600 -> 115200"
+            assert client.transport.baud == 115200 and server.robot.line_baud == 115200  # type: ignore[union-attr]
+            n = client.stats_.sips
+            await asyncio.sleep(0.5)
+            assert client.stats_.sips >= n + 3
+            await client.disconnect()
+            assert server.robot.line_baud == 9600             # CLOSE restores the robot's speed
+        async with FakeRobotServer(FakeRobot(FakeRobotConfig(honour_hostbaud=False))) as server:
+            path = await server.serve_pty()
+            client = ArcosClient(path, hostbaud=115200, baud_check_s=0.5)
+            await client.connect()
+            assert client.stats_.baud_switch.startswith("fell back to 9600")
+            assert client.transport.baud == 9600  # type: ignore[union-attr]
+            n = client.stats_.sips
+            await asyncio.sleep(0.5)
+            assert client.stats_.sips >= n + 3 and client.connected
+            assert server.pty is not None and server.pty.garbled_in > 0   # the PULSE at 115200 was garbage
+            await client.disconnect()
+
+
+def test_cli_pty_prints_path_first_and_exits_on_sigterm() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--pty", "--seed", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()                      # type: ignore[union-attr]
+        assert line.endswith("\n")
+        path = line.rstrip("\n")
+        assert path.startswith("/dev/pts/") and os.path.exists(path)
+
+        async def use() -> None:
+            client = ArcosClient(path)
+            async with asyncio.timeout(10):
+                await client.connect()
+                assert client.identity is not None and client.identity.subclass == "p3dx-sh"
+                await client.wait_for(lambda s: True, 1.0)
+                await client.disconnect()
+
+        asyncio.run(use())
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert proc.stdout.read() == ""                    # type: ignore[union-attr]  # nothing else on stdout
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
