@@ -71,6 +71,7 @@ class LimitsConfig(_Section):
     max_turn_accel_deg_s2: float = Field(300.0, gt=0, le=2000.0)
     rest_speed_m_s: float = Field(0.01, ge=0, le=0.1, description="|v| below this counts as standing still")
     rest_turn_rate_deg_s: float = Field(2.0, ge=0, le=10.0)
+    rest_hold_s: float = Field(0.25, ge=0, le=5.0, description="...for SIPs spanning this long")
 
     def to_safety(self) -> SafetyLimits:
         return SafetyLimits(
@@ -80,6 +81,7 @@ class LimitsConfig(_Section):
             max_turn_accel_rad_s2=math.radians(self.max_turn_accel_deg_s2),
             rest_speed_m_s=self.rest_speed_m_s,
             rest_turn_rate_rad_s=math.radians(self.rest_turn_rate_deg_s),
+            rest_hold_s=self.rest_hold_s,
         )
 
 
@@ -87,9 +89,16 @@ class TimeoutsConfig(_Section):
     teleop_setpoint_s: float = Field(0.5, gt=0, le=10.0, description="teleop stream silent -> latched stop")
     lease_s: float = Field(1.0, gt=0, le=60.0, description="trajectory owner heartbeat timeout -> latched stop")
     stale_state_s: float = Field(0.35, gt=0, le=10.0, description="no SIP for this long -> zero velocity, FAULT")
+    link_lost_s: float = Field(1.0, gt=0, le=30.0, description="no SIP for this long -> link lost, reconnect")
     stop_settle_s: float = Field(3.0, gt=0, le=30.0, description="STOPPING waits at most this long for rest")
     keepalive_s: float = Field(0.5, gt=0, le=1.5, description="driver PULSE interval (firmware watchdog is 2 s)")
     shutdown_s: float = Field(0.6, gt=0, le=5.0, description="budget for the orderly stop on SIGTERM")
+
+    @model_validator(mode="after")
+    def _check(self) -> TimeoutsConfig:
+        if self.link_lost_s <= self.stale_state_s:
+            raise ValueError("link_lost_s must exceed stale_state_s (stale state faults first, then reconnect)")
+        return self
 
 
 class ReconnectConfig(_Section):
@@ -273,11 +282,13 @@ max_turn_rate_deg_s = 100.0
 max_turn_accel_deg_s2 = 300.0
 rest_speed_m_s = 0.01
 rest_turn_rate_deg_s = 2.0
+rest_hold_s = 0.25                # "at rest" = below both for SIPs spanning this long
 
 [timeouts]
 teleop_setpoint_s = 0.5           # teleop stream silent -> zero velocity, latched stop
 lease_s = 1.0                     # trajectory owner heartbeat missing -> zero velocity, latched stop
 stale_state_s = 0.35              # no SIP -> zero velocity, FAULT
+link_lost_s = 1.0                 # still no SIP -> the link is declared lost, reconnect with backoff
 stop_settle_s = 3.0
 keepalive_s = 0.5                 # PULSE interval; the firmware watchdog (2 s) must never fire
 shutdown_s = 0.6

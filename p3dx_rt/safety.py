@@ -106,6 +106,8 @@ class SafetyLimits:
     # |v| and |omega| below these count as "at rest" (reset and STOPPING -> READY use them).
     rest_speed_m_s: float = 0.01
     rest_turn_rate_rad_s: float = math.radians(2.0)
+    # ...and must stay below them over SIPs spanning this long (a ringing servo crosses zero).
+    rest_hold_s: float = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -238,6 +240,7 @@ class SafetySupervisor:
         self.robot_v = 0.0
         self.robot_omega = 0.0
         self._stopping_since: float | None = None
+        self._rest_since: float | None = None
         self.stop_on_stall = stop_on_stall
         self.stop_on_bumper = stop_on_bumper
 
@@ -268,7 +271,8 @@ class SafetySupervisor:
             self._on_transition(tr)
         return tr
 
-    def _reject(self, command: str, reason: str) -> CommandRejected:
+    def reject(self, command: str, reason: str) -> CommandRejected:
+        """Count and publish a refused command; returns the exception for the caller to raise."""
         self.counters.rejected += 1
         self._emit("rejected", {"command": command, "reason": reason, "state": self.state.value})
         return CommandRejected(reason)
@@ -298,6 +302,7 @@ class SafetySupervisor:
     def on_link_lost(self, error: str) -> None:
         self.linked = False
         self.last_sip_t = None
+        self._rest_since = None
         if self.state in (S.DISCONNECTED, S.CONNECTING, S.STOPPING) and self.shutting_down:
             return
         self.counters.link_losses += 1
@@ -330,6 +335,12 @@ class SafetySupervisor:
         """Feed every decoded SIP. Stall / bumper stop the robot; low battery warns."""
         self.last_sip_t = t
         self.robot_v, self.robot_omega = v, omega
+        lim = self.limits
+        if abs(v) <= lim.rest_speed_m_s and abs(omega) <= lim.rest_turn_rate_rad_s:
+            if self._rest_since is None:
+                self._rest_since = t
+        else:
+            self._rest_since = None
         if self.state is S.FAULT and self.linked and self.fault_reason and self.fault_reason.startswith("stale"):
             self.fault_cleared = True
         if self.state is S.RUNNING:
@@ -350,8 +361,10 @@ class SafetySupervisor:
                 self._emit("info", {"reason": "battery recovered", "battery_v": battery_v})
 
     def at_rest(self) -> bool:
-        lim = self.limits
-        return abs(self.robot_v) <= lim.rest_speed_m_s and abs(self.robot_omega) <= lim.rest_turn_rate_rad_s
+        """Standing still: every SIP over the last `rest_hold_s` reported (near) zero velocity."""
+        if self._rest_since is None or self.last_sip_t is None:
+            return False
+        return self.last_sip_t - self._rest_since >= self.limits.rest_hold_s
 
     # ------------------------------------------------------------------ periodic checks
     def check(self, now: float) -> None:
@@ -387,7 +400,7 @@ class SafetySupervisor:
         """IDLE -> READY (motors on). Also the explicit re-arm after a latched stop or a cleared FAULT."""
         st = self.state
         if self.estop_latched:
-            raise self._reject("arm", f"e-stop latched ({self.estop_source}); reset first")
+            raise self.reject("arm", f"e-stop latched ({self.estop_source}); reset first")
         if st is S.IDLE:
             self.stop_latch = None
             self.limiter.reset()
@@ -399,13 +412,13 @@ class SafetySupervisor:
             return {"state": st.value, "cleared": cleared}
         if st is S.FAULT:
             if not (self.linked and self.fault_cleared):
-                raise self._reject("arm", f"fault not cleared: {self.fault_reason}")
+                raise self.reject("arm", f"fault not cleared: {self.fault_reason}")
             self.fault_reason = None
             self.stop_latch = None
             self.limiter.reset()
             self.transition(S.READY, "re-armed after fault")
             return {"state": self.state.value}
-        raise self._reject("arm", f"cannot arm in {st.value}")
+        raise self.reject("arm", f"cannot arm in {st.value}")
 
     def disarm(self) -> dict[str, Any]:
         if self.state is S.READY:
@@ -413,21 +426,21 @@ class SafetySupervisor:
             return {"state": self.state.value}
         if self.state is S.IDLE:
             return {"state": self.state.value}
-        raise self._reject("disarm", f"cannot disarm in {self.state.value} (stop first)")
+        raise self.reject("disarm", f"cannot disarm in {self.state.value} (stop first)")
 
-    def _check_can_start(self, command: str) -> None:
+    def check_can_start(self, command: str) -> None:
         if self.estop_latched:
-            raise self._reject(command, f"e-stop latched ({self.estop_source}); reset first")
+            raise self.reject(command, f"e-stop latched ({self.estop_source}); reset first")
         if self.state is not S.READY:
-            raise self._reject(command, f"cannot start in {self.state.value} (arm first)")
+            raise self.reject(command, f"cannot start in {self.state.value} (arm first)")
         if self.stop_latch is not None:
-            raise self._reject(command, f"stop latched ({self.stop_latch}); re-arm first")
+            raise self.reject(command, f"stop latched ({self.stop_latch}); re-arm first")
         if self.last_sip_t is None:
-            raise self._reject(command, "no robot state yet")
+            raise self.reject(command, "no robot state yet")
 
     def start_trajectory(self, owner: str | None = None) -> dict[str, Any]:
         """READY -> RUNNING on a trajectory. The caller has already validated the spec."""
-        self._check_can_start("start_trajectory")
+        self.check_can_start("start_trajectory")
         now = self.clock()
         self.lease = _Lease(owner, now) if owner is not None else None
         self.transition(S.RUNNING, f"trajectory started (owner {owner!r})")
@@ -437,16 +450,16 @@ class SafetySupervisor:
     def teleop(self, v_m_s: float, omega_rad_s: float, owner: str | None = None) -> dict[str, Any]:
         """A streamed setpoint. The first one starts RUNNING from READY; later ones refresh it."""
         if not (math.isfinite(v_m_s) and math.isfinite(omega_rad_s)):
-            raise self._reject("teleop", "setpoint must be finite")
+            raise self.reject("teleop", "setpoint must be finite")
         now = self.clock()
         m = self.motion
         if self.state is S.RUNNING and m is not None:
             if m.kind != "teleop":
-                raise self._reject("teleop", "a trajectory is running; stop it first")
+                raise self.reject("teleop", "a trajectory is running; stop it first")
             if m.owner is not None and owner is not None and owner != m.owner:
-                raise self._reject("teleop", f"teleop stream owned by {m.owner!r}")
+                raise self.reject("teleop", f"teleop stream owned by {m.owner!r}")
         else:
-            self._check_can_start("teleop")
+            self.check_can_start("teleop")
             self.lease = _Lease(owner, now) if owner is not None else None
             self.transition(S.RUNNING, f"teleop started (owner {owner!r})")
             m = self.motion = _Motion("teleop", owner, now)
@@ -489,13 +502,13 @@ class SafetySupervisor:
         """ESTOP/FAULT -> IDLE, only at zero velocity and with the link up. Never resumes motion."""
         st = self.state
         if st not in (S.ESTOP, S.FAULT):
-            raise self._reject("reset", f"nothing to reset in {st.value}")
+            raise self.reject("reset", f"nothing to reset in {st.value}")
         if not self.linked or self.last_sip_t is None:
-            raise self._reject("reset", "robot not connected")
+            raise self.reject("reset", "robot not connected")
         if st is S.FAULT and not self.fault_cleared:
-            raise self._reject("reset", f"fault not cleared: {self.fault_reason}")
+            raise self.reject("reset", f"fault not cleared: {self.fault_reason}")
         if not self.at_rest():
-            raise self._reject(
+            raise self.reject(
                 "reset", f"robot not at rest (v={self.robot_v:.3f} m/s, omega={self.robot_omega:.3f} rad/s)"
             )
         self.estop_latched = False

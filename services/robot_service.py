@@ -394,7 +394,11 @@ class RobotService:
             return self._client_factory(self.config.port, clock=self.clock)
         from p3dx_rt.drivers.client import ArcosClient
 
-        return ArcosClient(self.config.port, keepalive_s=self.config.timeouts.keepalive_s, clock=self.clock)
+        to = self.config.timeouts
+        # the driver's own link-loss timer is the slower backstop: stale state faults first
+        cycles = max(3, math.ceil(to.link_lost_s / 0.1))
+        return ArcosClient(self.config.port, keepalive_s=to.keepalive_s, clock=self.clock,
+                           sip_timeout_cycles=cycles)
 
     async def _connection_task(self) -> None:
         rc = self.config.reconnect

@@ -52,6 +52,14 @@ def feed(sup: SafetySupervisor, clock: Clock, v: float = 0.0, omega: float = 0.0
     sup.on_robot_state(clock.t, **args)
 
 
+def settle(sup: SafetySupervisor, clock: Clock, span: float = 0.3) -> None:
+    """Zero-velocity SIPs every 0.1 s over `span` (what "at rest" needs)."""
+    t_end = clock.t + span
+    while clock.t < t_end:
+        clock.t += 0.1
+        feed(sup, clock)
+
+
 def connected(**kw) -> tuple[SafetySupervisor, Clock, list, list]:
     sup, clock, trs, evs = make(**kw)
     sup.on_connecting()
@@ -81,6 +89,9 @@ def test_happy_path_is_logged_with_reasons_and_times() -> None:
     sup.check(clock.t)
     assert sup.state is S.STOPPING  # still moving
     feed(sup, clock, v=0.0)
+    sup.check(clock.t)
+    assert sup.state is S.STOPPING  # one zero SIP is not "at rest" yet (a servo may ring through zero)
+    settle(sup, clock)
     sup.check(clock.t)
     assert sup.state is S.READY
     path = [(t.old, t.new) for t in trs]
@@ -163,6 +174,13 @@ def test_estop_latches_and_reset_requires_rest_and_never_resumes() -> None:
         sup.reset()
     assert sup.state is S.ESTOP and sup.estop_latched
     feed(sup, clock, v=0.0)
+    with pytest.raises(CommandRejected, match="not at rest"):
+        sup.reset()  # crossing zero once is not rest
+    feed(sup, clock, v=-0.05)
+    settle(sup, clock, 0.2)
+    with pytest.raises(CommandRejected, match="not at rest"):
+        sup.reset()
+    settle(sup, clock, 0.1)
     sup.reset()
     assert sup.state is S.IDLE and not sup.estop_latched and sup.motion is None
     # the old trajectory is gone: a reset lands in IDLE (motors off) and needs arm + a new start
@@ -207,7 +225,7 @@ def test_teleop_setpoint_timeout_is_a_latched_stop() -> None:
     sup.check(clock.t)
     assert sup.state is S.STOPPING and sup.stop_latch.startswith("teleop setpoint timeout")
     assert sup.gate(0.2, 0.0, 0.3) == (0.0, 0.0)
-    feed(sup, clock, v=0.0)
+    settle(sup, clock)
     sup.check(clock.t)
     assert sup.state is S.READY
     with pytest.raises(CommandRejected, match="re-arm"):

@@ -1,0 +1,85 @@
+"""`p3dx-rt run` as a subprocess: READY over a real NOTIFY_SOCKET, then SIGTERM -> the fake robot
+receives VEL 0, RVEL 0, ENABLE 0, CLOSE in that order and the process exits 0 within 1 s."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from p3dx_rt.arcos.commands import Cmd
+from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+
+
+async def _recv_until(sock: socket.socket, pred, timeout: float) -> list[list[str]]:
+    loop = asyncio.get_running_loop()
+    got: list[list[str]] = []
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            data = await asyncio.wait_for(loop.sock_recv(sock, 4096), timeout=t_end - time.monotonic())
+        except TimeoutError:
+            break
+        got.append(data.decode().split("\n"))
+        if pred(got[-1]):
+            return got
+    raise AssertionError(f"notification not received; got {got}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["pty", "tcp"])
+async def test_sigterm_stops_the_robot_and_exits_zero(tmp_path: Path, transport: str) -> None:
+    robot = FakeRobot(FakeRobotConfig(seed=3))
+    async with FakeRobotServer(robot) as server:
+        if transport == "pty":
+            port_url = f"serial://{await server.serve_pty()}"
+        else:
+            host, port = await server.serve_tcp("127.0.0.1", 0)
+            port_url = f"tcp://{host}:{port}"
+        sock_path = str(tmp_path / "notify.sock")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        sock.bind(sock_path)
+        sock.setblocking(False)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
+        env.update({"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "2000000", "P3DX_RT_LOOP__PERIOD_S": "0.1"})
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "p3dx_rt.services.cli", "run", "--port", port_url, "--no-zenoh",
+            "--robot-id", "sigterm-test", env=env,
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
+        )
+        try:
+            msgs = await _recv_until(sock, lambda m: "READY=1" in m, timeout=20)
+            ready = msgs[-1]
+            assert f"MAINPID={proc.pid}" in ready
+            assert robot.streaming
+            # WATCHDOG=1 keeps coming from the healthy loop
+            await _recv_until(sock, lambda m: m == ["WATCHDOG=1"], timeout=2)
+            n_before = len(robot.received_commands)
+            t_term = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            rc = await asyncio.wait_for(proc.wait(), timeout=5)
+            elapsed = time.monotonic() - t_term
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+        stderr = (await proc.stderr.read()).decode()
+        assert rc == 0, stderr
+        assert elapsed <= 1.0, elapsed
+        await asyncio.sleep(0.1)
+        after = [(c.cmd, c.int_arg) for _, c in list(robot.received_commands)[n_before:] if c.cmd != Cmd.PULSE]
+        # the shutdown sequence, in order, as the last commands on the wire
+        tail = [c for c in after if c[0] in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE, Cmd.CLOSE)]
+        seq = [(Cmd.VEL, 0), (Cmd.RVEL, 0), (Cmd.ENABLE, 0), (Cmd.CLOSE,)]
+        got = [t[: len(s)] for t, s in zip(tail[-4:], seq)]
+        assert got == seq, after
+        assert not robot.streaming and not robot.motors_enabled
+        rest = await _recv_until(sock, lambda m: "STOPPING=1" in m, timeout=1)
+        assert rest
+        sock.close()
