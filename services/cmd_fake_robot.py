@@ -37,6 +37,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
+def _listen_address(url: str) -> tuple[str, int]:
+    """``tcp://HOST:PORT`` -> (host, port); unlike a client URL, port 0 (any free port) is allowed."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "tcp" or not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise ValueError(f"--listen needs tcp://HOST:PORT (e.g. tcp://127.0.0.1:8101), got {url!r}")
+    return parts.hostname, port
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import logging
@@ -44,7 +58,6 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
-    from p3dx_rt.drivers.transports import parse_port_url
 
     logging.basicConfig(stream=sys.stderr, level=getattr(logging, args.log_level),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -57,12 +70,7 @@ def run(args: argparse.Namespace) -> int:
             trans_decel=args.trans_accel, rot_accel=args.rot_accel, rot_decel=args.rot_accel)
         host, port = "127.0.0.1", 8101
         if not args.pty and args.listen is not None:
-            spec = parse_port_url(args.listen) if "://" in args.listen else None
-            if spec is None or spec.kind != "tcp":
-                raise ValueError(f"--listen needs tcp://HOST:PORT, got {args.listen!r}")
-            host = spec.host
-            # parse_port_url refuses port 0 for clients; a server may ask for any free port
-            port = 0 if args.listen.rstrip("/").endswith(":0") else spec.port
+            host, port = _listen_address(args.listen)
     except (ValueError, OSError) as exc:
         print(f"p3dx-rt fake-robot: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,153 @@
+"""Client <-> fake robot over real TCP on 127.0.0.1 (what MobileSim / AMRISim clients use)."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+
+import pytest
+from test_integration_pty import drive_and_check
+
+from p3dx_rt.drivers.client import ArcosClient, ClientState
+from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+async def tcp_robot():
+    server = FakeRobotServer(FakeRobot(FakeRobotConfig(subclass="p3dx", mass="12:16:90")))
+    host, port = await server.serve_tcp("127.0.0.1", 0)
+    yield server, f"tcp://{host}:{port}"
+    await server.aclose()
+
+
+async def wait_until(pred, timeout: float = 2.0) -> None:
+    async with asyncio.timeout(timeout):
+        while not pred():
+            await asyncio.sleep(0.02)
+
+
+async def test_tcp_handshake_drive_disconnect_and_second_connect(tcp_robot) -> None:
+    server, url = tcp_robot
+    robot = server.robot
+    client = ArcosClient(url)
+    async with asyncio.timeout(20):
+        await client.connect()
+        assert client.units is not None and client.units.dist_conv == 0.485   # p3dx subclass
+        await drive_and_check(client, robot)
+        await wait_until(lambda: not robot.connected)   # the fake closed the socket after CLOSE and waits
+        second = ArcosClient(url)
+        await second.connect()
+        st = await second.wait_for(lambda s: True, 1.0)
+        assert abs(st.x) < 0.01 and not st.motors_enabled    # new session: pose 0, motors off
+        await second.disconnect()
+    assert robot.sessions == 2
+
+
+async def test_tcp_second_client_is_refused_while_one_is_connected(tcp_robot) -> None:
+    server, url = tcp_robot
+    async with asyncio.timeout(10):
+        first = ArcosClient(url)
+        await first.connect()
+        other = ArcosClient(url, step_timeout_s=0.3, max_silent=2)
+        with pytest.raises(Exception) as info:
+            await other.connect()
+        assert "link lost" in str(info.value) or "silent" in str(info.value)
+        assert server.tcp_refused == 1 and first.connected
+        await first.disconnect()
+
+
+async def test_tcp_drop_stops_the_robot_and_waits(tcp_robot) -> None:
+    server, url = tcp_robot
+    robot = server.robot
+    async with asyncio.timeout(10):
+        client = ArcosClient(url)
+        await client.connect()
+        await client.enable_motors()
+        client.set_velocity(300, 0)
+        await asyncio.sleep(0.8)
+        client._timer_task.cancel()            # noqa: SLF001 - the client process dies: socket dropped, no CLOSE
+        client.transport.close()                # type: ignore[union-attr]
+        await wait_until(lambda: not robot.connected)
+        assert not robot.streaming and not robot.motors_enabled
+        await wait_until(lambda: robot.standing_still, 4.0)
+
+
+async def test_tcp_keepalive_idle_3s_never_trips_the_watchdog(tcp_robot) -> None:
+    server, url = tcp_robot
+    robot = server.robot
+    async with asyncio.timeout(10):
+        client = ArcosClient(url)
+        await client.connect()
+        await client.enable_motors()
+        n0 = len(robot.received_commands)
+        await asyncio.sleep(3.0)
+        times = [t for t, _ in list(robot.received_commands)[n0 - 1:]]
+        gaps = [b - a for a, b in zip(times, times[1:])]
+        assert robot.watchdog_trips == 0
+        assert len(gaps) >= 6 and max(gaps) < 0.6
+        assert client.stats_.pulses_sent >= 6
+        await client.disconnect()
+
+
+async def test_tcp_edge_cases_lost_echo_junk_and_bad_checksums(tcp_robot) -> None:
+    server, url = tcp_robot
+    robot = server.robot
+    robot.faults.drop_sync_replies = 1
+    robot.faults.junk_before_reply = b"\x01\x02\xfa\x00junk"
+    robot.faults.corrupt_sip_every = 4
+    async with asyncio.timeout(10):
+        client = ArcosClient(url, step_timeout_s=0.3)
+        await client.connect()
+        assert client.handshake_log[0] == "no reply to SYNC0 within 0.3 s"
+        await asyncio.sleep(1.0)
+        p = client.stats()["parser"]
+        assert p["junk_bytes"] >= 8 and p["bad_checksums"] >= 2
+        assert client.connected and client.stats_.sips >= 6
+        await client.disconnect()
+
+
+async def test_link_loss_when_the_server_goes_away(tcp_robot) -> None:
+    server, url = tcp_robot
+    async with asyncio.timeout(10):
+        client = ArcosClient(url)
+        await client.connect()
+        await server.aclose()
+        await wait_until(lambda: client.state is ClientState.LOST)
+    assert "transport closed" in str(client.lost_error) or "no SIP" in str(client.lost_error)
+
+
+def test_cli_tcp_port_0_prints_url_and_serves() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--listen",
+                             "tcp://127.0.0.1:0", "--mass-schedule", "12:16:90", "--subclass", "p3dx"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()               # type: ignore[union-attr]
+        assert url.startswith("tcp://127.0.0.1:")
+
+        async def use() -> None:
+            client = ArcosClient(url)
+            async with asyncio.timeout(10):
+                await client.connect()
+                assert client.identity is not None and client.identity.subclass == "p3dx"
+                await client.disconnect()
+
+        asyncio.run(use())
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_cli_rejects_bad_arguments() -> None:
+    out = subprocess.run([sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--listen", "udp://x:1"],
+                         capture_output=True, text=True, timeout=20)
+    assert out.returncode == 2 and "tcp://" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--mass-schedule", "heavy"],
+                         capture_output=True, text=True, timeout=20)
+    assert out.returncode == 2 and "mass schedule" in out.stderr
