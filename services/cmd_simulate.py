@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable)")
     g.add_argument("--out", type=Path, default=Path("sim-out"), help="output directory (default ./sim-out)")
     g.add_argument("--no-plots", action="store_true", help="write metrics.json only")
+    g.add_argument("--dpi", type=int, default=100, help="plot resolution (default 100)")
     g.add_argument("--quiet", action="store_true", help="no progress or summary output")
     t = parser.add_argument_group("trajectory")
     t.add_argument("--trajectory", choices=TRAJECTORIES, default="circle")
@@ -244,7 +245,7 @@ def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> l
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
     a1.plot(t, s["alpha_true"], "k--", lw=1.0, label="true alpha")
     a1.plot(t, s["alpha_hat"], "C0", label="alpha^ (estimate)")
-    a1.set_ylabel("alpha [1/(kg m)]")
+    a1.set_ylabel("alpha [1/(kg m^2)]")
     a1.legend(fontsize=8)
     a1.grid(True, alpha=0.3)
     a2.plot(t, s["pi_true"], "k--", lw=1.0, label="true pi")
@@ -313,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = dict(result.metrics)
     metrics["preset"] = args.preset
     (out / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
-    plots = [] if args.no_plots else write_plots(result, out, label=f"preset {args.preset}")
+    plots = [] if args.no_plots else write_plots(result, out, label=f"preset {args.preset}", dpi=args.dpi)
     if not args.quiet:
         m = metrics
         if m["diverged"]:
