@@ -17,6 +17,7 @@ from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from p3dx_rt.model import wrap_angle
 from p3dx_rt.rls import ScalarRLS
 
 __all__ = [
@@ -26,21 +27,19 @@ __all__ = [
     "PresetName",
     "PRESETS",
     "wrap_angle",
+    "state_vector",
 ]
 
 PresetName = Literal["paper", "tuned", "arcos"]
 
-_TWO_PI = 2.0 * math.pi
 
 
-def wrap_angle(a: float) -> float:
-    """Map an angle into (-pi, pi]."""
-    a = math.fmod(a, _TWO_PI)
-    if a > math.pi:
-        a -= _TWO_PI
-    elif a <= -math.pi:
-        a += _TWO_PI
-    return a
+def state_vector(x: float, y: float, theta: float, v: float, omega: float) -> tuple[float, ...]:
+    """The controller's x = (x, y, theta, vx, vy, omega) from a pose and the signed speed along it.
+
+    A robot that reports (v, omega), like ARCOS in its SIP, satisfies constraint (5) by construction.
+    """
+    return (x, y, theta, v * math.cos(theta), v * math.sin(theta), omega)
 
 
 class ControllerConfig(BaseModel):

@@ -204,3 +204,18 @@ def test_cli_bad_input_is_a_clear_error(tmp_path: Path, argv: list[str], needle:
     assert rc == 2
     assert needle in capsys.readouterr().err
     assert not out.exists()  # nothing written
+
+
+def test_progress_is_plain_text_when_not_a_terminal(capsys: pytest.CaptureFixture[str]) -> None:
+    from p3dx_rt.services.cmd_simulate import _Progress
+
+    quiet = _Progress(enabled=True, delay_s=3600.0)  # short runs show nothing
+    for f in (0.0, 0.5, 1.0):
+        quiet(f)
+    assert capsys.readouterr().out == ""
+    shown = _Progress(enabled=True, delay_s=0.0)
+    for i in range(11):
+        shown(i / 10)
+    shown.close()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["simulating: 0%", "simulating: 30%", "simulating: 50%", "simulating: 80%", "simulating: 100%"]

@@ -14,7 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from p3dx_rt.controller import ControllerConfig, ControlOutput, SlidingModeController, wrap_angle
+from p3dx_rt.controller import ControllerConfig, ControlOutput, SlidingModeController, state_vector, wrap_angle
 from p3dx_rt.params import RobotParams
 
 P = RobotParams()
@@ -315,3 +315,17 @@ def test_projection_keeps_estimates_positive() -> None:
         # a plant 20x weaker than nominal drives both estimates towards zero
         x = euler(x, out.u_A, out.u_P, AN / 20.0, PN / 20.0)
         assert out.alpha_hat >= 0.05 * AN * (1 - 1e-12) and out.pi_hat >= 0.05 * PN * (1 - 1e-12)
+
+
+def test_state_vector_from_pose_and_speed() -> None:
+    x = state_vector(1.0, 2.0, math.pi / 2, 0.3, 0.1)
+    assert x == pytest.approx((1.0, 2.0, math.pi / 2, 0.0, 0.3, 0.1), abs=1e-15)
+    out = SlidingModeController(cfg(), P).step(x, circle_ref(0), circle_ref(T), circle_ref(2 * T))
+    assert out.v == pytest.approx(0.3)
+
+
+def test_wrap_angle() -> None:
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
