@@ -4,7 +4,10 @@
   (``plant.TorquePlant``, semi-analytic integrator by default, RK4 at 1 ms on request);
 - ``arcos``: the torques are turned into VEL/RVEL set-points (``mapping``), quantised to integer
   mm/s and deg/s, and sent to an ARCOS-like velocity servo with acceleration and torque limits
-  (``plant.ServoPlant``) on the same dynamics.
+  (``plant.ServoPlant``) on the same dynamics; the controller sees the true state or, with
+  ``measurement="odometry"``, the encoder odometry (where slip and noise show);
+- ``euler``: the paper's own discrete model (4) as the plant, to check the design against the
+  model it was derived for (diagnostic).
 
 Both follow a payload ``MassSchedule``. A diverged run is a result: it stops at the first sample
 where the error, the torque or the state is out of bounds and records when.
@@ -19,11 +22,11 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from p3dx_rt.controller import ControllerConfig, SlidingModeController
 from p3dx_rt.mapping import MappingConfig, VelocityMapper, quantise_velocity
-from p3dx_rt.model import PAPER_IC_PROJECTED, PAPER_IC_RAW, lateral_speed, wrap_angle
+from p3dx_rt.model import PAPER_IC_PROJECTED, PAPER_IC_RAW, euler_step, lateral_speed, project_nonholonomic, wrap_angle
 from p3dx_rt.params import MassSchedule, RobotParams
 from p3dx_rt.plant import ServoConfig, ServoPlant, TorquePlant
 
@@ -38,7 +41,8 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
 
     controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig.preset("tuned"))
-    plant: Literal["torque", "arcos"] = "torque"
+    plant: Literal["torque", "arcos", "euler"] = "torque"
+    measurement: Literal["true", "odometry"] = Field("true", description="what the controller sees (arcos only)")
     trajectory: Any
     duration_s: float = Field(90.0, gt=0.0, le=24 * 3600.0)
     mass: MassSchedule = Field(default_factory=lambda: MassSchedule.constant(10.0))
@@ -62,6 +66,12 @@ class SimConfig(BaseModel):
         if len(vals) != 6 or not all(math.isfinite(a) for a in vals):
             raise ValueError(f"explicit ic must be 6 finite numbers (x, y, theta, vx, vy, omega), got {v!r}")
         return vals
+
+    @model_validator(mode="after")
+    def _check_measurement(self) -> SimConfig:
+        if self.measurement == "odometry" and self.plant != "arcos":
+            raise ValueError(f"measurement='odometry' needs plant='arcos' (the {self.plant} plant has no encoders)")
+        return self
 
     @field_validator("trajectory")
     @classmethod
@@ -99,6 +109,7 @@ class SimConfig(BaseModel):
             "mapping": self.mapping_config().model_dump(mode="json") if self.plant == "arcos" else None,
             "servo": self.servo.model_dump(mode="json") if self.plant == "arcos" else None,
             "integrator": self.integrator if self.plant == "torque" else None,
+            "measurement": self.measurement,
             "seed": self.seed,
         }
 
@@ -210,9 +221,14 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
     ctl = SlidingModeController(ctl_cfg, p)
     x0 = initial_state(cfg, traj)
     sched = cfg.mass
-    torque = cfg.plant == "torque"
-    if torque:
+    torque = cfg.plant != "arcos"  # the controller's torques drive the plant directly
+    odometry = cfg.measurement == "odometry"
+    if cfg.plant == "torque":
         plant: Any = TorquePlant(p, sched, x0, method=cfg.integrator)
+        mapper = None
+        quantise = False
+    elif cfg.plant == "euler":
+        plant = _EulerPlant(p, sched, x0, T)
         mapper = None
         quantise = False
     else:
@@ -240,7 +256,8 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
         if not all(math.isfinite(v) for v in x) or not e_pos <= max_e:
             diverged_at = t
             break
-        out = ctl.step(x, r0, refs[k + 1], refs[k + 2])
+        xm = _odometry_state(plant) if odometry else x
+        out = ctl.step(xm, r0, refs[k + 1], refs[k + 2])
         tr, tl = out.tau_r, out.tau_l
         if not (abs(tr) <= max_tau and abs(tl) <= max_tau):
             diverged_at = t
@@ -253,8 +270,7 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
             applied = max(abs(tr), abs(tl))
         else:
             assert mapper is not None
-            v_meas = x[3] * math.cos(x[2]) + x[4] * math.sin(x[2])
-            v_cmd, w_cmd = mapper.limit(*mapper.setpoint(v_meas, x[5], out))
+            v_cmd, w_cmd = mapper.limit(*mapper.setpoint(out.v, xm[5], out))
             if quantise:
                 q = quantise_velocity(v_cmd, w_cmd)
                 v_cmd, w_cmd = q.v_m_s, q.omega_rad_s
@@ -297,9 +313,10 @@ def _record(
     ap["x_ref"](r.x)
     ap["y_ref"](r.y)
     ap["theta_ref"](r.theta)
-    ap["e1"](out.e1)
-    ap["e2"](out.e2)
-    ap["e_pos"](math.hypot(out.e1, out.e2))
+    e1, e2 = x[0] - r.x, x[1] - r.y  # true errors (the controller may have seen odometry)
+    ap["e1"](e1)
+    ap["e2"](e2)
+    ap["e_pos"](math.hypot(e1, e2))
     ap["e_heading"](wrap_angle(x[2] - r.theta))
     ap["u_A"](out.u_A)
     ap["u_P"](out.u_P)
@@ -318,3 +335,32 @@ def _record(
     ap["v_cmd"](v_cmd)
     ap["omega_cmd"](w_cmd)
     ap["tau_applied_max"](applied)
+
+
+def _odometry_state(plant: ServoPlant) -> tuple[float, ...]:
+    """What a robot reports: encoder pose and the speeds of its measured wheel velocities."""
+    ox, oy, oth = plant.odometry
+    vl, vr = plant.measured_wheel_speeds
+    v = 0.5 * (vl + vr)
+    return (ox, oy, oth, v * math.cos(oth), v * math.sin(oth), (vr - vl) / plant.params.axle_distance_m)
+
+
+class _EulerPlant:
+    """Model (4) as a plant: the model the paper's controller was designed on (diagnostic)."""
+
+    def __init__(self, params: RobotParams, mass: MassSchedule, x0: Sequence[float], T: float) -> None:
+        self.params = params
+        self.mass = mass
+        self._x = tuple(float(v) for v in x0)
+        self._t = 0.0
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        x = self._x
+        return (x[0], x[1], wrap_angle(x[2]), x[3], x[4], x[5])
+
+    def step(self, tau_r: float, tau_l: float, T: float) -> None:
+        m = self.mass.mass_at(self._t)
+        p = self.params
+        self._x = project_nonholonomic(euler_step(self._x, tau_r - tau_l, tau_r + tau_l, p.alpha_for_mass(m), p.pi_for_mass(m), T))  # type: ignore[arg-type]
+        self._t += T

@@ -24,8 +24,11 @@ TRAJECTORIES = ("circle", "line", "figure8", "waypoints", "velocity")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("run")
     g.add_argument("--preset", choices=PRESETS, default="tuned", help="controller constants (default: tuned)")
-    g.add_argument("--plant", choices=("torque", "arcos"), default="torque",
-                   help="torque: model (1) with held torques; arcos: velocity servo + VEL/RVEL quantisation")
+    g.add_argument("--plant", choices=("torque", "arcos", "euler"), default="torque",
+                   help="torque: model (1) with held torques; arcos: velocity servo + VEL/RVEL quantisation; "
+                        "euler: the paper's discrete model (4), diagnostic")
+    g.add_argument("--measure", choices=("true", "odometry"), default="true",
+                   help="arcos plant: the controller sees the true state or the encoder odometry")
     g.add_argument("--duration", type=float, default=90.0, help="seconds (default 90)")
     g.add_argument("--mass", default="12:16",
                    help="payload schedule: '10' constant, '12:16' ramp over the run, '12:16:60' ramp over 60 s, "
@@ -137,9 +140,11 @@ def build_config(args: argparse.Namespace) -> Any:
             raise ValueError(f"--ic must be one of {', '.join(IC_CHOICES)} or 6 comma-separated numbers, "
                              f"got {args.ic!r}") from None
     servo = ServoConfig(speed_noise_std_m_s=args.noise, seed=args.seed)
+    if args.measure != "true" and args.plant != "arcos":
+        raise ValueError("--measure odometry needs --plant arcos")
     return SimConfig(controller=controller, plant=args.plant, trajectory=build_trajectory_spec(args),
                      duration_s=args.duration, mass=mass, ic=ic, servo=servo, integrator=args.integrator,
-                     seed=args.seed)
+                     seed=args.seed, measurement=args.measure)
 
 
 class _Progress:

@@ -329,3 +329,38 @@ def test_wrap_angle() -> None:
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
     assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
+
+
+def test_first_rls_updates_by_hand() -> None:
+    """Step k = 1 applies (9) and (43) corrected to the k = 0 quantities, with P(0) = 10, lam = 0.95."""
+    ctl = SlidingModeController(cfg(), P)
+    refs = [circle_ref(k * T) for k in range(4)]
+    x0 = (1.1, -0.05, math.pi / 2 + 0.2, -0.02, 0.15, 0.1)
+    out0 = ctl.step(x0, refs[0], refs[1], refs[2])
+    x1 = euler(x0, out0.u_A, out0.u_P, AN * 10 / 12, PN * 10 / 12)
+    out1 = ctl.step(x1, refs[1], refs[2], refs[3])
+    kT2 = 1.5 * T * T
+    # angular: phi = u_A(0), eps = alpha_n u_sm(0) - S_A(1)/(kappa T^2) - phi * 0
+    phi = out0.u_A
+    eps = AN * out0.u_sm - out1.S_A / kT2
+    gain = 10.0 * phi / (0.95 + phi * phi * 10.0)
+    assert out1.dA_hat == pytest.approx(gain * eps, rel=1e-12)
+    assert ctl.rls_A.p == pytest.approx((10.0 - gain * phi * 10.0) / 0.95, rel=1e-12)
+    # linear: phi = T u_P(0)/c(0), eps = St_P(0) + pi_n phi - S_P(1)
+    phi = T * out0.u_P / out0.c
+    eps = out0.St_P + PN * phi - out1.S_P
+    gain = 10.0 * phi / (0.95 + phi * phi * 10.0)
+    assert out1.dP_hat == pytest.approx(gain * eps, rel=1e-12)
+    assert out1.alpha_hat == pytest.approx(AN - out1.dA_hat) and out1.pi_hat == pytest.approx(PN - out1.dP_hat)
+
+
+def test_compensation_input_is_deadbeat_on_the_nominal_euler_model() -> None:
+    """(18) corrected: with the nominal parameters and no sliding component, S_A(k+1) = 0 exactly."""
+    ctl = SlidingModeController(cfg(kappa=1.0, estimate_only=True, mu=0.2), P)
+    refs = [circle_ref(k * T) for k in range(5)]
+    x = (0.9, 0.1, math.pi / 2 - 0.3, 0.0, 0.2, 0.3)
+    out = ctl.step(x, refs[0], refs[1], refs[2])
+    assert out.u_sm == 0.0 and out.u_A == out.u_comp and abs(out.S_A) > 0.05
+    x = euler(x, out.u_A, out.u_P, AN, PN)
+    out = ctl.step(x, refs[1], refs[2], refs[3])
+    assert out.S_A == pytest.approx(0.0, abs=1e-12)

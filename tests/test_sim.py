@@ -73,7 +73,7 @@ def test_initial_states() -> None:
 @pytest.mark.parametrize(
     ("field", "value"),
     [("ic", "somewhere"), ("ic", (1.0, 2.0)), ("ic", (0, 0, 0, 0, 0, math.nan)), ("plant", "velocity"),
-     ("duration_s", 0.0), ("trajectory", 42)],
+     ("duration_s", 0.0), ("trajectory", 42), ("measurement", "odometry")],
 )
 def test_config_validation(field: str, value: object) -> None:
     kw: dict[str, object] = {"trajectory": Circle()}
@@ -180,3 +180,35 @@ def test_noise_seed_reproducible() -> None:
     c = run(seed=4, **kw)
     assert np.array_equal(a.series["x"], b.series["x"])
     assert not np.array_equal(a.series["x"], c.series["x"])
+
+
+@pytest.mark.parametrize("dT", [0.4, 0.25])
+def test_euler_plant_floor_depends_on_delta(dT: float) -> None:
+    """On model (4) (with (5) enforced) the circle floor is T^2 R w^2 / (2 dT); on the ZOH plant it is not."""
+    d = dT / 0.3
+    r = run(plant="euler", duration_s=90.0, mass=MassSchedule.parse("12:16", 90.0),
+            controller=ControllerConfig.preset("tuned", kappa=1.0, delta1=d, delta2=d))
+    floor = 0.3**2 * 1.0 * 0.2**2 / (2.0 * dT)
+    assert r.metrics["rms_position_error_m"] == pytest.approx(floor, rel=0.1)
+
+
+def test_paper_preset_diverges_on_the_euler_plant_too() -> None:
+    r = run(plant="euler", duration_s=90.0, controller=ControllerConfig.preset("paper"),
+            mass=MassSchedule.parse("12:16", 90.0))
+    assert r.metrics["diverged"] is True
+
+
+def test_odometry_measurement() -> None:
+    """The controller can run on encoder odometry; slip then shows as true error it cannot see."""
+    from p3dx_rt.plant import ServoConfig
+
+    kw = dict(plant="arcos", controller=ControllerConfig.preset("arcos"), duration_s=60.0,
+              mass=MassSchedule.parse("12:16", 60.0))
+    clean = run(measurement="odometry", **kw)
+    assert clean.metrics["rms_position_error_m"] < 0.012
+    assert clean.metrics["config"]["measurement"] == "odometry"
+    slip = ServoConfig(slip_left=0.02)
+    blind = run(measurement="odometry", servo=slip, **kw)
+    seeing = run(measurement="true", servo=slip, **kw)
+    assert blind.metrics["rms_position_error_m"] > 0.05  # odometry drifts, the true path with it
+    assert seeing.metrics["rms_position_error_m"] < 0.012
