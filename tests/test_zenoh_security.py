@@ -1,0 +1,193 @@
+"""The deploy configs through a real router process: authentication, ACL and mutual TLS.
+
+Every session runs on 127.0.0.1 with explicit endpoints; the router is a child process started
+with `deploy/zenoh/router*.json5` (its listen endpoint replaced by a free port).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.router import RouterProcess, free_port
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+pytestmark = pytest.mark.timeout(60)
+
+
+class RobotSide:
+    """What the robot service exposes, reduced to recording what reaches it."""
+
+    def __init__(self, session: zenoh.Session, robot: str = "r1") -> None:
+        self.s = session
+        self.robot = robot
+        self.puts: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        self._ents = [
+            session.declare_subscriber(f"p3dx/{robot}/cmd/**", self._on_put),
+            session.declare_queryable(f"p3dx/{robot}/cmd/**", self._on_query),
+            session.declare_queryable(f"p3dx/{robot}/status", self._on_query),
+            session.liveliness().declare_token(f"p3dx/{robot}/alive"),
+        ]
+
+    def _on_put(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.puts.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(query.key_expr, b"ok:" + str(query.key_expr).encode())
+
+    def received(self) -> list[tuple[str, bytes]]:
+        with self.lock:
+            return list(self.puts)
+
+    def publish(self, suffix: str, payload: bytes) -> None:
+        self.s.put(f"p3dx/{self.robot}/{suffix}", payload)
+
+
+def replies(session: zenoh.Session, selector: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(selector, timeout=1.0) if r.ok is not None]
+
+
+def wait_until(pred, timeout: float = 2.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+@pytest.fixture(scope="module")
+def usrpwd_router() -> Iterator[RouterProcess]:
+    with RouterProcess(config="router.json5", cwd=DEPLOY, listen=[f"tcp/127.0.0.1:{free_port()}"]) as r:
+        yield r
+
+
+def open_as(who: str, endpoint: str, **kw) -> zenoh.Session:
+    return zenoh.open(zc.load_config(DEPLOY / f"{who}.json5", connect=[endpoint], **kw))
+
+
+@pytest.fixture(scope="module")
+def parties(usrpwd_router):
+    ep = usrpwd_router.endpoint
+    robot = open_as("robot", ep)
+    operator = open_as("operator", ep)
+    viewer = open_as("viewer", ep)
+    side = RobotSide(robot)
+    time.sleep(0.3)  # declarations propagate through the router
+    yield side, operator, viewer
+    for s in (operator, viewer, robot):
+        s.close()
+
+
+def test_operator_commands_arrive_viewer_commands_are_dropped(parties):
+    side, operator, viewer = parties
+    viewer.put("p3dx/r1/cmd/estop", b"viewer")
+    viewer.put("p3dx/r1/cmd/teleop", b"viewer")
+    operator.put("p3dx/r1/cmd/estop", b"operator")
+    assert wait_until(lambda: ("p3dx/r1/cmd/estop", b"operator") in side.received())
+    time.sleep(0.2)
+    assert all(p != b"viewer" for _, p in side.received())
+    # queries on command keys: the operator gets the robot's answer, the viewer nothing at all
+    assert replies(operator, "p3dx/r1/cmd/arm") == [b"ok:p3dx/r1/cmd/arm"]
+    assert replies(viewer, "p3dx/r1/cmd/arm") == []
+
+
+def test_viewer_reads_telemetry_state_and_status(parties):
+    side, operator, viewer = parties
+    got: dict[str, list[bytes]] = {"viewer": [], "operator": []}
+    subs = [
+        viewer.declare_subscriber("p3dx/r1/telemetry", lambda s: got["viewer"].append(s.payload.to_bytes())),
+        viewer.declare_subscriber("p3dx/r1/state", lambda s: got["viewer"].append(s.payload.to_bytes())),
+        operator.declare_subscriber("p3dx/r1/telemetry", lambda s: got["operator"].append(s.payload.to_bytes())),
+    ]
+    time.sleep(0.3)
+    side.publish("telemetry", b"tel-1")
+    side.publish("state", b"state-1")
+    assert wait_until(lambda: {b"tel-1", b"state-1"} <= set(got["viewer"]) and b"tel-1" in got["operator"])
+    assert replies(viewer, "p3dx/r1/status") == [b"ok:p3dx/r1/status"]
+    alive = [str(r.ok.key_expr) for r in viewer.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok]
+    assert alive == ["p3dx/r1/alive"]
+    for s in subs:
+        s.undeclare()
+
+
+def test_only_the_robot_may_publish_telemetry(parties):
+    side, operator, viewer = parties
+    got: list[bytes] = []
+    sub = side.s.declare_subscriber("p3dx/r1/telemetry", lambda s: got.append(s.payload.to_bytes()))
+    time.sleep(0.3)
+    viewer.put("p3dx/r1/telemetry", b"forged-by-viewer")
+    operator.put("p3dx/r1/telemetry", b"forged-by-operator")
+    side.publish("telemetry", b"genuine")
+    assert wait_until(lambda: b"genuine" in got)
+    time.sleep(0.2)
+    assert got == [b"genuine"]
+    sub.undeclare()
+
+
+def test_only_operators_may_declare_owner_tokens(parties):
+    side, operator, viewer = parties
+    tok_v = viewer.liveliness().declare_token("p3dx/r1/clients/viewer-1")
+    tok_o = operator.liveliness().declare_token("p3dx/r1/clients/operator-1")
+    time.sleep(0.3)
+    seen = [str(r.ok.key_expr) for r in side.s.liveliness().get("p3dx/r1/clients/*", timeout=1.0) if r.ok]
+    assert seen == ["p3dx/r1/clients/operator-1"]
+    tok_v.undeclare()
+    tok_o.undeclare()
+
+
+def test_wrong_password_and_no_credentials_cannot_connect(usrpwd_router, parties):
+    side, *_ = parties
+    ep = usrpwd_router.endpoint
+    cfg = zc.load_config(DEPLOY / "operator.json5", connect=[ep])
+    cfg.insert_json5("transport/auth/usrpwd/password", '"not-the-password"')
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(cfg)
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zc.client_config([ep]))
+    # and the robot never saw anything from them
+    time.sleep(0.1)
+    assert all(p in (b"operator",) for _, p in side.received())
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test CA")
+def test_mutual_tls_with_acl_by_common_name(tmp_path):
+    subprocess.run(["sh", str(DEPLOY / "make-test-ca.sh"), str(tmp_path / "certs")], check=True,
+                   capture_output=True, timeout=30)
+    port = free_port()
+    ep = f"tls/localhost:{port}"
+    with RouterProcess(config=str(DEPLOY / "router-tls.json5"), cwd=tmp_path,
+                       listen=[f"tls/127.0.0.1:{port}"]):
+        def open_tls(who: str) -> zenoh.Session:
+            return zenoh.open(zc.load_config(DEPLOY / f"{who}-tls.json5", connect=[ep], files_dir=tmp_path))
+
+        robot, operator, viewer = open_tls("robot"), open_tls("operator"), open_tls("viewer")
+        try:
+            side = RobotSide(robot)
+            time.sleep(0.3)
+            viewer.put("p3dx/r1/cmd/estop", b"viewer")
+            operator.put("p3dx/r1/cmd/estop", b"operator")
+            assert wait_until(lambda: ("p3dx/r1/cmd/estop", b"operator") in side.received())
+            time.sleep(0.2)
+            assert [p for _, p in side.received()] == [b"operator"]
+            assert replies(viewer, "p3dx/r1/status") == [b"ok:p3dx/r1/status"]
+            # no client certificate: the handshake fails
+            nocert = zc.load_config(DEPLOY / "operator-tls.json5", connect=[ep], files_dir=tmp_path)
+            nocert.insert_json5("transport/link/tls/connect_certificate", '""')
+            nocert.insert_json5("transport/link/tls/connect_private_key", '""')
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(nocert)
+        finally:
+            for s in (operator, viewer, robot):
+                s.close()
