@@ -47,6 +47,10 @@ class LoopConfig(_Section):
     period_s: float = Field(0.3, ge=0.05, le=1.0, description="control period T, s")
     phase_lock: bool = Field(True, description="run ticks on SIP arrival inside a window around each deadline")
     sip_window_s: float = Field(0.05, gt=0, le=0.2, description="phase-lock window half-width, s")
+    precise_timer: bool = Field(True, description="wake ticks from a timer thread (asyncio rounds to 1 ms)")
+    controller_thread: bool = Field(
+        True, description="run the controller step on a worker thread, bounded by the error budget"
+    )
     budget_warn_fraction: float = Field(0.1, gt=0, le=1.0, description="tick total over this x T: warning")
     budget_error_fraction: float = Field(0.5, gt=0, le=1.0, description="tick total over this x T: deadline miss")
     escalate_after_misses: int = Field(3, ge=1, le=1000, description="consecutive misses -> safe stop (FAULT)")
@@ -270,6 +274,8 @@ log_level = "INFO"
 period_s = 0.3                    # control period T, 0.05 .. 1.0 s
 phase_lock = true                 # tick on SIP arrival within +-sip_window_s of each deadline
 sip_window_s = 0.05                # (capped at 0.4 T)
+precise_timer = true              # wake from a timer thread: ~0.1 ms instead of asyncio's ~1 ms
+controller_thread = true          # controller on a worker: a hung step costs one budget, not the loop
 budget_warn_fraction = 0.1        # tick total > 0.1 T: warning
 budget_error_fraction = 0.5       # tick total > 0.5 T (or a skipped tick): deadline miss
 escalate_after_misses = 3         # consecutive misses -> zero velocity, FAULT

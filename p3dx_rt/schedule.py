@@ -92,20 +92,35 @@ class TickScheduler:
         """Whether a SIP that arrived at `sip_t` is fresh enough to trigger the current tick."""
         return sip_t is not None and self.deadline - self.window <= sip_t <= self.deadline + self.window
 
-    def begin(self, woke: float, started: float | None = None, *, sip_t: float | None = None) -> TickTiming:
-        """Record the wake; `sip_t` is the arrival time of the SIP that triggered the tick (phase-lock)."""
+    def begin(
+        self,
+        woke: float,
+        started: float | None = None,
+        *,
+        sip_t: float | None = None,
+        last_sip_t: float | None = None,
+        sip_period: float | None = None,
+    ) -> TickTiming:
+        """Record the wake; `sip_t` is the arrival time of the SIP that triggered the tick (phase-lock).
+
+        Without a triggering SIP, `last_sip_t` and `sip_period` let the grid *acquire* lock: the
+        deadline is pulled toward the predicted next SIP, so SIPs that fall between windows at
+        first end up inside them (only when T is a whole number of SIP periods).
+        """
         started = woke if started is None else started
         deadline, wake_at = self.deadline, self.wake_at()
         if not self.phase_lock:
             trigger = "timer"
         elif sip_t is not None and self.sip_in_window(sip_t):
             trigger = "sip"
-            # Nudge the grid so SIPs land on the deadline; bounded so one odd SIP can't yank it.
-            err = sip_t - self.deadline
-            corr = max(-self.window / 2, min(self.window / 2, self.lock_gain * err))
-            self.offset += corr
+            self._nudge(sip_t - deadline)
         else:
             trigger = "window-timeout"
+            if last_sip_t is not None and sip_period is not None and sip_period > 0:
+                ratio = self.period / sip_period
+                if abs(ratio - round(ratio)) < 0.01 and round(ratio) >= 1:
+                    m = round((deadline - last_sip_t) / sip_period)
+                    self._nudge(last_sip_t + m * sip_period - deadline, gain=0.5)
         timing = TickTiming(
             k=self.k,
             deadline=deadline,
@@ -117,6 +132,11 @@ class TickScheduler:
         )
         self._skipped_pending = 0
         return timing
+
+    def _nudge(self, err: float, gain: float | None = None) -> None:
+        """Move the grid toward SIP arrivals; bounded so one odd SIP can't yank it."""
+        g = self.lock_gain if gain is None else gain
+        self.offset += max(-self.window / 2, min(self.window / 2, g * err))
 
     def finish(self, now: float) -> int:
         """Advance to the next deadline still ahead of `now`; returns how many were skipped."""

@@ -89,6 +89,59 @@ class _Worker:
         self._q.put(None)
 
 
+class _PreciseTimer:
+    """Wake the loop at an absolute `time.monotonic()` instant with ~0.1 ms precision.
+
+    asyncio's own timers go through epoll, whose timeout CPython rounds *up* to whole
+    milliseconds, so `asyncio.sleep` wakes 0.5-1 ms late on average. One daemon thread doing
+    `time.sleep` (clock_nanosleep) and waking the loop through its self-pipe is more precise and
+    costs one thread wake per tick.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self._cv = threading.Condition()
+        self._req: tuple[float, asyncio.Future[None]] | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="p3dx-timer", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _resolve(fut: asyncio.Future[None]) -> None:
+        if not fut.done():
+            fut.set_result(None)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._req is None and not self._closed:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                assert self._req is not None
+                when, fut = self._req
+                self._req = None
+            delay = when - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            try:
+                self.loop.call_soon_threadsafe(self._resolve, fut)
+            except RuntimeError:  # loop closed
+                return
+
+    async def sleep_until(self, when: float) -> None:
+        fut = self.loop.create_future()
+        with self._cv:
+            self._req = (when, fut)
+            self._cv.notify()
+        await fut
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+
+
 class _Trajectory:
     """A started trajectory: the built sampler plus its bookkeeping."""
 
@@ -203,6 +256,7 @@ class RobotService:
         self._mapper: Any | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._worker: _Worker | None = None
+        self._timer: _PreciseTimer | None = None
         self._shutdown = asyncio.Event()
         self._link_changed = asyncio.Event()
         self._sip_waiter: asyncio.Future[Any] | None = None
@@ -345,6 +399,9 @@ class RobotService:
         """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
         self._loop = asyncio.get_running_loop()
         self._worker = _Worker(self._loop)
+        # the precise timer needs our clock to be the real monotonic clock it sleeps on
+        if self.config.loop.precise_timer and self.clock is time.monotonic:
+            self._timer = _PreciseTimer(self._loop)
         now = self.clock()
         lc = self.config.loop
         self.scheduler = TickScheduler(self.T, origin=now + self.T, phase_lock=lc.phase_lock,
@@ -385,6 +442,8 @@ class RobotService:
             self._check_timer.cancel()
         if self._worker is not None:
             self._worker.close()
+        if self._timer is not None:
+            self._timer.close()
         self.exit_clean = clean
         log.info("service stopped in %.3f s (clean=%s)", self.clock() - t0, clean)
 
@@ -579,10 +638,15 @@ class RobotService:
         sched = self.scheduler
         assert sched is not None
         loop = asyncio.get_running_loop()
+        timer = self._timer
         while True:
-            delay = sched.wake_at() - self.clock()
+            wake_at = sched.wake_at()
+            delay = wake_at - self.clock()
             if delay > 0:
-                await asyncio.sleep(delay)
+                if timer is not None:
+                    await timer.sleep_until(wake_at)
+                else:
+                    await asyncio.sleep(delay)
             woke = self.clock()
             sip_t: float | None = None
             if sched.phase_lock and self.client is not None and self.safety.linked:
@@ -598,7 +662,9 @@ class RobotService:
                 ref_t = sip_t
             else:
                 ref_t = min(started, sched.window_end())
-            timing = sched.begin(woke, started, sip_t=sip_t)
+            last = self.latest
+            timing = sched.begin(woke, started, sip_t=sip_t, last_sip_t=None if last is None else last.t,
+                                 sip_period=getattr(self.client, "sip_cycle_s", None))
             self._miss_flag = False
             try:
                 await self._tick(timing, ref_t)
@@ -699,8 +765,10 @@ class RobotService:
             return out, r0, vc, wc
 
         budget = self.stats.error_s - (self.clock() - ref_t)
-        fut = worker.submit(job)
         try:
+            if not self.config.loop.controller_thread:
+                return job()  # inline: ~10 us, but a hung controller would hang the loop
+            fut = worker.submit(job)
             return await asyncio.wait_for(asyncio.shield(fut), timeout=max(0.001, budget))
         except TimeoutError:
             self.compute_timeouts += 1
@@ -719,9 +787,7 @@ class RobotService:
 
     # ================================================================= wire
     def _write_velocity(self, v: float, w: float) -> None:
-        from p3dx_rt.mapping import quantise_velocity
-
-        cmd = quantise_velocity(v, w)
+        cmd = _quantise(v, w)
         client = self.client
         if client is None or not self.safety.linked:
             return
@@ -821,6 +887,12 @@ class RobotService:
             d["controller"] = {k: out_v for k, out_v in out.as_dict().items()
                                if isinstance(out_v, (int, float, str))}
         return d
+
+
+def _quantise(v: float, w: float) -> Any:
+    from p3dx_rt.mapping import quantise_velocity
+
+    return quantise_velocity(v, w)
 
 
 def _describe(exc: BaseException | None) -> str:

@@ -117,3 +117,30 @@ def test_never_schedules_into_the_past_beyond_tolerance(durations: list[float], 
         # next wake is never more than the tolerance in the past: no burst of catch-up ticks
         assert s.wake_at() >= now - s.late_tolerance - 1e-9
         assert s.wake_at() <= now + T + 1e-9
+
+
+def test_phase_lock_acquires_when_sips_fall_between_windows() -> None:
+    # T = 0.1 = one SIP period, window +-0.04: SIPs at phase 0.048 sit in the 20 ms gap
+    s = TickScheduler(0.1, origin=0.0, phase_lock=True, window_s=0.04)
+    sips = [0.048 + i * 0.1 for i in range(500)]
+    triggers = []
+    last = None
+    for _ in range(60):
+        inside = [t for t in sips if s.wake_at() <= t <= s.window_end()]
+        if inside:
+            timing = s.begin(inside[0], sip_t=inside[0], last_sip_t=last, sip_period=0.1)
+            last = inside[0]
+        else:
+            before = [t for t in sips if t < s.window_end()]
+            last = before[-1] if before else None
+            timing = s.begin(s.window_end(), last_sip_t=last, sip_period=0.1)
+        triggers.append(timing.trigger)
+        s.finish(timing.started + 0.001)
+    assert triggers[0] == "window-timeout"
+    assert all(t == "sip" for t in triggers[10:])
+
+
+def test_no_acquisition_when_period_is_not_a_multiple_of_the_sip_cycle() -> None:
+    s = TickScheduler(0.25, origin=0.0, phase_lock=True, window_s=0.05)
+    s.begin(s.window_end(), last_sip_t=0.19, sip_period=0.1)
+    assert s.offset == 0.0

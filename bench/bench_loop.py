@@ -1,0 +1,301 @@
+"""Control-loop timing of the robot service vs a bare asyncio floor, SIP->command latency, CPU and RSS.
+
+    .venv/bin/python bench/bench_loop.py [--quick]
+
+1. Wake lateness (timer wake - requested wake) of the service's tick, side by side with a bare
+   `asyncio.sleep`-until loop at the same period, in alternating blocks of the same run (so that
+   background load hits both alike); idle and with both cores loaded by CPU-hog processes.
+   The service runs in this process, RUNNING a circle, against a fake robot in its own process (pty).
+2. SIP bytes in -> command bytes out, measured at the robot end of a pty (the fake robot runs in
+   this process and stamps each SIP it writes; the service runs as a child process), with the
+   tick phase-locked to SIPs (the default) and on a free-running timer, plus the SIP age at tick.
+3. CPU % of one core and RSS of that service process at T = 0.1 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.common import figure, write_results  # noqa: E402
+
+PERIOD = 0.1
+CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25, "phase": -math.pi / 2}
+
+
+def pct(vals: list[float], q: float) -> float:
+    s = sorted(vals)
+    return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
+
+
+def summary_ms(vals: list[float]) -> dict[str, float]:
+    return {"n": len(vals), "p50": pct(vals, 0.5) * 1e3, "p99": pct(vals, 0.99) * 1e3, "max": max(vals) * 1e3}
+
+
+# ------------------------------------------------------------------------------------------ pieces
+async def bare_loop(duration: float, period: float = PERIOD) -> list[float]:
+    """The floor: absolute deadlines and asyncio.sleep, nothing else on the loop."""
+    out = []
+    t0 = time.monotonic() + period
+    k = 0
+    while True:
+        due = t0 + k * period
+        if due > t0 + duration:
+            return out
+        delay = due - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        out.append(time.monotonic() - due)
+        k += 1
+
+
+async def service_block(port: str, duration: float, *, phase_lock: bool = True) -> dict[str, Any]:
+    """Run the real service (RUNNING a circle) for `duration`; return its wake lateness samples."""
+    from p3dx_rt.config import load_config
+    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.sdnotify import SdNotifier
+
+    cfg = load_config(port=port, loop={"period_s": PERIOD, "phase_lock": phase_lock,
+                                       "stats_window": 100_000})
+    svc = RobotService(cfg, notifier=SdNotifier({}))
+    task = asyncio.create_task(svc.run())
+    t_end = time.monotonic() + 10
+    while svc.state.value != "IDLE":
+        if time.monotonic() > t_end or task.done():
+            raise RuntimeError(f"service did not connect: {svc.state}")
+        await asyncio.sleep(0.02)
+    svc.arm()
+    svc.start_trajectory(CIRCLE)
+    n0 = svc.stats.ticks
+    lat: list[float] = []
+    svc.add_listener("telemetry", lambda d: lat.append(d["tick"]["wake_lateness"]))
+    await asyncio.sleep(duration)
+    misses = svc.stats.misses
+    svc.request_shutdown()
+    await asyncio.wait_for(task, 3)
+    return {"lateness": lat, "ticks": svc.stats.ticks - n0, "misses": misses}
+
+
+def start_hogs(n: int) -> list[subprocess.Popen[bytes]]:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def stop_procs(procs: list[subprocess.Popen[bytes]]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def start_fake_robot_pty() -> tuple[subprocess.Popen[bytes], str]:
+    proc = subprocess.Popen([sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--pty", "--seed", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    assert proc.stdout is not None
+    path = proc.stdout.readline().decode().strip()
+    if not path.startswith("/dev/"):
+        stop_procs([proc])
+        raise RuntimeError(f"fake robot did not print a pty path: {path!r}")
+    return proc, path
+
+
+def lateness_comparison(block_s: float, blocks: int, hogs: int) -> dict[str, Any]:
+    robot, path = start_fake_robot_pty()
+    hog_procs = start_hogs(hogs) if hogs else []
+    bare: list[float] = []
+    svc: list[float] = []
+    misses = 0
+    try:
+        time.sleep(0.5)
+        for _ in range(blocks):
+            bare += asyncio.run(bare_loop(block_s))
+            res = asyncio.run(service_block(f"serial://{path}", block_s))
+            svc += res["lateness"]
+            misses += res["misses"]
+    finally:
+        stop_procs(hog_procs)
+        stop_procs([robot])
+    return {"bare": summary_ms(bare), "service": summary_ms(svc), "misses": misses}
+
+
+# ------------------------------------------------------------------------------------------ child
+def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True) -> int:
+    """The service as its own process (for SIP->command latency and CPU/RSS)."""
+
+    async def go() -> dict[str, Any]:
+        from p3dx_rt.config import load_config
+        from p3dx_rt.services.robot_service import RobotService
+        from p3dx_rt.services.sdnotify import SdNotifier
+
+        cfg = load_config(port=port, loop={"period_s": PERIOD, "phase_lock": phase_lock, "stats_window": 100_000,
+                                           "controller_thread": thread})
+        svc = RobotService(cfg, notifier=SdNotifier({}))
+        task = asyncio.create_task(svc.run())
+        while svc.state.value != "IDLE":
+            if task.done():
+                raise RuntimeError("service ended")
+            await asyncio.sleep(0.02)
+        svc.arm()
+        svc.start_trajectory(CIRCLE)
+        print("RUNNING", flush=True)
+        await asyncio.sleep(duration)
+        st = svc.status()
+        svc.request_shutdown()
+        await asyncio.wait_for(task, 3)
+        return {"sip_age": st["loop"]["sip_age"], "total": st["loop"]["total"], "compute": st["loop"]["compute"],
+                "write": st["loop"]["write"], "misses": st["loop"]["misses"],
+                "ticks": st["loop"]["ticks"], "window_timeouts": st["loop"]["window_timeouts"]}
+
+    res = asyncio.run(go())
+    print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+def proc_cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks
+
+
+def proc_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return math.nan
+
+
+async def latency_run(phase_lock: bool, duration: float, thread: bool = True) -> dict[str, Any]:
+    """Fake robot here (stamping SIPs at its pty), service in a child; match commands to SIPs."""
+    from p3dx_rt.arcos.commands import Cmd
+    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+
+    robot = FakeRobot(FakeRobotConfig(seed=1))
+    server = FakeRobotServer(robot)
+    path = await server.serve_pty()
+    sip_times: list[float] = []
+    orig = server.runner.sink
+    assert orig is not None
+
+    def stamped(data: bytes) -> None:
+        orig(data)
+        # a SIP frame: FA FB n 0x32/0x33 ...; stamp after the bytes went to the OS
+        if len(data) > 3 and data[3] in (0x32, 0x33):
+            sip_times.append(time.monotonic())
+
+    server.runner.sink = stamped
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, str(Path(__file__).resolve()), "--child", f"serial://{path}",
+        "--phase-lock", "1" if phase_lock else "0", "--duration", str(duration),
+        "--thread", "1" if thread else "0",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
+    assert proc.stdout is not None
+    line = await asyncio.wait_for(proc.stdout.readline(), 30)
+    if not line.startswith(b"RUNNING"):
+        raise RuntimeError(f"child: {line!r}")
+    t_run = time.monotonic()
+    await asyncio.sleep(1.0)  # settle: phase lock converges, caches warm
+    cpu0, w0 = proc_cpu_s(proc.pid), time.monotonic()
+    await asyncio.sleep(max(1.0, duration - 2.5))
+    cpu1, w1 = proc_cpu_s(proc.pid), time.monotonic()
+    rss = proc_rss_mb(proc.pid)
+    out = b""
+    while True:
+        line = await asyncio.wait_for(proc.stdout.readline(), 30)
+        if not line:
+            break
+        out += line
+    await proc.wait()
+    await server.aclose()
+    result = json.loads(out.split(b"RESULT ", 1)[1])
+    # SIP -> command: for each VEL frame, the last SIP written before it
+    import bisect
+
+    lat = []
+    for t, c in robot.received_commands:
+        # only the steady part: not the start, not the shutdown's VEL 0
+        if c.cmd != Cmd.VEL or t < t_run + 1.0 or t > w1:
+            continue
+        i = bisect.bisect_right(sip_times, t) - 1
+        if i >= 0:
+            lat.append(t - sip_times[i])
+    return {"sip_to_cmd": summary_ms(lat), "sip_age": result["sip_age"], "child": result,
+            "cpu_pct": 100 * (cpu1 - cpu0) / (w1 - w0), "rss_mb": rss}
+
+
+# ------------------------------------------------------------------------------------------ main
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short blocks (a smoke run)")
+    ap.add_argument("--child", metavar="PORT", help=argparse.SUPPRESS)
+    ap.add_argument("--phase-lock", default="1", help=argparse.SUPPRESS)
+    ap.add_argument("--duration", type=float, default=10.0, help=argparse.SUPPRESS)
+    ap.add_argument("--thread", default="1", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child_main(args.child, args.phase_lock == "1", args.duration, args.thread == "1")
+
+    block, blocks, lat_s = (3.0, 1, 6.0) if args.quick else (10.0, 2, 25.0)
+    idle = lateness_comparison(block, blocks, hogs=0)
+    loaded = lateness_comparison(block, blocks, hogs=os.cpu_count() or 2)
+    locked = asyncio.run(latency_run(True, lat_s))
+    timer = asyncio.run(latency_run(False, lat_s))
+    inline = asyncio.run(latency_run(True, lat_s, thread=False))
+
+    figs = []
+    for name, res in (("idle", idle), ("loaded", loaded)):
+        b, s = res["bare"], res["service"]
+        for q in ("p50", "p99", "max"):
+            figs.append(figure(f"wake lateness {q}, bare asyncio floor ({name})", "loop", round(b[q], 3), "ms"))
+            figs.append(figure(f"wake lateness {q}, service loop ({name})", "loop", round(s[q], 3), "ms"))
+        ratio = s["p99"] / b["p99"] if b["p99"] > 0 else math.nan
+        figs.append(figure(f"wake lateness p99 ratio service/bare ({name})", "loop", round(ratio, 2), "x", "<= 1.5"))
+        figs.append(figure(f"deadline misses during lateness runs ({name})", "loop", res["misses"], "count", "== 0"))
+    for name, res in (("phase-locked", locked), ("timer", timer), ("phase-locked, controller inline", inline)):
+        lat = res["sip_to_cmd"]
+        goal = "<= 1" if name == "phase-locked" else None
+        figs.append(figure(f"SIP->command latency p50, pty ({name})", "loop", round(lat["p50"], 3), "ms"))
+        figs.append(figure(f"SIP->command latency p99, pty ({name})", "loop", round(lat["p99"], 3), "ms", goal))
+        figs.append(figure(f"SIP->command latency max, pty ({name})", "loop", round(lat["max"], 3), "ms"))
+        sa = res["sip_age"]
+        figs.append(figure(f"SIP age at tick p50 ({name})", "loop", round(sa["p50"] * 1e3, 3), "ms"))
+        figs.append(figure(f"SIP age at tick p99 ({name})", "loop", round(sa["p99"] * 1e3, 3), "ms"))
+    figs.append(figure("service CPU at T=0.1 s (phase-locked, RUNNING)", "loop", round(locked["cpu_pct"], 2),
+                       "% of a core", "<= 2"))
+    figs.append(figure("service RSS at T=0.1 s", "loop", round(locked["rss_mb"], 1), "MB", "<= 60"))
+    figs.append(figure("service CPU at T=0.1 s (timer, RUNNING)", "loop", round(timer["cpu_pct"], 2), "% of a core"))
+
+    note = ("machine shared with other engineers' test runs while this ran; "
+            f"{'quick smoke run' if args.quick else f'{blocks}x{block:g} s blocks per mode, {lat_s:g} s latency runs'}")
+    path = write_results("loop", figs, {"note": note, "period_s": PERIOD,
+                                        "raw": {"idle": idle, "loaded": loaded,
+                                                "phase_locked": locked,
+                                                "timer": timer,
+                                                "inline": inline}})
+    w = max(len(f["name"]) for f in figs)
+    for f in figs:
+        mark = "" if f["pass"] is None else ("  PASS" if f["pass"] else "  FAIL")
+        goal = f" (goal {f['goal']})" if f["goal"] else ""
+        print(f"{f['name']:<{w}}  {f['value']:>10} {f['unit']}{goal}{mark}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
