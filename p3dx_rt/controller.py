@@ -179,6 +179,19 @@ class ControlOutput:
     def as_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self.__slots__}  # type: ignore[attr-defined]
 
+    def telemetry_groups(self) -> dict[str, dict[str, float]]:
+        """The numbers grouped as the telemetry payload carries them (estimates, sliding, errors, command)."""
+        return {
+            "estimates": {"alpha_hat": self.alpha_hat, "pi_hat": self.pi_hat, "dA_hat": self.dA_hat,
+                          "dP_hat": self.dP_hat},
+            "sliding": {"S_A": self.S_A, "S_P": self.S_P, "St_P": self.St_P, "robust_A": float(self.branch_A == "robust"),
+                        "robust_P": float(self.branch_P == "robust")},
+            "errors": {"e1": self.e1, "e2": self.e2, "heading": self.heading_error, "A": self.A_k,
+                       "vd": self.vd_norm},
+            "command": {"u_A": self.u_A, "u_P": self.u_P, "u_comp": self.u_comp, "u_sm": self.u_sm,
+                        "tau_r": self.tau_r, "tau_l": self.tau_l},
+        }
+
 
 class SlidingModeController:
     """The corrected sliding-mode adaptive controller; one instance per run (call :meth:`reset`)."""

@@ -82,13 +82,7 @@ class SimConfig(BaseModel):
     def mapping_config(self) -> MappingConfig:
         if self.mapping is not None:
             return self.mapping
-        p = self.params
-        return MappingConfig(
-            mode=self.controller.mapping,
-            v_max_m_s=p.trans_vel_max_m_s,
-            omega_max_deg_s=p.rot_vel_max_deg_s,
-            track_m=p.axle_distance_m,
-        )
+        return MappingConfig.from_params(self.params, self.controller.mapping)
 
     def summary(self, x0: Sequence[float] | None = None) -> dict[str, Any]:
         """JSON-friendly description for metrics.json."""

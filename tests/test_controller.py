@@ -364,3 +364,29 @@ def test_compensation_input_is_deadbeat_on_the_nominal_euler_model() -> None:
     x = euler(x, out.u_A, out.u_P, AN, PN)
     out = ctl.step(x, refs[1], refs[2], refs[3])
     assert out.S_A == pytest.approx(0.0, abs=1e-12)
+
+
+@given(
+    x=st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-10, 10), st.floats(-2, 2), st.floats(-2, 2),
+                st.floats(-3, 3)),
+    preset=st.sampled_from(["paper", "tuned", "arcos"]),
+    t=st.floats(0, 100),
+)
+def test_outputs_finite_for_any_reasonable_state(x: tuple[float, ...], preset: str, t: float) -> None:
+    ctl = SlidingModeController(ControllerConfig.preset(preset), P)
+    for k in range(3):
+        out = ctl.step(x, circle_ref(t + k * T), circle_ref(t + (k + 1) * T), circle_ref(t + (k + 2) * T))
+        for name, value in out.as_dict().items():
+            if isinstance(value, float):
+                assert math.isfinite(value), name
+        assert -math.pi < out.A_k <= math.pi and -math.pi < out.heading_error <= math.pi
+        x = euler(x, out.u_A, out.u_P, AN, PN)
+
+
+def test_telemetry_groups() -> None:
+    out = SlidingModeController(cfg(), P).step((0.1, 0.0, 0.2, 0.2, 0.0, 0.0), line_ref(0), line_ref(T), line_ref(2 * T))
+    g = out.telemetry_groups()
+    assert set(g) == {"estimates", "sliding", "errors", "command"}
+    assert g["sliding"]["S_A"] == out.S_A and g["command"]["tau_r"] == out.tau_r
+    assert g["estimates"]["alpha_hat"] == out.alpha_hat and g["errors"]["e1"] == out.e1
+    assert all(isinstance(v, float) for grp in g.values() for v in grp.values())

@@ -130,3 +130,9 @@ def test_mapping_config_validation() -> None:
         MappingConfig(mode="torque")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="T must be"):
         VelocityMapper(MappingConfig(), T=0.0, alpha_n=1.0, pi_n=1.0)
+
+
+def test_mapping_config_from_params() -> None:
+    params = RobotParams(trans_vel_max_m_s=0.8, rot_vel_max_deg_s=120.0, axle_distance_m=0.357)
+    m = MappingConfig.from_params(params, "estimated", accel_m_s2=0.3)
+    assert (m.mode, m.v_max_m_s, m.omega_max_deg_s, m.track_m, m.accel_m_s2) == ("estimated", 0.8, 120.0, 0.357, 0.3)
