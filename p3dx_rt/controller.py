@@ -33,7 +33,6 @@ __all__ = [
 PresetName = Literal["paper", "tuned", "arcos"]
 
 
-
 def state_vector(x: float, y: float, theta: float, v: float, omega: float) -> tuple[float, ...]:
     """The controller's x = (x, y, theta, vx, vy, omega) from a pose and the signed speed along it.
 
@@ -53,8 +52,8 @@ class ControllerConfig(BaseModel):
     mu: float = Field(0.0, gt=-1.0, lt=1.0, description="angular surface S_A = A(k+1) - mu A(k)")
     rho_A: float = Field(0.5, gt=-1.0, lt=1.0, description="angular reaching-law factor (robust branch)")
     rho_P: float = Field(0.5, ge=0.0, lt=1.0, description="linear reaching-law factor (robust branch)")
-    dA_max: float = Field(20.0, gt=0.0, description="bound on |alpha_n - alpha|, 1/(N m s^2)")
-    dP_max: float = Field(0.5, gt=0.0, description="bound on |pi_n - pi|, 1/(N m s^2) m")
+    dA_max: float = Field(20.0, gt=0.0, description="bound on |alpha_n - alpha|, 1/(kg m^2)")
+    dP_max: float = Field(0.5, gt=0.0, description="bound on |pi_n - pi|, 1/(kg m)")
     p0_A: float = Field(10.0, ge=0.0, description="initial RLS covariance for dA; 0 disables the estimator")
     p0_P: float = Field(10.0, ge=0.0, description="initial RLS covariance for dP; 0 disables the estimator")
     lam: float = Field(0.95, gt=0.0, le=1.0, description="RLS forgetting factor")
@@ -146,7 +145,12 @@ Branch = Literal["robust", "estimate"]
 
 @dataclass(frozen=True, slots=True)
 class ControlOutput:
-    """Everything computed at one sample, for the plant/mapping and for telemetry."""
+    """Everything computed at one sample, for the plant/mapping and for telemetry.
+
+    ``A_k``/``A_k1`` are A(k) and A(k+1); ``heading_error`` is wrap(theta - theta_ref(k)) against the
+    reference's own heading; ``v`` the measured signed speed; ``vd_x``, ``vd_y``, ``vd_norm`` describe
+    vd(k) and ``vd1_norm`` is |vd(k+1)|; ``c`` = cos(T x6). Estimates are those after this step's update.
+    """
 
     k: int
     u_A: float
