@@ -169,6 +169,8 @@ async def test_connects_arms_and_tracks_a_circle_over_a_pty(pty_robot) -> None:
         await wait_for(lambda: svc.state is S.READY, timeout=4)
         assert vel_commands(robot)[-1][2] == 0
         assert [s["to"] for s in states][:2] == ["READY", "RUNNING"]
+        # the service's writes (ticks + driver keep-alive) never let the firmware watchdog fire
+        assert robot.watchdog_trips == 0
     finally:
         await r.close()
     assert svc.state is S.DISCONNECTED
@@ -415,3 +417,27 @@ async def test_link_loss_faults_reconnects_and_stays_stopped_until_rearmed() -> 
     finally:
         await r.close()
         await server.aclose()
+
+
+async def test_default_fake_url_runs_in_process() -> None:
+    config = load_config()  # every default: fake://, T = 0.3 s
+    assert config.port == "fake://"
+    r = await start(config)
+    svc = r.svc
+    try:
+        robot = svc.client.transport.robot  # the in-process fake behind fake://
+        svc.arm()
+        svc.teleop(0.2, 0.0, owner="kbd")
+        for _ in range(4):
+            await asyncio.sleep(0.2)
+            svc.teleop(0.2, 0.0, owner="kbd")
+        assert robot.speeds[0] > 0.1
+        assert svc.status()["connection"]["identity"]["name"]
+        svc.stop()
+        await wait_for(lambda: svc.state is S.READY, timeout=4)
+        svc.disarm()
+        assert svc.state is S.IDLE
+        await wait_for(lambda: not robot.motors_enabled, timeout=2)
+        assert robot.watchdog_trips == 0
+    finally:
+        await r.close()
