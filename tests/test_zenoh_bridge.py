@@ -1,0 +1,267 @@
+"""The Zenoh bridge end to end: a real RobotService on an in-process fake robot (`fake://name`),
+the bridge on a peer session listening on 127.0.0.1, and a separate client session commanding it.
+
+Blocking Zenoh calls of the test's client (get) run in threads: the service shares the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import threading
+import time
+from typing import Any
+
+import pytest
+import zenoh
+
+from p3dx_rt.arcos.commands import Cmd
+from p3dx_rt.config import load_config
+from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.safety import ServiceState
+from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.robot_service import RobotService
+from p3dx_rt.services.router import free_port
+from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh_bridge import attach_zenoh
+
+S = ServiceState
+pytestmark = pytest.mark.timeout(60)
+# Through the start pose (0, 0) heading +x: centre (0, 1), R = 1 m, 0.2 m/s.
+CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.2, "phase": -math.pi / 2}
+
+
+async def wait_for(pred, timeout: float = 5.0, step: float = 0.01) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            raise AssertionError("condition not reached in time")
+        await asyncio.sleep(step)
+
+
+class Client:
+    """A commanding client: its own session, owner token, and helpers that never block the loop."""
+
+    def __init__(self, endpoint: str, robot: str, owner: str = "op1") -> None:
+        self.session = zenoh.open(zc.client_config([endpoint]))
+        self.robot, self.owner = robot, owner
+        self.token: Any = None
+        self.samples: dict[str, list[tuple[float, dict]]] = {"telemetry": [], "state": [], "events": [], "odom": []}
+        self.lock = threading.Lock()
+        self.subs = [self.session.declare_subscriber(f"p3dx/{robot}/{k}", self._recv(k)) for k in self.samples]
+
+    def _recv(self, kind: str):
+        def cb(sample: zenoh.Sample) -> None:
+            with self.lock:
+                self.samples[kind].append((time.monotonic(), json.loads(sample.payload.to_bytes())))
+        return cb
+
+    def got(self, kind: str) -> list[dict]:
+        with self.lock:
+            return [d for _, d in self.samples[kind]]
+
+    def declare_owner(self) -> None:
+        self.token = self.session.liveliness().declare_token(f"p3dx/{self.robot}/clients/{self.owner}")
+
+    def _get(self, suffix: str, payload: bytes | None) -> list[tuple[bool, dict]]:
+        out = []
+        for r in self.session.get(f"p3dx/{self.robot}/{suffix}", payload=payload, timeout=3.0):
+            if r.ok is not None:
+                out.append((True, json.loads(r.ok.payload.to_bytes())))
+            else:
+                out.append((False, json.loads(r.err.payload.to_bytes())))
+        return out
+
+    async def query(self, suffix: str, body: dict | bytes | None = None) -> tuple[bool, dict]:
+        payload = json.dumps(body).encode() if isinstance(body, dict) else body
+        replies = await asyncio.to_thread(self._get, suffix, payload)
+        assert len(replies) == 1, replies
+        return replies[0]
+
+    def put(self, suffix: str, body: dict | bytes) -> None:
+        self.session.put(f"p3dx/{self.robot}/{suffix}", json.dumps(body).encode() if isinstance(body, dict) else body)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def cmd(**kw: Any) -> dict:
+    return {"schema_version": 1, **kw}
+
+
+class Rig:
+    def __init__(self, svc: RobotService, robot: fr.FakeRobot, bridge, client: Client, task: asyncio.Task) -> None:
+        self.svc, self.robot, self.bridge, self.client, self.task = svc, robot, bridge, client, task
+
+    def velocity_args(self, since: float = -math.inf) -> list[tuple[int, int | None]]:
+        return [(c.cmd, c.int_arg) for t, c in list(self.robot.received_commands)
+                if t >= since and c.cmd in (Cmd.VEL, Cmd.RVEL, Cmd.VEL2)]
+
+    def names(self) -> list[str]:
+        return [c.name if hasattr(c, "name") else str(c.cmd) for _, c in list(self.robot.received_commands)]
+
+
+@pytest.fixture
+async def rig():
+    name = f"zb{free_port()}"
+    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=3)))
+    fr.register(name, server)
+    config = load_config(port=f"fake://{name}", robot_id=name, loop={"period_s": 0.1})
+    svc = RobotService(config, notifier=SdNotifier({}))
+    task = asyncio.create_task(svc.run())
+    await wait_for(lambda: svc.state is S.IDLE, timeout=8)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    bridge = attach_zenoh(svc, zc.service_config([ep]), name)
+    client = Client(ep, name)
+    await asyncio.sleep(0.3)
+    yield Rig(svc, server.robot, bridge, client, task)
+    client.close()
+    await bridge.aclose()
+    svc.request_shutdown()
+    await asyncio.wait_for(task, timeout=5)
+    fr.unregister(name)
+    await server.aclose()
+
+
+async def test_circle_end_to_end_telemetry_rate_and_tracking(rig):
+    c = rig.client
+    c.declare_owner()
+    ok, res = await c.query("cmd/arm", cmd(owner="op1"))
+    assert ok and res["state"] == "READY"
+    ok, res = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
+    assert ok, res
+    assert res["state"] == "RUNNING" and res["result"]["trajectory"] == "circle"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 3.0:
+        await asyncio.to_thread(c.put, "cmd/heartbeat", cmd(owner="op1"))
+        await asyncio.sleep(0.2)
+    tel = [(t, d) for t, d in c.samples["telemetry"] if d["state"] == "RUNNING"]
+    window = [t for t, _ in tel if t0 + 1.0 <= t <= t0 + 3.0]
+    rate = (len(window) - 1) / (window[-1] - window[0])
+    assert 7.0 <= rate <= 13.0, rate  # T = 0.1 s
+    last = tel[-1][1]
+    assert last["schema_version"] == 1 and last["robot_id"] == rig.svc.config.robot_id
+    assert last["reference"] is not None and last["position_error_m"] < 0.1
+    x, y, _ = rig.robot.true_pose
+    assert math.hypot(x, y) > 0.3  # it really moved along the circle
+    assert abs(math.hypot(x, y - 1.0) - 1.0) < 0.1
+    assert c.got("odom") and c.got("odom")[-1]["pose"]["x"] == pytest.approx(x, abs=0.1)
+    assert c.got("state")[-1]["state"] == "RUNNING" and c.got("state")[-1]["previous"] == "READY"
+    ok, res = await c.query("cmd/stop", cmd(owner="op1"))
+    assert ok
+    await wait_for(lambda: rig.svc.state in (S.STOPPING, S.READY))
+    ok, st = await c.query("status")
+    assert ok and st["state"] in ("STOPPING", "READY") and "op1" in st["owners"]
+    assert st["service"]["loop"]["period_s"] == 0.1 and st["bridge"]["commands_ok"] >= 3
+
+
+BAD = [
+    ("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE, extra=1), "extra: unknown field"),
+    ("cmd/trajectory", cmd(owner="op1", trajectory={"type": "spiral"}), "trajectory"),
+    ("cmd/trajectory", cmd(owner="op1", trajectory={**CIRCLE, "radius": -2}), "radius"),
+    ("cmd/trajectory", {"owner": "op1", "trajectory": CIRCLE}, "schema_version is required"),
+    ("cmd/trajectory", {"schema_version": 2, "owner": "op1", "trajectory": CIRCLE}, "unsupported schema_version"),
+    ("cmd/trajectory", cmd(trajectory=CIRCLE), "needs an owner"),
+    ("cmd/trajectory", cmd(owner="ghost", trajectory=CIRCLE), "no liveliness token"),
+    ("cmd/teleop", b'{"schema_version": 1, "owner": "op1", "v_m_s": NaN, "omega_rad_s": 0}', "finite"),
+    ("cmd/teleop", cmd(owner="op1", v_m_s=9.0, omega_rad_s=0.0), "v_m_s"),
+    ("cmd/teleop", b"x" * 5000, "too large"),
+    ("cmd/arm", b"not json", "Invalid JSON"),
+    ("cmd/fly", cmd(), "unknown command"),
+]
+
+
+async def test_invalid_commands_get_reply_err_and_change_nothing(rig):
+    c = rig.client
+    c.declare_owner()
+    ok, _ = await c.query("cmd/arm", cmd())
+    assert ok and rig.svc.state is S.READY
+    before = time.monotonic()
+    for suffix, body, needle in BAD:
+        ok, err = await c.query(suffix, body)
+        assert not ok, (suffix, body)
+        assert err["ok"] is False and needle in err["reason"], (needle, err)
+        assert rig.svc.state is S.READY
+    # the service's own refusals come back the same way
+    ok, err = await c.query("cmd/reset", cmd())
+    assert not ok and "nothing to reset" in err["reason"]
+    # and fire-and-forget puts with bad payloads are refused on `events`
+    c.put("cmd/teleop", cmd(owner="op1", v_m_s=0.5, omega_rad_s=0.0, bogus=True))
+    await wait_for(lambda: any(e["kind"] == "rejected" and "bogus" in e["message"] for e in c.got("events")))
+    await asyncio.sleep(0.2)
+    assert rig.svc.state is S.READY
+    assert all(arg in (0, None) for _, arg in rig.velocity_args(since=rig.robot.clock() - (time.monotonic() - before)))
+
+
+async def test_estop_by_put_and_by_query_and_reset_rules(rig):
+    c = rig.client
+    c.declare_owner()
+    await c.query("cmd/arm", cmd())
+    ok, _ = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
+    assert ok
+    await asyncio.sleep(0.5)
+    c.put("cmd/estop", b"\x00garbage, not even JSON")  # any put engages it
+    await wait_for(lambda: rig.svc.state is S.ESTOP, timeout=1.0)
+    assert "E_STOP" in rig.names()
+    # while latched: no arm, no start
+    ok, err = await c.query("cmd/arm", cmd())
+    assert not ok and "e-stop latched" in err["reason"]
+    ok, err = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
+    assert not ok and rig.svc.state is S.ESTOP
+    # reset only at rest; then IDLE, never the old trajectory
+    await wait_for(lambda: rig.svc.safety.at_rest(), timeout=5)
+    ok, res = await c.query("cmd/reset", cmd())
+    assert ok and res["state"] == "IDLE"
+    await asyncio.sleep(0.3)
+    assert rig.svc.state is S.IDLE and rig.svc.status()["trajectory"] is None
+    # e-stop by query: answered, latched again
+    ok, res = await c.query("cmd/estop", cmd(source="test"))
+    assert ok and res["state"] == "ESTOP" and res["result"]["latched"] is True
+    assert rig.svc.safety.estop_source == "zenoh query (test)"
+    await wait_for(lambda: any(e["kind"] == "estop" for e in c.got("events")))
+
+
+async def test_owner_token_lost_stops_the_robot(rig):
+    c = rig.client
+    c.declare_owner()
+    await c.query("cmd/arm", cmd())
+    ok, _ = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
+    assert ok and rig.svc.state is S.RUNNING
+    await asyncio.sleep(0.3)
+    t_drop = time.monotonic()
+    await asyncio.to_thread(c.token.undeclare)
+    await wait_for(lambda: rig.svc.state is not S.RUNNING, timeout=1.0)
+    assert time.monotonic() - t_drop < 0.5
+    assert rig.svc.safety.stop_latch is not None and "owner" in rig.svc.safety.stop_latch
+    last = rig.velocity_args()[-2:]
+    assert all(arg == 0 for _, arg in last), last
+    await wait_for(lambda: any(e["kind"] == "owner_lost" for e in c.got("events")))
+
+
+async def test_teleop_stream_by_puts_then_silence_stops(rig):
+    c = rig.client
+    c.declare_owner()
+    await c.query("cmd/arm", cmd())
+    for i in range(5):
+        c.put("cmd/teleop", cmd(owner="op1", v_m_s=0.2, omega_rad_s=0.0, seq=i))
+        await asyncio.sleep(0.1)
+    assert rig.svc.state is S.RUNNING
+    assert any(c_ == Cmd.VEL and arg and arg > 0 for c_, arg in rig.velocity_args())
+    # the stream goes silent: the service's setpoint timeout (0.5 s) stops it
+    await wait_for(lambda: rig.svc.state is not S.RUNNING, timeout=1.5)
+    await wait_for(lambda: rig.velocity_args()[-1][1] == 0, timeout=1.0)
+
+
+async def test_bridge_close_withdraws_the_alive_token(rig):
+    c = rig.client
+    alive = await asyncio.to_thread(
+        lambda: [str(r.ok.key_expr) for r in c.session.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok])
+    assert alive == [f"p3dx/{rig.svc.config.robot_id}/alive"]
+    gone = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    sub = c.session.liveliness().declare_subscriber(
+        "p3dx/*/alive", lambda s: s.kind == zenoh.SampleKind.DELETE and loop.call_soon_threadsafe(gone.set))
+    await rig.bridge.aclose()
+    await asyncio.wait_for(gone.wait(), timeout=2.0)
+    sub.undeclare()
