@@ -19,8 +19,8 @@ from p3dx_rt.arcos.units import (
     sip_to_state,
     units_for_subclass,
     unwrap_delta15,
-    wrap_angle,
 )
+from p3dx_rt.model import wrap_angle
 from p3dx_rt.state import RobotState
 
 SH = units_for_subclass("p3dx-sh")
@@ -140,13 +140,6 @@ def test_heading_round_trip(rad: float) -> None:
     back = SH.heading_to_rad(SH.rad_to_heading(rad))
     assert abs(wrap_angle(back - rad)) <= ANGLE_CONV / 2 + 1e-9
     assert -math.pi < back <= math.pi
-
-
-def test_wrap_angle() -> None:
-    assert wrap_angle(math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert wrap_angle(0.0) == 0.0
 
 
 def test_robot_state_is_frozen_and_slotted() -> None:

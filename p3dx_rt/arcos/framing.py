@@ -250,8 +250,3 @@ class StreamParser:
         elif pos < end_buf:
             held += buf[pos:]
         return out
-
-
-def iter_frames(data: bytes, known_types: Iterable[int] | None = None) -> list[Frame]:
-    """Parse a complete byte string in one go (tests, tools)."""
-    return StreamParser(known_types).feed(data)

@@ -10,25 +10,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from ..model import wrap_angle
 from ..state import RobotState
 from .packets import Sip
 
 #: Exact angle unit: 4096 units per turn (ARIA's 0.001534 rounds this).
 ANGLE_CONV = 2 * math.pi / 4096
-_TWO_PI = 2 * math.pi
 #: ARIA's threshold for a wrapped 15-bit position difference.
 WRAP_THRESHOLD = 0x1000
 POS_MODULUS = 0x8000
-
-
-def wrap_angle(a: float) -> float:
-    """Normalise to (-pi, pi]."""
-    a = math.fmod(a, _TWO_PI)
-    if a <= -math.pi:
-        a += _TWO_PI
-    elif a > math.pi:
-        a -= _TWO_PI
-    return a
 
 
 @dataclass(frozen=True, slots=True)
