@@ -26,7 +26,6 @@ __all__ = [
     "SlidingModeController",
     "PresetName",
     "PRESETS",
-    "wrap_angle",
     "state_vector",
 ]
 
@@ -62,7 +61,7 @@ class ControllerConfig(BaseModel):
         0.05, gt=0.0, lt=1.0, description="alpha^, pi^ are kept >= this fraction of their nominal value"
     )
     kappa: float = Field(1.5, gt=0.0, description="heading-gain factor: 1 = Euler model, 1.5 = ZOH torques")
-    vd_max: float | None = Field(None, ge=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
+    vd_max: float | None = Field(None, gt=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
     estimate_only: bool = Field(False, description="diagnostic: never take the robust branches")
     mapping: Literal["nominal", "estimated"] = Field(
         "nominal", description="velocity-command mapping (ARCOS plant) through nominal or estimated alpha, pi"

@@ -22,6 +22,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from p3dx_rt.arcos.commands import vel2_counts
 from p3dx_rt.controller import ControlOutput
 from p3dx_rt.params import RobotParams
 
@@ -148,12 +149,13 @@ def quantise_velocity(v_m_s: float, omega_rad_s: float) -> VelocityCommand:
 
 
 def split_wheels(v_m_s: float, omega_rad_s: float, track_m: float, divisor_mm_s: int = 20) -> WheelCommand:
-    """Left/right wheel speeds ``v -/+ omega*track/2``, rounded to VEL2 counts, clamped to +-127."""
+    """Left/right wheel speeds ``v -/+ omega*track/2`` in whole VEL2 counts.
+
+    Rounded and clamped by the codec's own ``vel2_counts`` (-128..127), so the command is exactly
+    what ``commands.vel2`` will put on the wire.
+    """
     half = 0.5 * omega_rad_s * track_m
-    left = _round_half_away((v_m_s - half) * 1000.0 / divisor_mm_s)
-    right = _round_half_away((v_m_s + half) * 1000.0 / divisor_mm_s)
-    left = max(-127, min(127, left))
-    right = max(-127, min(127, right))
+    left, right = vel2_counts((v_m_s - half) * 1000.0, (v_m_s + half) * 1000.0, divisor_mm_s)
     return WheelCommand(left * divisor_mm_s, right * divisor_mm_s, divisor_mm_s)
 
 

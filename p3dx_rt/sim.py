@@ -222,7 +222,7 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
         mapper = None
         quantise = False
     elif cfg.plant == "euler":
-        plant = _EulerPlant(p, sched, x0, T)
+        plant = _EulerPlant(p, sched, x0)
         mapper = None
         quantise = False
     else:
@@ -342,7 +342,7 @@ def _odometry_state(plant: ServoPlant) -> tuple[float, ...]:
 class _EulerPlant:
     """Model (4) as a plant: the model the paper's controller was designed on (diagnostic)."""
 
-    def __init__(self, params: RobotParams, mass: MassSchedule, x0: Sequence[float], T: float) -> None:
+    def __init__(self, params: RobotParams, mass: MassSchedule, x0: Sequence[float]) -> None:
         self.params = params
         self.mass = mass
         self._x = tuple(float(v) for v in x0)

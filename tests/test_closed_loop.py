@@ -137,15 +137,19 @@ def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
     assert "RMS position error" in proc.stdout
 
 
-def test_cli_diverged_run_exits_zero_and_says_so(tmp_path: Path) -> None:
+def test_cli_diverged_run_exits_zero_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from p3dx_rt.services.cli import main
 
     out = tmp_path / "paper"
-    rc = main(["simulate", "--preset", "paper", "--duration", "30", "--out", str(out), "--quiet"])
+    rc = main(["simulate", "--preset", "paper", "--duration", "30", "--out", str(out), "--dpi", "40"])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["diverged"] is True and m["diverged_at_s"] is not None
-    assert (out / "path.png").exists()
+    assert f"DIVERGED at t = {m['diverged_at_s']:.2f} s" in capsys.readouterr().out
+    for name in ("path.png", "errors.png", "estimates.png", "inputs.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    # the series (and so the plots) stop at the divergence
+    assert m["samples"] == round(m["diverged_at_s"] / 0.3)
 
 
 @pytest.mark.parametrize(

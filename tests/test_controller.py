@@ -7,29 +7,20 @@ corrected equations hold *exactly*, which is what these tests check.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from p3dx_rt.controller import ControllerConfig, ControlOutput, SlidingModeController, state_vector, wrap_angle
+from p3dx_rt.controller import ControllerConfig, ControlOutput, SlidingModeController, state_vector
+from p3dx_rt.model import wrap_angle
 from p3dx_rt.params import RobotParams
+from p3dx_rt.trajectories import RefSample as Ref
 
 P = RobotParams()
 AN, PN = P.alpha, P.pi
 T = 0.3
-
-
-class Ref(NamedTuple):
-    x: float
-    y: float
-    theta: float
-    vx: float
-    vy: float
-    omega: float
-
 
 def line_ref(t: float, speed: float = 0.2, heading: float = 0.0) -> Ref:
     c, s = math.cos(heading), math.sin(heading)
@@ -80,6 +71,7 @@ def cfg(**kw: float | None) -> ControllerConfig:
         ("T", 2.0),
         ("kappa", 0.0),
         ("vd_max", -0.1),
+        ("vd_max", 0.0),  # would leave no desired heading (atan2(0, 0))
         ("p0_A", -1.0),
     ],
 )
@@ -322,13 +314,6 @@ def test_state_vector_from_pose_and_speed() -> None:
     assert x == pytest.approx((1.0, 2.0, math.pi / 2, 0.0, 0.3, 0.1), abs=1e-15)
     out = SlidingModeController(cfg(), P).step(x, circle_ref(0), circle_ref(T), circle_ref(2 * T))
     assert out.v == pytest.approx(0.3)
-
-
-def test_wrap_angle() -> None:
-    assert wrap_angle(math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
 
 
 def test_first_rls_updates_by_hand() -> None:

@@ -44,7 +44,7 @@ def test_nominal_mapping_predicts_next_velocity() -> None:
     out = _out(u_A=0.01, u_P=0.5)
     v, w = m.setpoint(0.2, 0.1, out)
     assert v == pytest.approx(0.2 + T * P.pi * 0.5)  # 0.2 + 0.3*1.212*0.5 = 0.3818
-    assert w == pytest.approx(0.1 + T * P.alpha * 0.01)  # 0.1 + 0.3*48.48*0.01 = 0.2455
+    assert w == pytest.approx(0.1 + T * P.alpha * 0.01)  # 0.1 + 0.3*48.56*0.01 = 0.2457
     cmd = m.velocity(0.2, 0.1, out)
     assert cmd == VelocityCommand(round(1000 * v), round(math.degrees(w)))
     assert isinstance(cmd.v_mm_s, int) and isinstance(cmd.omega_deg_s, int)
@@ -107,7 +107,7 @@ def test_vel2_split_and_quantisation() -> None:
     assert (w.left_counts, w.right_counts) == (8, 13)
     assert split_wheels(-0.2, 0.0, 0.5) == WheelCommand(-200, -200, 20)
     assert split_wheels(5.0, 0.0, 0.5) == WheelCommand(2540, 2540, 20)  # clamped to +127 counts
-    assert split_wheels(-5.0, 0.0, 0.5).left_counts == -127
+    assert split_wheels(-5.0, 0.0, 0.5).left_counts == -128  # the VEL2 encoder's range
     v, om = commanded_speeds(w, 0.5)
     assert v == pytest.approx(0.21) and om == pytest.approx(0.2)
     m = mapper(track_m=0.357)
