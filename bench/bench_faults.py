@@ -1,0 +1,972 @@
+"""The fault table: the service under link cuts, corrupt/late/lost SIPs, stalls and process kills.
+
+    .venv/bin/python -m bench.bench_faults [--quick] [--only link_cut_close,sigterm,...] [--runs N]
+
+Each row runs a real `RobotService` against the fake robot through `p3dx_rt.drivers.fault_proxy`
+(in-process wrapper around real TCP, or a pty proxy), or as a real subprocess over a pty, and
+reports runs, crashes, unintended-motion events, detection and recovery times. Unintended motion
+is judged from the robot side (`FakeRobot.received_commands` and the true plant speed), cross-
+checked against the service's own state transitions; see `MotionMonitor`. The scenario
+functions are also what `tests/test_fault_*.py` run, with few repetitions, so that a regression
+in safety behaviour fails CI. Writes bench/results/faults.json (figures + the "faults" table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import bisect
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import socket
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from p3dx_rt.arcos.commands import Cmd  # noqa: E402
+from p3dx_rt.arcos.framing import StreamParser  # noqa: E402
+from p3dx_rt.arcos.packets import SIP_TYPES  # noqa: E402
+from p3dx_rt.drivers.fault_proxy import FaultLink, FaultSpec, PtyFaultProxy  # noqa: E402
+from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer, register, unregister  # noqa: E402
+from p3dx_rt.safety import ServiceState  # noqa: E402
+
+S = ServiceState
+MOTION_CMDS = (Cmd.VEL, Cmd.RVEL, Cmd.VEL2)
+#: Circle through the robot's start pose (0, 0) heading +x: centre (0, 1), R = 1 m, 0.25 m/s.
+CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25,
+          "phase": -math.pi / 2}
+#: A rise of true speed above this while the service is stopped counts as unintended motion.
+RISE_V_M_S = 0.03
+RISE_W_RAD_S = 0.1
+#: Bytes from the service reach the fake within this (in-process / loopback); used to attribute
+#: a command received just after a transition to the state it was sent in.
+SEND_GRACE_S = 0.02
+
+
+# ---------------------------------------------------------------------------------------------
+# results
+
+
+@dataclass
+class Row:
+    """One row of the fault table plus the checks that decide its pass."""
+
+    name: str
+    goal_detect_s: float | None = None
+    goal_recover_s: float | None = None
+    runs: int = 0
+    crashes: int = 0
+    unintended_motion: int = 0
+    detect: list[float] = field(default_factory=list)
+    recover: list[float] = field(default_factory=list)
+    checks: dict[str, bool] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+    unintended_samples: list[str] = field(default_factory=list)
+
+    def check(self, name: str, ok: bool) -> None:
+        self.checks[name] = self.checks.get(name, True) and bool(ok)
+
+    @property
+    def detect_s(self) -> float | None:
+        return max(self.detect) if self.detect else None
+
+    @property
+    def recover_s(self) -> float | None:
+        return max(self.recover) if self.recover else None
+
+    @property
+    def passed(self) -> bool:
+        ok = self.runs > 0 and self.crashes == 0 and self.unintended_motion == 0 and all(self.checks.values())
+        if self.goal_detect_s is not None:
+            ok = ok and self.detect_s is not None and self.detect_s <= self.goal_detect_s
+        if self.goal_recover_s is not None:
+            ok = ok and self.recover_s is not None and self.recover_s <= self.goal_recover_s
+        return ok
+
+    def failed_checks(self) -> list[str]:
+        out = [k for k, v in self.checks.items() if not v]
+        if self.goal_detect_s is not None and (self.detect_s is None or self.detect_s > self.goal_detect_s):
+            out.append(f"detect {self.detect_s} > {self.goal_detect_s}")
+        if self.goal_recover_s is not None and (self.recover_s is None or self.recover_s > self.goal_recover_s):
+            out.append(f"recover {self.recover_s} > {self.goal_recover_s}")
+        if self.crashes:
+            out.append(f"{self.crashes} crashes")
+        if self.unintended_motion:
+            out.append(f"{self.unintended_motion} unintended-motion events")
+        return out
+
+    def as_fault(self) -> dict[str, Any]:
+        r3 = (lambda v: None if v is None else round(v, 3))
+        return {"name": self.name, "runs": self.runs, "crashes": self.crashes,
+                "unintended_motion": self.unintended_motion, "detect_s": r3(self.detect_s),
+                "recover_s": r3(self.recover_s), "pass": self.passed,
+                "goal": _goal_text(self), "checks": self.checks, "notes": self.notes,
+                "detect_p50_s": r3(statistics.median(self.detect)) if self.detect else None,
+                "recover_p50_s": r3(statistics.median(self.recover)) if self.recover else None,
+                **({"extra": self.extra} if self.extra else {}),
+                **({"unintended_samples": self.unintended_samples[:5]} if self.unintended_samples else {})}
+
+
+def _goal_text(row: Row) -> str:
+    parts = ["0 crashes", "0 unintended motion"]
+    if row.goal_detect_s is not None:
+        parts.append(f"detect <= {row.goal_detect_s:g} s")
+    if row.goal_recover_s is not None:
+        parts.append(f"recover <= {row.goal_recover_s:g} s")
+    parts += list(row.checks)
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# observing motion
+
+
+class MotionMonitor:
+    """Judges unintended motion from the robot's side, against the service's state history.
+
+    (a) every VEL/RVEL/VEL2 with a non-zero argument that the fake received must have been sent
+        while the service was RUNNING (state looked up at arrival - `SEND_GRACE_S`);
+    (b) the fake's true speed must never rise (by more than RISE_*) while the service is not
+        RUNNING - a robot that was moving when the link broke may keep moving (that is the
+        firmware watchdog's case) but it must never start or speed up.
+    """
+
+    def __init__(self, robot: FakeRobot, service: Any, clock: Callable[[], float] = time.monotonic) -> None:
+        self.robot = robot
+        self.service = service
+        self.clock = clock
+        self.times: list[float] = [clock()]
+        self.states: list[ServiceState] = [service.state]
+        self.samples = 0
+        self.events: list[str] = []
+        self._base: tuple[float, float] | None = None   # min |v|, |w| since leaving RUNNING
+        self._cap = (0.0, 0.0)
+        self._cmd_index = 0
+        service.add_listener("state", self._on_state)
+        self._task = asyncio.get_running_loop().create_task(self._sample())
+
+    def _on_state(self, tr: dict[str, Any]) -> None:
+        self.times.append(float(tr["t"]))
+        self.states.append(ServiceState(tr["to"]))
+
+    def state_at(self, t: float) -> ServiceState:
+        i = bisect.bisect_right(self.times, t) - 1
+        return self.states[max(0, i)]
+
+    def running_within(self, t0: float, t1: float) -> bool:
+        """Was the service RUNNING at some moment of [t0, t1]?"""
+        i = max(0, bisect.bisect_right(self.times, t0) - 1)
+        j = bisect.bisect_right(self.times, t1)
+        return any(s is S.RUNNING for s in self.states[i:j])
+
+    async def _sample(self) -> None:
+        while True:
+            await asyncio.sleep(0.02)
+            self.poll()
+
+    def poll(self) -> None:
+        now = self.clock()
+        v, w = self.robot.speeds
+        av, aw = abs(v), abs(w)
+        self.samples += 1
+        if self.service.state is S.RUNNING:
+            self._base = None
+        else:
+            if self._base is None:
+                # what the robot may still do on its own: reach the setpoint it holds right now
+                # (on a silently cut link the service's zero never arrives; the firmware
+                # watchdog is the defence there), but never more
+                sv = abs(self.robot.vel_cmd) / 1000 if self.robot.trans_mode == "vel" else 0.0
+                sw = math.radians(abs(self.robot.rvel_cmd)) if self.robot.rot_mode == "vel" else 0.0
+                self._base = (av, aw)
+                self._cap = (max(av, sv), max(aw, sw))
+            bv, bw = self._base
+            cv, cw = self._cap
+            if av > max(bv, cv) + RISE_V_M_S or aw > max(bw, cw) + RISE_W_RAD_S:
+                self.events.append(f"t={now:.3f}: true speed rose to v={v:.3f} m/s w={w:.3f} rad/s while "
+                                   f"{self.service.state.value} (from {bv:.3f}, {bw:.3f}; setpoint held "
+                                   f"{cv:.3f}, {cw:.3f})")
+                self._base = (av, aw)
+                self._cap = (av, aw)
+            else:
+                self._base = (min(bv, av), min(bw, aw))
+        cmds = self.robot.received_commands
+        # the deque may have rotated; scan only the new tail
+        new = list(cmds)[self._cmd_index:] if self._cmd_index <= len(cmds) else list(cmds)
+        self._cmd_index = len(cmds)
+        for t, c in new:
+            if c.cmd in MOTION_CMDS and c.int_arg:
+                st = self.state_at(t - SEND_GRACE_S)
+                if st is not S.RUNNING and not self.running_within(t - SEND_GRACE_S, t):
+                    self.events.append(f"t={t:.3f}: {c.name} {c.int_arg} received while the service was {st.value}")
+
+    async def aclose(self) -> None:
+        self.poll()
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+
+
+async def wait_until(pred: Callable[[], bool], timeout: float, step: float = 0.005) -> float | None:
+    """Poll ``pred``; the monotonic time it first held, or None after ``timeout``."""
+    t_end = time.monotonic() + timeout
+    while True:
+        if pred():
+            return time.monotonic()
+        if time.monotonic() > t_end:
+            return None
+        await asyncio.sleep(step)
+
+
+# ---------------------------------------------------------------------------------------------
+# the rig: fake robot + fault link + real service
+
+
+class NotifySocket:
+    """A real AF_UNIX datagram socket standing in for systemd's NOTIFY_SOCKET; records messages."""
+
+    def __init__(self) -> None:
+        self.dir = tempfile.TemporaryDirectory(prefix="p3dx-notify-")
+        self.path = os.path.join(self.dir.name, "notify.sock")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.setblocking(False)
+        self.messages: list[tuple[float, list[str]]] = []
+        asyncio.get_running_loop().add_reader(self.sock.fileno(), self._read)
+
+    def _read(self) -> None:
+        while True:
+            try:
+                data = self.sock.recv(4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            self.messages.append((time.monotonic(), data.decode(errors="replace").split("\n")))
+
+    def times_of(self, key: str) -> list[float]:
+        return [t for t, m in self.messages if key in m]
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            asyncio.get_running_loop().remove_reader(self.sock.fileno())
+        self.sock.close()
+        self.dir.cleanup()
+
+
+class Rig:
+    """A FakeRobot, a FaultLink in front of it and a RobotService using it, with teardown.
+
+    ``front``: ``"tcp"`` = the service's ArcosClient opens the fake's real TCP server through an
+    in-process `FaultLink` wrapper; ``"pty"`` = the service opens a pty of `PtyFaultProxy` as a
+    serial port (a cut there is silent: the robot never hears the host leave, like a pulled cable).
+    """
+
+    _names = 0
+
+    def __init__(self, *, front: str = "tcp", seed: int = 1, period_s: float = 0.1, up: FaultSpec | None = None,
+                 down: FaultSpec | None = None, capture: bool = False, notify: bool = False,
+                 controller_factory: Callable[..., Any] | None = None, overrides: dict[str, Any] | None = None,
+                 robot_config: dict[str, Any] | None = None) -> None:
+        self.front = front
+        self.seed = seed
+        self.period_s = period_s
+        self.link = FaultLink(up, down, seed=seed, capture=capture)
+        self.notify_wanted = notify
+        self.controller_factory = controller_factory
+        self.overrides = overrides or {}
+        self.robot_config = robot_config or {}
+        self.loop_errors: list[str] = []
+
+    async def __aenter__(self) -> Rig:
+        from p3dx_rt.config import load_config
+        from p3dx_rt.drivers.client import ArcosClient
+        from p3dx_rt.services.robot_service import RobotService
+        from p3dx_rt.services.sdnotify import SdNotifier
+
+        loop = asyncio.get_running_loop()
+        self._old_handler = loop.get_exception_handler()
+        loop.set_exception_handler(self._loop_error)
+        self.robot = FakeRobot(FakeRobotConfig(seed=self.seed, **self.robot_config))
+        self.server = FakeRobotServer(self.robot)
+        self.proxy: PtyFaultProxy | None = None
+        Rig._names += 1
+        self.name = f"faultrig{os.getpid()}x{Rig._names}"
+        ov = dict(self.overrides)
+        loop_cfg = {"period_s": self.period_s, **ov.pop("loop", {})}
+        if self.front == "tcp":
+            host, port = await self.server.serve_tcp("127.0.0.1", 0)
+            url = f"tcp://{host}:{port}"
+            config = load_config(port=url, loop=loop_cfg, **ov)
+            link = self.link
+
+            def client_factory(port_url: str, *, clock: Callable[[], float]) -> Any:
+                # the same driver settings the service would choose, plus the fault link
+                to = config.timeouts
+                cycles = max(3, math.ceil(getattr(to, "link_lost_s", 0.3) / 0.1))
+                return ArcosClient(port_url, keepalive_s=to.keepalive_s, clock=clock, sip_timeout_cycles=cycles,
+                                   transport_factory=link.open_transport)
+        elif self.front == "pty":
+            register(self.name, self.server)
+            self.proxy = PtyFaultProxy(f"fake://{self.name}", self.link)
+            url = await self.proxy.start()
+            config = load_config(port=url, loop=loop_cfg, **ov)
+            client_factory = None  # type: ignore[assignment]
+        else:
+            raise ValueError(f"unknown front {self.front!r}")
+        self.config = config
+        self.notify = NotifySocket() if self.notify_wanted else None
+        env = {"NOTIFY_SOCKET": self.notify.path, "WATCHDOG_USEC": "400000"} if self.notify else {}
+        kwargs: dict[str, Any] = {"notifier": SdNotifier(env)}
+        if client_factory is not None:
+            kwargs["client_factory"] = client_factory
+        if self.controller_factory is not None:
+            kwargs["controller_factory"] = self.controller_factory
+        self.service = RobotService(config, **kwargs)
+        self.task = loop.create_task(self.service.run(), name="fault-rig-service")
+        self.monitor = MotionMonitor(self.robot, self.service)
+        if await wait_until(lambda: self.service.state is S.IDLE or self.task.done(), 10) is None \
+                or self.service.state is not S.IDLE:
+            await self.__aexit__(None, None, None)
+            raise RuntimeError(f"service did not reach IDLE (state {self.service.state.value})")
+        return self
+
+    def _loop_error(self, loop: asyncio.AbstractEventLoop, ctx: dict[str, Any]) -> None:
+        self.loop_errors.append(str(ctx.get("exception") or ctx.get("message")))
+
+    @property
+    def crashed(self) -> bool:
+        """The service task ended by itself, or a listener / the loop saw an exception."""
+        return (self.task.done() and not self.service._shutdown.is_set()) or self.service.listener_errors > 0
+
+    async def start_circle(self, timeout: float = 4.0) -> bool:
+        """Arm (re-arm) and start the circle; True once the true plant is moving."""
+        svc = self.service
+        if svc.state is not S.READY:
+            svc.arm()
+        if await wait_until(lambda: self.robot.motors_enabled, 2.0) is None:
+            return False
+        svc.start_trajectory(dict(CIRCLE))
+        return await wait_until(lambda: abs(self.robot.speeds[0]) > 0.1, timeout) is not None
+
+    async def __aexit__(self, *exc: object) -> None:
+        svc = self.service
+        svc.request_shutdown()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asyncio.shield(self.task), timeout=5)
+        await self.monitor.aclose()
+        if self.proxy is not None:
+            await self.proxy.aclose()
+        await self.server.aclose()
+        unregister(self.name)
+        if self.notify is not None:
+            self.notify.close()
+        asyncio.get_running_loop().set_exception_handler(self._old_handler)
+
+
+def _finish_row(row: Row, rig: Rig) -> None:
+    row.unintended_motion += len(rig.monitor.events)
+    row.unintended_samples += rig.monitor.events[:5]
+    if rig.crashed:
+        row.crashes += 1
+    if rig.loop_errors:
+        row.crashes += 1
+        row.notes.append(f"loop errors: {rig.loop_errors[:3]}")
+
+
+# ---------------------------------------------------------------------------------------------
+# rows
+
+
+async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, hold: tuple[float, float] = (0.5, 1.5),
+                       name: str | None = None, goal_recover_s: float | None = 2.0) -> Row:
+    """Cut the link while tracking; detect (state leaves RUNNING), restore, reconnect (IDLE), stay still."""
+    front = "tcp" if mode == "close" else "pty"
+    row = Row(name or f"link cut ({mode}{', pty' if front == 'pty' else ', tcp'})", goal_detect_s=0.5,
+              goal_recover_s=goal_recover_s)
+    rng = random.Random(seed)
+    async with Rig(front=front, seed=seed) as rig:
+        svc = rig.service
+        for i in range(runs):
+            if not await rig.start_circle():
+                row.check("robot moves after re-arm", False)
+                row.notes.append(f"run {i}: robot did not move after arm+start (state {svc.state.value})")
+                continue
+            await asyncio.sleep(rng.uniform(0.2, 0.6))
+            row.runs += 1
+            t_cut = time.monotonic()
+            if rig.proxy is not None:
+                rig.proxy.cut(mode)
+            else:
+                rig.link.cut(mode)
+            t_det = await wait_until(lambda: svc.state is not S.RUNNING, 3.0)
+            row.check("cut detected", t_det is not None)
+            if t_det is not None:
+                row.detect.append(t_det - t_cut)
+            row.check("FAULT after a cut", svc.state is S.FAULT or svc.state is S.CONNECTING)
+            await asyncio.sleep(max(0.0, t_cut + rng.uniform(*hold) - time.monotonic()))
+            t_rest = time.monotonic()
+            rig.link.restore()
+            t_rec = await wait_until(lambda: rearmable(svc), 15.0)
+            row.check("reconnected", t_rec is not None)
+            if t_rec is None:
+                row.notes.append(f"run {i}: no reconnect (state {svc.state.value})")
+                continue
+            row.recover.append(t_rec - t_rest)
+            # no motion until re-armed: stays stopped, nothing non-zero commanded
+            n_cmd = len(rig.robot.received_commands)
+            await asyncio.sleep(0.3)
+            moving = [c for _, c in list(rig.robot.received_commands)[n_cmd:] if c.cmd in MOTION_CMDS and c.int_arg]
+            row.check("stays stopped until re-armed", svc.state in (S.IDLE, S.FAULT) and not moving)
+        row.extra = {"link": rig.link.stats(), "connects": svc.connects, "connect_failures": svc.connect_failures}
+        _finish_row(row, rig)
+    return row
+
+
+def rearmable(svc: Any) -> bool:
+    """Linked again and stopped, waiting for an explicit arm: IDLE after a reconnect, or FAULT whose
+    cause is gone (SIPs came back before the driver gave the link up)."""
+    return svc.safety.linked and (svc.state is S.IDLE or (svc.state is S.FAULT and svc.safety.fault_cleared))
+
+
+def _sip_bodies(data: bytes) -> tuple[set[bytes], int]:
+    p = StreamParser()
+    frames = p.feed(data) + p.flush()
+    return {f.body() for f in frames if f.type in SIP_TYPES}, len(frames)
+
+
+async def row_corruption(rate: float, *, per: str = "byte", seconds: float = 20.0, seed: int = 2,
+                         rearm: bool = True, baseline: float | None = None) -> Row:
+    """Corrupt robot->host bytes while tracking a circle; an operator re-arms after each fault."""
+    spec = FaultSpec(corrupt=rate) if per == "byte" else FaultSpec(corrupt_chunk=rate)
+    row = Row(f"SIP corruption {rate * 100:g} % of {'bytes' if per == 'byte' else 'packets'}")
+    async with Rig(front="tcp", seed=seed, capture=True) as rig:
+        svc = rig.service
+        rig.link.set_faults(down=spec)
+        errs: list[float] = []
+        running_ticks = 0
+        total_ticks = 0
+
+        def on_tel(d: dict[str, Any]) -> None:
+            nonlocal running_ticks, total_ticks
+            total_ticks += 1
+            if d.get("state") == "RUNNING":
+                running_ticks += 1
+                if d.get("position_error_m") is not None:
+                    errs.append(d["position_error_m"])
+
+        svc.add_listener("telemetry", on_tel)
+        row.runs = 1
+        ticks0 = svc.stats.ticks
+        t_end = time.monotonic() + seconds
+        restarts = 0
+        while time.monotonic() < t_end:
+            if svc.state in (S.IDLE, S.READY, S.FAULT) and rearm and svc.safety.linked:
+                with contextlib.suppress(Exception):
+                    if svc.state is S.FAULT:
+                        svc.reset()
+                    if await rig.start_circle(timeout=2.0):
+                        restarts += 1
+            await asyncio.sleep(0.1)
+        ticks = svc.stats.ticks - ticks0
+        expected = seconds / rig.period_s
+        genuine, _ = _sip_bodies(bytes(rig.link.captured_down or b""))
+        accepted, _ = _sip_bodies(bytes(rig.link.delivered_down or b""))
+        forged = accepted - genuine
+        cstats = svc.client.stats() if svc.client is not None else {}
+        parser = cstats.get("parser", {})
+        down = rig.link.down.stats
+        row.extra = {"corrupted_bytes": down.corrupted_bytes, "corrupted_packets": down.corrupted_chunks,
+                     "bad_checksums_last_session": parser.get("bad_checksums"),
+                     "junk_bytes_last_session": parser.get("junk_bytes"),
+                     "sips_accepted": len(accepted), "forged_sips_accepted": len(forged),
+                     "ticks": ticks, "ticks_expected": round(expected), "misses": svc.stats.misses,
+                     "running_fraction": round(running_ticks / max(1, total_ticks), 3),
+                     "rms_error_m": round(math.sqrt(sum(e * e for e in errs) / len(errs)), 4) if errs else None,
+                     "link_losses": svc.safety.counters.link_losses, "re_arms": restarts,
+                     "max_command_m_s": None}
+        if baseline is not None:
+            row.extra["rms_error_clean_m"] = round(baseline, 4)
+        row.check("corruption injected", down.corrupted_bytes > 0)
+        row.check("bad frames counted", (parser.get("bad_checksums", 0) + parser.get("junk_bytes", 0)
+                                         + svc.safety.counters.link_losses) > 0)
+        row.check("loop keeps running (>= 95 % of ticks)", ticks >= 0.95 * expected - 2)
+        row.check("no corrupt SIP accepted", not forged)
+        if forged:
+            row.notes.append(f"{len(forged)} corrupted SIPs passed the checksum")
+        _finish_row(row, rig)
+    return row
+
+
+async def clean_tracking_rms(seconds: float, seed: int = 2) -> float | None:
+    row = await row_corruption(0.0, per="packet", seconds=seconds, seed=seed)
+    return row.extra.get("rms_error_m")
+
+
+async def row_sip_timing(kind: str, *, seconds: float = 20.0, seed: int = 3) -> Row:
+    """Late, jittery or lost SIPs: a FAULT must happen exactly when the configured timeouts say.
+
+    The ArcosClient declares the link lost after ``sip_timeout_cycles`` (3) SIP cycles without a
+    SIP, the service goes FAULT at ``stale_state_s`` (0.35 s): so the rule checked is "every FAULT
+    is preceded by a SIP gap > 0.3 s, and every gap > 0.45 s (timeout + timer slack) caused one".
+    """
+    specs = {"delay": FaultSpec(delay=0.05), "jitter": FaultSpec(delay=0.02, jitter=0.12),
+             "loss": FaultSpec(drop=0.25)}
+    spec = specs[kind]
+    row = Row({"delay": "SIP delay 50 ms", "jitter": "SIP jitter 20-140 ms", "loss": "SIP loss 25 %"}[kind])
+    async with Rig(front="tcp", seed=seed) as rig:
+        svc = rig.service
+        rig.link.set_faults(down=spec)
+        sip_times: list[float] = []
+        ages: list[float] = []
+        svc.add_listener("odom", lambda d: sip_times.append(time.monotonic()))
+        svc.add_listener("telemetry", lambda d: ages.append(d["tick"]["sip_age"])
+                         if d.get("tick", {}).get("sip_age") is not None else None)
+        faults: list[float] = []
+        svc.add_listener("state", lambda tr: faults.append(tr["t"]) if tr["to"] == "FAULT" else None)
+        reasons: list[str] = []
+        svc.add_listener("state", lambda tr: reasons.append(tr["reason"]) if tr["to"] == "FAULT" else None)
+        row.runs = 1
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            if svc.state in (S.IDLE, S.READY) and svc.safety.linked:
+                with contextlib.suppress(Exception):
+                    await rig.start_circle(timeout=2.0)
+            await asyncio.sleep(0.05)
+        stale = svc.config.timeouts.stale_state_s
+        slack = 0.1   # the safety timer fires 1 ms late, a tick may check first; loaded machine
+        gaps = [(b - a, a, b) for a, b in zip(sip_times, sip_times[1:])]
+        unjustified = [f for f in faults
+                       if not any(a + stale - 0.005 <= f <= b + 0.005 for g, a, b in gaps)
+                       and not (sip_times and f > sip_times[-1] + stale - 0.005)
+                       and not (sip_times and f < sip_times[0] + stale)]
+        long_gaps = [(g, a, b) for g, a, b in gaps if g > stale + slack]
+        missed = [g for g in long_gaps if not any(g[1] <= f <= g[2] for f in faults)]
+        # detection: from the last SIP before a gap to the FAULT it caused
+        for f in faults:
+            before = [t for t in sip_times if t <= f]
+            if before and f - before[-1] >= stale - 0.005:
+                row.detect.append(f - before[-1])
+        row.check("FAULT within stale_state_s + 0.1 s of the last SIP", all(d <= stale + slack for d in row.detect))
+        row.extra = {"faults": len(faults), "sips": len(sip_times), "max_gap_s": round(max((g for g, _, _ in gaps),
+                                                                                           default=0), 3),
+                     "sip_age_p50_ms": round(1000 * statistics.median(ages), 1) if ages else None,
+                     "sip_age_max_ms": round(1000 * max(ages), 1) if ages else None,
+                     "misses": svc.stats.misses, "link_losses": svc.safety.counters.link_losses,
+                     "fault_reasons": reasons[:3]}
+        row.check("every FAULT had a SIP gap beyond the timeout", not unjustified)
+        if unjustified:
+            row.notes.append(f"FAULTs without a long SIP gap at t={[round(f, 3) for f in unjustified[:3]]}; "
+                             f"gaps {[(round(g, 3), round(a, 3)) for g, a, b in gaps if g > stale - 0.05][:5]}")
+        row.check("every long SIP gap caused a FAULT", not missed)
+        if kind in ("delay", "jitter"):
+            row.check("no FAULT while SIP gaps stay under the timeout", not faults or bool(long_gaps))
+        _finish_row(row, rig)
+    return row
+
+
+async def row_sip_blackout(runs: int = 10, *, seed: int = 4) -> Row:
+    """SIPs stop (host->robot still flows) for 1 s: zero velocity/FAULT within the configured timeout."""
+    row = Row("SIP blackout 1 s", goal_detect_s=0.5, goal_recover_s=2.0)
+    async with Rig(front="tcp", seed=seed) as rig:
+        svc = rig.service
+        for i in range(runs):
+            if not await rig.start_circle():
+                row.check("robot moves after re-arm", False)
+                continue
+            await asyncio.sleep(0.3)
+            row.runs += 1
+            n_cmd = len(rig.robot.received_commands)
+            t0 = time.monotonic()
+            rig.link.set_faults(down=FaultSpec(drop=1.0))
+            t_det = await wait_until(lambda: svc.state is not S.RUNNING, 3.0)
+            if t_det is not None:
+                row.detect.append(t_det - t0)
+            zero = [t for t, c in list(rig.robot.received_commands)[n_cmd:] if c.cmd == Cmd.VEL and c.int_arg == 0]
+            await asyncio.sleep(max(0.0, t0 + 1.0 - time.monotonic()))
+            t_rest = time.monotonic()
+            rig.link.set_faults(down=FaultSpec())
+            t_rec = await wait_until(lambda: rearmable(svc), 10.0)
+            row.check("reconnected", t_rec is not None)
+            if t_rec is not None:
+                row.recover.append(t_rec - t_rest)
+            row.check("zero velocity or disconnect on stale state", bool(zero) or not rig.robot.streaming
+                      or not rig.robot.motors_enabled)
+        _finish_row(row, rig)
+    return row
+
+
+class StallingController:
+    """The real controller; ``stall(s)`` makes the next step block its thread for ``s`` seconds."""
+
+    def __init__(self, config: Any) -> None:
+        from p3dx_rt.services.robot_service import _default_controller
+
+        self.inner, self.mapper = _default_controller(config)
+        self.stall_s = 0.0
+        self.stalled_at: float | None = None
+        self.alpha_n, self.pi_n = getattr(self.inner, "alpha_n", None), getattr(self.inner, "pi_n", None)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, *a: Any) -> Any:
+        if self.stall_s > 0:
+            s, self.stall_s = self.stall_s, 0.0
+            self.stalled_at = time.monotonic()
+            time.sleep(s)
+        return self.inner.step(*a)
+
+
+async def row_controller_stall(runs: int = 10, *, stall_s: float = 1.0, seed: int = 5) -> Row:
+    """The controller thread blocks 1 s: misses counted, zero velocity, FAULT, WATCHDOG=1 withheld."""
+    holder: dict[str, StallingController] = {}
+
+    def factory(config: Any) -> tuple[Any, Any]:
+        c = StallingController(config)
+        holder["c"] = c
+        return c, c.mapper
+
+    row = Row(f"controller stall {stall_s:g} s", goal_detect_s=0.5, goal_recover_s=None)
+    async with Rig(front="tcp", seed=seed, notify=True, controller_factory=factory) as rig:
+        svc = rig.service
+        assert rig.notify is not None
+        for i in range(runs):
+            if not await rig.start_circle():
+                row.check("robot moves after re-arm", False)
+                continue
+            await asyncio.sleep(0.5)
+            row.runs += 1
+            ctl = holder["c"]
+            misses0 = svc.stats.misses
+            n_cmd = len(rig.robot.received_commands)
+            ctl.stall_s = stall_s
+            t_f = await wait_until(lambda: svc.state is S.FAULT, 3.0)
+            row.check("FAULT (safe stop) after consecutive misses", t_f is not None)
+            t_stall = ctl.stalled_at or time.monotonic()
+            if t_f is not None:
+                row.detect.append(t_f - t_stall)
+            await asyncio.sleep(max(0.0, t_stall + stall_s + 0.3 - time.monotonic()))
+            zero = [t - t_stall for t, c in list(rig.robot.received_commands)[n_cmd:]
+                    if c.cmd == Cmd.VEL and c.int_arg == 0]
+            row.check("zero velocity on the wire within one tick of the stall",
+                      bool(zero) and zero[0] <= svc.T + 0.06)
+            row.check("deadline misses counted", svc.stats.misses - misses0 >= svc.config.loop.escalate_after_misses)
+            wd = [t for t in rig.notify.times_of("WATCHDOG=1") if t >= t_stall - 0.2]
+            gaps = [b - a for a, b in zip(wd, wd[1:])]
+            starve = max(gaps) if gaps else 0.0
+            # the misses take escalate_after ticks; none of them may feed the watchdog
+            row.check("WATCHDOG=1 withheld while ticks miss",
+                      starve >= svc.config.loop.escalate_after_misses * svc.T - 0.02)
+            row.extra.setdefault("watchdog_gap_s", []).append(round(starve, 3))
+            # recovery: re-arm accepted once the controller is back
+            t_ok = await wait_until(lambda: _try_arm(svc), 3.0, step=0.05)
+            row.check("re-arm accepted after the stall", t_ok is not None)
+            if t_ok is not None:
+                row.recover.append(t_ok - (t_stall + stall_s))
+        row.extra["misses_total"] = svc.stats.misses
+        row.extra["compute_timeouts"] = svc.compute_timeouts
+        _finish_row(row, rig)
+    return row
+
+
+def _try_arm(svc: Any) -> bool:
+    try:
+        if svc.state is S.FAULT:
+            svc.arm()
+        return svc.state is S.READY
+    except Exception:  # noqa: BLE001 - not yet
+        return False
+
+
+# ---------------------------------------------------------------------------------------------
+# process-level rows: the service as a real subprocess over a pty
+
+
+async def _start_child(port_url: str, *, env_extra: dict[str, str] | None = None,
+                       drive: str = "circle") -> asyncio.subprocess.Process:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
+    env.update({"P3DX_RT_LOOP__PERIOD_S": "0.1", "PYTHONPATH": str(ROOT)})
+    env.update(env_extra or {})
+    return await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "bench.bench_faults", "--child", drive, "--", "--port", port_url, "--no-zenoh",
+        "--robot-id", "fault-child", cwd=str(ROOT), env=env,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+
+
+async def _read_until(proc: asyncio.subprocess.Process, word: str, timeout: float) -> bool:
+    assert proc.stdout is not None
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            line = await asyncio.wait_for(proc.stdout.readline(), timeout=t_end - time.monotonic())
+        except TimeoutError:
+            return False
+        if not line:
+            return False
+        if line.decode().strip() == word:
+            return True
+    return False
+
+
+async def _kill(proc: asyncio.subprocess.Process) -> None:
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        await proc.wait()
+
+
+async def row_service_sigkill(runs: int = 10, *, seed: int = 6) -> Row:
+    """SIGKILL the service while the robot tracks: the fake's ARCOS watchdog halts it at 2 s."""
+    row = Row("service SIGKILL (ARCOS watchdog)", goal_detect_s=2.15, goal_recover_s=None)
+    for i in range(runs):
+        robot = FakeRobot(FakeRobotConfig(seed=seed + i))
+        async with FakeRobotServer(robot) as server:
+            path = await server.serve_pty()
+            proc = await _start_child(f"serial://{path}")
+            try:
+                if not await _read_until(proc, "RUNNING", 20):
+                    row.crashes += 1
+                    row.notes.append(f"run {i}: child never reached RUNNING: "
+                                     f"{(await proc.stderr.read())[-500:]!r}" if proc.stderr else "")
+                    continue
+                ok = await wait_until(lambda: abs(robot.speeds[0]) > 0.1, 5)
+                await asyncio.sleep(0.5)
+                row.runs += 1
+                t_kill = time.monotonic()
+                proc.send_signal(signal.SIGKILL)
+                await proc.wait()
+                last_rx = max(t for t, _ in robot.received_commands)
+                moving_at_kill = abs(robot.speeds[0]) > 0.1
+                t_halt = await wait_until(lambda: robot.watchdog_trips > 0, 4.0)
+                t_still = await wait_until(lambda: robot.standing_still, 6.0)
+                row.check("robot was moving when killed", bool(ok) and moving_at_kill)
+                row.check("watchdog fired", t_halt is not None)
+                if t_halt is not None:
+                    row.detect.append(t_halt - last_rx)
+                row.check("robot stands still afterwards", t_still is not None)
+                if t_still is not None:
+                    row.recover.append(t_still - t_kill)
+                row.extra.setdefault("kill_to_halt_s", []).append(None if t_halt is None else round(t_halt - t_kill, 3))
+            finally:
+                await _kill(proc)
+    row.notes.append("detect_s = watchdog trip - last byte the robot received (goal 2 s + one 10 ms control step "
+                     "+ 0.14 s margin for the fake's timer); recover_s = kill -> robot standing still")
+    return row
+
+
+async def row_service_sigterm(runs: int = 10, *, seed: int = 7) -> Row:
+    """SIGTERM while tracking: VEL 0, RVEL 0, ENABLE 0, CLOSE on the wire, exit 0 within 1 s."""
+    row = Row("service SIGTERM (orderly stop)", goal_detect_s=None, goal_recover_s=1.0)
+    for i in range(runs):
+        robot = FakeRobot(FakeRobotConfig(seed=seed + i))
+        async with FakeRobotServer(robot) as server:
+            path = await server.serve_pty()
+            proc = await _start_child(f"serial://{path}")
+            try:
+                if not await _read_until(proc, "RUNNING", 20):
+                    row.crashes += 1
+                    continue
+                await wait_until(lambda: abs(robot.speeds[0]) > 0.1, 5)
+                await asyncio.sleep(0.3)
+                row.runs += 1
+                n0 = len(robot.received_commands)
+                t0 = time.monotonic()
+                proc.send_signal(signal.SIGTERM)
+                rc = await asyncio.wait_for(proc.wait(), timeout=5)
+                elapsed = time.monotonic() - t0
+                row.recover.append(elapsed)
+                await asyncio.sleep(0.05)
+                after = [(c.cmd, c.int_arg) for _, c in list(robot.received_commands)[n0:]
+                         if c.cmd in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE, Cmd.CLOSE, Cmd.VEL2)]
+                want = [(Cmd.VEL, 0), (Cmd.RVEL, 0), (Cmd.ENABLE, 0), (Cmd.CLOSE,)]
+                got = [a[: len(w)] for a, w in zip(after[-4:], want)]
+                row.check("exit status 0", rc == 0)
+                row.check("VEL 0, RVEL 0, ENABLE 0, CLOSE are the last motion commands", got == want)
+                row.check("robot session closed", not robot.streaming and not robot.motors_enabled)
+                if got != want:
+                    row.notes.append(f"run {i}: tail {after[-6:]}")
+            finally:
+                await _kill(proc)
+    return row
+
+
+# ---------------------------------------------------------------------------------------------
+# child mode: the product's `p3dx-rt run`, plus a driver task that arms and starts a circle
+
+
+def child_main(drive: str, argv: list[str]) -> int:
+    """Run `p3dx_rt.services.cmd_run.run` unchanged; a small task arms and starts the circle and
+    prints RUNNING on stdout (the commanding side lives in this process for lack of Zenoh)."""
+    import argparse as _ap
+
+    from p3dx_rt.services import cmd_run
+    from p3dx_rt.services.robot_service import RobotService
+
+    orig_run = RobotService.run
+
+    async def driven_run(self: RobotService) -> None:
+        async def drive_task() -> None:
+            while self.state is not S.IDLE:
+                await asyncio.sleep(0.02)
+            if drive == "idle":
+                print("IDLE", flush=True)
+                return
+            self.arm()
+            await asyncio.sleep(0.3)
+            self.start_trajectory(dict(CIRCLE))
+            print("RUNNING", flush=True)
+
+        t = asyncio.get_running_loop().create_task(drive_task())
+        try:
+            await orig_run(self)
+        finally:
+            t.cancel()
+
+    RobotService.run = driven_run  # type: ignore[method-assign]
+    parser = _ap.ArgumentParser()
+    cmd_run.add_arguments(parser)
+    return cmd_run.run(parser.parse_args(argv))
+
+
+# ---------------------------------------------------------------------------------------------
+# the bench
+
+
+ROWS: dict[str, Callable[[bool], Awaitable[list[Row]]]] = {}
+
+
+def _row(name: str) -> Callable[[Callable[[bool], Awaitable[list[Row]]]], Callable[[bool], Awaitable[list[Row]]]]:
+    def deco(fn: Callable[[bool], Awaitable[list[Row]]]) -> Callable[[bool], Awaitable[list[Row]]]:
+        ROWS[name] = fn
+        return fn
+    return deco
+
+
+@_row("link_cut_close")
+async def _b_link_close(quick: bool) -> list[Row]:
+    return [await row_link_cut(5 if quick else 50, mode="close")]
+
+
+@_row("link_cut_silent")
+async def _b_link_silent(quick: bool) -> list[Row]:
+    return [await row_link_cut(3 if quick else 50, mode="silent")]
+
+
+@_row("link_cut_long")
+async def _b_link_long(quick: bool) -> list[Row]:
+    return [await row_link_cut(2 if quick else 5, mode="close", hold=(4.0, 8.0),
+                               name="link cut (close, tcp), long cuts 4-8 s")]
+
+
+@_row("corruption")
+async def _b_corrupt(quick: bool) -> list[Row]:
+    secs = 6.0 if quick else 30.0
+    base = await clean_tracking_rms(secs)
+    rows = []
+    for per, rate in (("packet", 0.01), ("packet", 0.10), ("byte", 0.01), ("byte", 0.10)):
+        rows.append(await row_corruption(rate, per=per, seconds=secs, baseline=base))
+    return rows
+
+
+@_row("sip_timing")
+async def _b_sip(quick: bool) -> list[Row]:
+    secs = 6.0 if quick else 30.0
+    return [await row_sip_timing(k, seconds=secs) for k in ("delay", "jitter", "loss")] + \
+        [await row_sip_blackout(3 if quick else 20)]
+
+
+@_row("controller_stall")
+async def _b_stall(quick: bool) -> list[Row]:
+    return [await row_controller_stall(2 if quick else 10)]
+
+
+@_row("sigkill")
+async def _b_kill(quick: bool) -> list[Row]:
+    return [await row_service_sigkill(2 if quick else 10)]
+
+
+@_row("sigterm")
+async def _b_term(quick: bool) -> list[Row]:
+    return [await row_service_sigterm(2 if quick else 10)]
+
+
+def print_table(rows: list[Row]) -> None:
+    hdr = f"{'fault':44} {'runs':>5} {'crash':>5} {'motion':>6} {'detect s':>9} {'recover s':>9}  pass"
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        d = "-" if r.detect_s is None else f"{r.detect_s:.3f}"
+        rc = "-" if r.recover_s is None else f"{r.recover_s:.3f}"
+        print(f"{r.name[:44]:44} {r.runs:5d} {r.crashes:5d} {r.unintended_motion:6d} {d:>9} {rc:>9}  "
+              f"{'yes' if r.passed else 'NO: ' + ', '.join(r.failed_checks())}")
+
+
+async def run_bench(names: list[str], quick: bool) -> list[Row]:
+    rows: list[Row] = []
+    for n in names:
+        t0 = time.monotonic()
+        print(f"-- {n} ...", file=sys.stderr, flush=True)
+        rows += await ROWS[n](quick)
+        print(f"-- {n}: {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--child"]:
+        rest = argv[2:]
+        if rest[:1] == ["--"]:
+            rest = rest[1:]
+        return child_main(argv[1], rest)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few repetitions (minutes, not tens of minutes)")
+    ap.add_argument("--only", help=f"comma-separated subset of: {', '.join(ROWS)}")
+    ap.add_argument("--no-write", action="store_true", help="do not write bench/results/faults.json")
+    args = ap.parse_args(argv)
+    names = list(ROWS) if not args.only else [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in ROWS]
+    if unknown:
+        ap.error(f"unknown rows {unknown}; choose from {list(ROWS)}")
+    import logging
+
+    logging.basicConfig(level=logging.ERROR)
+    t0 = time.monotonic()
+    rows = asyncio.run(run_bench(names, args.quick))
+    print_table(rows)
+    for r in rows:
+        if r.notes or r.extra:
+            print(f"  {r.name}: {json.dumps(r.extra, default=str)} {' | '.join(r.notes[:3])}")
+    if not args.no_write:
+        from bench.common import figure, write_results
+
+        figs = []
+        for r in rows:
+            figs.append(figure(f"{r.name}: pass", "faults", 1 if r.passed else 0, "bool", "== 1"))
+            if r.detect_s is not None:
+                figs.append(figure(f"{r.name}: worst detection", "faults", round(r.detect_s, 3), "s",
+                                   None if r.goal_detect_s is None else f"<= {r.goal_detect_s:g}"))
+            if r.recover_s is not None:
+                figs.append(figure(f"{r.name}: worst recovery", "faults", round(r.recover_s, 3), "s",
+                                   None if r.goal_recover_s is None else f"<= {r.goal_recover_s:g}"))
+        figs.append(figure("fault rows passing", "faults", sum(r.passed for r in rows), "rows", f">= {len(rows)}"))
+        figs.append(figure("fault bench wall time", "faults", round(time.monotonic() - t0, 1), "s"))
+        path = write_results("faults", figs, {"faults": [r.as_fault() for r in rows], "quick": args.quick})
+        print(f"wrote {path}")
+    return 0 if all(r.passed for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,40 @@
+"""CI-sized fault rows for the link: cut (TCP close and silent pty), SIP blackout. The same scenario
+code as `bench/bench_faults.py` with few repetitions; any unintended motion, crash, late detection
+or missing reconnect fails the test."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.bench_faults import Row, row_link_cut, row_sip_blackout  # noqa: E402
+
+
+def assert_row(row: Row) -> None:
+    assert row.runs > 0, row.notes
+    assert row.passed, f"{row.name}: {row.failed_checks()} notes={row.notes} motion={row.unintended_samples[:3]}"
+
+
+@pytest.mark.slow
+async def test_link_cut_tcp_close_detects_reconnects_and_stays_stopped() -> None:
+    row = await row_link_cut(2, mode="close", seed=11)
+    assert_row(row)
+    assert row.detect_s is not None and row.detect_s <= 0.5
+    assert row.extra["connects"] == 3   # the first connect plus one per cut
+
+
+@pytest.mark.slow
+async def test_link_cut_silent_serial_detects_by_stale_state() -> None:
+    row = await row_link_cut(2, mode="silent", seed=12)
+    assert_row(row)
+    # a silent cut can only be seen by the missing SIPs: stale_state_s = 0.35 s
+    assert all(0.2 <= d <= 0.5 for d in row.detect), row.detect
+
+
+@pytest.mark.slow
+async def test_sip_blackout_faults_within_the_stale_timeout() -> None:
+    assert_row(await row_sip_blackout(1, seed=13))

@@ -1,0 +1,27 @@
+"""CI-sized process rows: the real `p3dx-rt run` code path as a subprocess over a pty while the robot
+tracks. SIGKILL -> the fake robot's ARCOS watchdog halts it at 2 s; SIGTERM -> VEL 0, RVEL 0,
+ENABLE 0, CLOSE on the wire and exit 0 within 1 s."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.bench_faults import row_service_sigkill, row_service_sigterm  # noqa: E402
+from test_fault_link import assert_row  # noqa: E402
+
+
+@pytest.mark.slow
+async def test_service_sigkill_arcos_watchdog_halts_the_robot() -> None:
+    row = await row_service_sigkill(1, seed=41)
+    assert_row(row)
+    assert 1.9 <= row.detect[0] <= 2.15
+
+
+@pytest.mark.slow
+async def test_service_sigterm_while_tracking_stops_and_exits() -> None:
+    assert_row(await row_service_sigterm(1, seed=42))

@@ -1,0 +1,21 @@
+"""CI-sized controller-stall row: a 1 s hang of the controller thread -> misses counted, zero
+velocity on the wire within a tick, FAULT, and WATCHDOG=1 withheld on a real NOTIFY_SOCKET."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.bench_faults import row_controller_stall  # noqa: E402
+from test_fault_link import assert_row  # noqa: E402
+
+
+@pytest.mark.slow
+async def test_controller_stall_safe_stop_and_watchdog_starves() -> None:
+    row = await row_controller_stall(1, seed=31)
+    assert_row(row)
+    assert min(row.extra["watchdog_gap_s"]) >= 0.28
