@@ -144,6 +144,12 @@ def test_sync_reply() -> None:
 _ascii = st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8)
 
 
+@given(_ascii, _ascii, _ascii)
+def test_sync_reply_round_trip(name: str, robot_class: str, subclass: str) -> None:
+    r = p.SyncReply(name, robot_class, subclass)
+    assert p.decode_sync_reply(_frame_of(p.encode_sync_reply(r))) == r
+
+
 @st.composite
 def configs(draw: st.DrawFn) -> p.ConfigPacket:
     kw: dict[str, object] = {}

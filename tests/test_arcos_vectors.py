@@ -72,15 +72,14 @@ def _polling_bytes(v: dict[str, Any]) -> bytes:
     return text.encode().decode("unicode_escape").encode("latin-1")
 
 
-_SIP_KEYS = {"type": "type", "xpos": "xpos", "ypos": "ypos", "thpos": "thpos", "l_vel": "l_vel", "r_vel": "r_vel",
-             "battery": "battery", "stall_bumpers": "stall_bumpers", "control": "control", "flags": "flags",
-             "compass": "compass", "grip_state": "grip_state", "anport": "anport", "analog": "analog",
-             "digin": "digin", "digout": "digout", "battery_x10": "battery_x10", "charge_state": "charge_state",
-             "rotvel": "rotvel", "fault_flags": "fault_flags"}
+# Vector field names that are `Sip` attributes of the same name (each carries a "raw" value).
+_SIP_KEYS = ("type", "xpos", "ypos", "thpos", "l_vel", "r_vel", "battery", "stall_bumpers", "control", "flags",
+             "compass", "grip_state", "anport", "analog", "digin", "digout", "battery_x10", "charge_state",
+             "rotvel", "fault_flags")
 
 
 def _sip_from_fields(f: dict[str, Any]) -> p.Sip:
-    kwargs = {attr: f[key]["raw"] for key, attr in _SIP_KEYS.items() if key in f}
+    kwargs = {key: f[key]["raw"] for key in _SIP_KEYS if key in f}
     kwargs["sonar"] = tuple((r["number"], r["range_mm"]) for r in f["sonar_readings"])
     return p.Sip(**kwargs)
 
@@ -140,9 +139,9 @@ def test_vector_decodes_to_its_fields(vec: dict[str, Any]) -> None:
         assert p.decode_encoder(fr) == p.EncoderPacket(f["left_encoder_int32_le"], f["right_encoder_int32_le"])
     elif kind == "sip":
         sip = p.decode_sip(fr)
-        for key, attr in _SIP_KEYS.items():
+        for key in _SIP_KEYS:
             if key in f:
-                assert getattr(sip, attr) == f[key]["raw"], key
+                assert getattr(sip, key) == f[key]["raw"], key
         assert len(sip.sonar) == f["sonar_count"]["raw"]
         assert sip.sonar == tuple((r["number"], r["range_mm"]) for r in f["sonar_readings"])
         d = f["derived"]

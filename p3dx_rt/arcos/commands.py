@@ -12,7 +12,7 @@ from __future__ import annotations
 from enum import IntEnum
 from typing import NamedTuple
 
-from .framing import Frame, frame
+from .framing import Frame, StreamParser, frame
 
 ARG_POS = 0x3B
 ARG_NEG = 0x1B
@@ -270,10 +270,6 @@ def int_args(command: Command) -> list[int]:
 
 # ---- convenience encoders -------------------------------------------------------------------
 
-def _opt(cmd: int, arg: int | None) -> bytes:
-    return encode_command(cmd, arg)
-
-
 def pulse() -> bytes:
     """Keep-alive (also SYNC0 on the wire)."""
     return encode_command(Cmd.PULSE)
@@ -288,12 +284,12 @@ def sync(n: int) -> bytes:
 
 def open_(arg: int | None = None) -> bytes:
     """OPEN: start the servers and the SIP stream. ARIA sends ``arg=1``; the manual none."""
-    return _opt(Cmd.OPEN, arg)
+    return encode_command(Cmd.OPEN, arg)
 
 
 def close(arg: int | None = None) -> bytes:
     """CLOSE: stop and return to the sync wait state. ARIA sends ``arg=1``."""
-    return _opt(Cmd.CLOSE, arg)
+    return encode_command(Cmd.CLOSE, arg)
 
 
 def enable(on: bool | int = True) -> bytes:
@@ -303,12 +299,12 @@ def enable(on: bool | int = True) -> bytes:
 
 def config_request(arg: int | None = None) -> bytes:
     """CONFIG: ask for one CONFIG packet (0x20). ARIA sends ``arg=1``."""
-    return _opt(Cmd.CONFIG, arg)
+    return encode_command(Cmd.CONFIG, arg)
 
 
 def estop(arg: int | None = None) -> bytes:
     """E_STOP: stop as fast as possible."""
-    return _opt(Cmd.E_STOP, arg)
+    return encode_command(Cmd.E_STOP, arg)
 
 
 def stop() -> bytes:
@@ -459,8 +455,6 @@ def digout(mask: int, values: int) -> bytes:
 
 def decode(packet: bytes) -> Command:
     """Decode one complete packet given as bytes (tests, tools); raises ValueError if it is not one."""
-    from .framing import StreamParser
-
     frames = StreamParser(None).feed(packet)
     if len(frames) != 1:
         raise ValueError(f"expected exactly one valid packet, found {len(frames)}")
