@@ -121,6 +121,8 @@ def build_config(args: argparse.Namespace) -> Any:
 
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.dpi <= 0:  # checked before the run: matplotlib would fail only after metrics.json is written
+        raise ValueError(f"--dpi must be a positive integer, got {args.dpi}")
     overrides: dict[str, Any] = {}
     for item in args.overrides:
         name, sep, value = item.partition("=")

@@ -197,6 +197,7 @@ def test_cli_waypoints_file(tmp_path: Path) -> None:
         (["--trajectory", "waypoints"], "--waypoints"),
         (["--radius", "-1"], "radius"),
         (["--T", "0.01"], "T"),
+        (["--dpi", "0"], "--dpi"),
     ],
 )
 def test_cli_bad_input_is_a_clear_error(tmp_path: Path, argv: list[str], needle: str,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Callable
 
 import pytest
 from hypothesis import given, settings
@@ -119,7 +120,8 @@ def _run(plant: ServoPlant, seconds: float, dt: float = 0.01) -> list[tuple[floa
     return out
 
 
-def _time_to(rows: list[tuple[float, ...]], idx: int, pred) -> float:
+def _time_to(rows: list[tuple[float, ...]], idx: int, pred: Callable[[float], bool]) -> float:
+    """First time at which column ``idx`` satisfies ``pred`` (inf if never)."""
     for r in rows:
         if pred(r[idx]):
             return r[0]
