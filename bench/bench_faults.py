@@ -804,6 +804,96 @@ async def row_service_sigterm(runs: int = 10, *, seed: int = 7) -> Row:
 
 
 # ---------------------------------------------------------------------------------------------
+# the commanding client dies: dead-man through the real Zenoh bridge and the real client CLI
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ZenohFront:
+    """The real Zenoh bridge on a rig's service, listening on a private loopback port."""
+
+    def __init__(self, rig: Rig, robot_id: str = "faultbot") -> None:
+        self.rig = rig
+        self.robot_id = robot_id
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+
+    async def __aenter__(self) -> ZenohFront:
+        from p3dx_rt.services import zenoh_config as zc
+        from p3dx_rt.services.zenoh_bridge import attach_zenoh
+
+        cfg = zc.service_config(listen=[self.endpoint])
+        # opening a session blocks briefly; the service loop is this loop, so that is acceptable here
+        self.bridge = attach_zenoh(self.rig.service, cfg, self.robot_id)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.bridge.aclose()
+
+
+async def row_client_death(sig: str, runs: int = 10, *, seed: int = 8) -> Row:
+    """`p3dx-rt client circle` (a real subprocess) owns the motion; SIGKILL or SIGSTOP it.
+
+    Goals (issue 5): SIGKILL -> zero velocity on the wire within 0.5 s (the liveliness token
+    vanishes); SIGSTOP -> within the application heartbeat timeout (lease_s) + 0.1 s.
+    """
+    kill = sig == "SIGKILL"
+    row = Row(f"commanding client {sig} (dead-man)")
+    async with Rig(front="tcp", seed=seed) as rig:
+        lease = rig.config.timeouts.lease_s
+        row.goal_detect_s = 0.5 if kill else lease + 0.1
+        async with ZenohFront(rig) as zf:
+            svc = rig.service
+            for i in range(runs):
+                env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
+                proc = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", zf.robot_id,
+                    "--connect", zf.endpoint, "--owner", f"op{i}", "circle", "--quiet", "--radius", "1.0",
+                    "--omega", "0.25", cwd=str(ROOT), env=env,
+                    stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+                try:
+                    up = await wait_until(lambda: svc.state is S.RUNNING or proc.returncode is not None, 25)
+                    if up is None or svc.state is not S.RUNNING:
+                        err = (await proc.stderr.read())[-400:] if proc.returncode is not None and proc.stderr else b""
+                        row.notes.append(f"run {i}: client never got the robot RUNNING ({svc.state.value}) {err!r}")
+                        row.check("client starts the trajectory", False)
+                        continue
+                    await wait_until(lambda: abs(rig.robot.speeds[0]) > 0.1, 5)
+                    await asyncio.sleep(0.5)
+                    row.runs += 1
+                    n0 = len(rig.robot.received_commands)
+                    t_k = time.monotonic()
+                    proc.send_signal(signal.SIGKILL if kill else signal.SIGSTOP)
+
+                    def zero_on_wire() -> bool:
+                        return any(c.cmd == Cmd.VEL and c.int_arg == 0
+                                   for _, c in list(rig.robot.received_commands)[n0:])
+
+                    t_z = await wait_until(zero_on_wire, 5.0, step=0.002)
+                    row.check("zero velocity on the wire", t_z is not None)
+                    if t_z is not None:
+                        zt = [t for t, c in list(rig.robot.received_commands)[n0:]
+                              if c.cmd == Cmd.VEL and c.int_arg == 0][0]
+                        row.detect.append(zt - t_k)
+                    row.check("stopped, latched (needs a re-arm)", svc.state is not S.RUNNING
+                              and svc.safety.stop_latch is not None)
+                    t_still = await wait_until(lambda: rig.robot.standing_still, 5.0)
+                    if t_still is not None:
+                        row.recover.append(t_still - t_k)
+                finally:
+                    await _kill(proc)
+                await wait_until(lambda: svc.state in (S.READY, S.IDLE), 5.0)
+            row.extra = {"owners_lost": zf.bridge.counters.get("owners_lost"), "lease_s": lease}
+        _finish_row(row, rig)
+    row.notes.append("detect_s = signal -> VEL 0 received by the fake robot; recover_s = signal -> robot standing still")
+    return row
+
+
+# ---------------------------------------------------------------------------------------------
 # child mode: the product's `p3dx-rt run`, plus a driver task that arms and starts a circle
 
 
@@ -896,6 +986,16 @@ async def _b_stall(quick: bool) -> list[Row]:
 @_row("sigkill")
 async def _b_kill(quick: bool) -> list[Row]:
     return [await row_service_sigkill(2 if quick else 10)]
+
+
+@_row("client_sigkill")
+async def _b_ckill(quick: bool) -> list[Row]:
+    return [await row_client_death("SIGKILL", 2 if quick else 10)]
+
+
+@_row("client_sigstop")
+async def _b_cstop(quick: bool) -> list[Row]:
+    return [await row_client_death("SIGSTOP", 2 if quick else 10)]
 
 
 @_row("sigterm")

@@ -1,0 +1,22 @@
+"""CI-sized dead-man rows: the real `p3dx-rt client circle` subprocess owns the motion through the
+real Zenoh bridge (private loopback port, scouting off); SIGKILL -> VEL 0 on the wire within 0.5 s,
+SIGSTOP -> within the heartbeat lease + 0.1 s; the stop is latched."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.bench_faults import row_client_death  # noqa: E402
+from test_fault_link import assert_row  # noqa: E402
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGSTOP"])
+async def test_commanding_client_death_stops_the_robot(sig: str) -> None:
+    row = await row_client_death(sig, 1, seed=51)
+    assert_row(row)
