@@ -137,9 +137,11 @@ class Remote:
               ) -> list[tuple[bool, dict[str, Any]]]:
         payload = json.dumps(body).encode() if body is not None else None
         out = []
-        target = self.zenoh.QueryTarget.ALL if prefix else self.zenoh.QueryTarget.BEST_MATCHING
-        for r in self.session.get(f"{prefix or self.prefix}/{suffix}", payload=payload, timeout=self.timeout,
-                                  target=target):
+        z = self.zenoh
+        kw: dict[str, Any] = {}
+        if prefix:  # a wildcard: every robot answers, keep every reply
+            kw = {"target": z.QueryTarget.ALL, "consolidation": z.QueryConsolidation(z.ConsolidationMode.NONE)}
+        for r in self.session.get(f"{prefix or self.prefix}/{suffix}", payload=payload, timeout=self.timeout, **kw):
             if r.ok is not None:
                 out.append((True, _loads(r.ok.payload.to_bytes())))
             else:

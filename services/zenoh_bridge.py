@@ -377,7 +377,7 @@ class ZenohBridge:
             "bridge": self._counters(),
             "owners": sorted(self.owners),
         }
-        self._out.submit(lambda: self._reply_model(query, S.Status, data))
+        self._out.submit(lambda: self._reply_model(query, f"{self.prefix}/status", S.Status, data))
 
     # ------------------------------------------------------------------ replies
     def _ok(self, query: zenoh.Query | None, command: str, result: Any) -> None:
@@ -386,12 +386,13 @@ class ZenohBridge:
             return
         data = {"command": command, "state": _state_name(self.service.state),
                 "result": result if isinstance(result, dict) else {"value": result}}
-        self._out.submit(lambda: self._reply_model(query, S.CommandResult, data))
+        self._out.submit(lambda: self._reply_model(query, f"{self.prefix}/cmd/{command}", S.CommandResult, data))
 
-    def _reply_model(self, query: zenoh.Query, model: type[S._Outbound], data: dict[str, Any]) -> None:
+    def _reply_model(self, query: zenoh.Query, key: str, model: type[S._Outbound], data: dict[str, Any]) -> None:
+        """Reply on our concrete key (the query's may be a wildcard such as p3dx/*/status)."""
         try:
             payload = model.model_validate(S.sanitize(data)).to_json()
-            query.reply(query.key_expr, payload, encoding=_JSON)
+            query.reply(key, payload, encoding=_JSON)
         finally:
             query.drop()
 

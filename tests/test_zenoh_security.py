@@ -191,3 +191,42 @@ def test_mutual_tls_with_acl_by_common_name(tmp_path):
         finally:
             for s in (operator, viewer, robot):
                 s.close()
+
+
+def test_real_service_obeys_only_the_operator(usrpwd_router, tmp_path):
+    """`p3dx-rt run` with deploy/zenoh/robot.json5: viewer/anonymous e-stop puts do nothing, the operator's do."""
+    import json
+    import signal
+    import sys
+
+    ep = usrpwd_router.endpoint
+    cfg = tmp_path / "robot.json5"
+    cfg.write_text((DEPLOY / "robot.json5").read_text().replace("tcp/127.0.0.1:7447", ep))
+    proc = subprocess.Popen([sys.executable, "-m", "p3dx_rt.services.cli", "run", "--port", "fake://",
+                             "--robot-id", "sec1", "--zenoh-config", str(cfg)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    operator = open_as("operator", ep)
+    viewer = open_as("viewer", ep)
+
+    def state(session: zenoh.Session) -> str | None:
+        got = replies(session, "p3dx/sec1/status")
+        return json.loads(got[0])["state"] if got else None
+
+    try:
+        assert wait_until(lambda: state(viewer) == "IDLE", timeout=20), proc.poll()
+        viewer.put("p3dx/sec1/cmd/estop", b"")
+        viewer.put("p3dx/sec1/cmd/arm", b'{"schema_version": 1}')
+        time.sleep(0.5)
+        assert state(viewer) == "IDLE"
+        operator.put("p3dx/sec1/cmd/estop", b"")
+        assert wait_until(lambda: state(viewer) == "ESTOP", timeout=3)
+    finally:
+        operator.close()
+        viewer.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            assert proc.wait(10) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.stderr and proc.stderr.close()

@@ -1,0 +1,97 @@
+"""Fleet: three `p3dx-rt run` services (each with its in-process fake robot) on one router process,
+seen by one `p3dx-rt client fleet` and addressed one by one. Also the `run` -> bridge hook itself.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.router import RouterProcess, free_port
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
+CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
+
+
+def client_json5(path: Path, endpoint: str) -> Path:
+    path.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+    return path
+
+
+def alive_robots(session: zenoh.Session) -> set[str]:
+    return {str(r.ok.key_expr).split("/")[1] for r in session.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok}
+
+
+def test_three_robots_on_one_router(tmp_path):
+    ids = ["fleet-a", "fleet-b", "fleet-c"]
+    with RouterProcess(listen=[f"tcp/127.0.0.1:{free_port()}"]) as router:
+        ep = router.endpoint
+        cfg = client_json5(tmp_path / "robot.json5", ep)
+        procs = [subprocess.Popen([*CLI, "run", "--port", "fake://", "--robot-id", rid, "--zenoh-config", str(cfg)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for rid in ids]
+        watcher = zenoh.open(zc.client_config([ep]))
+        try:
+            end = time.monotonic() + 30
+            while alive_robots(watcher) != set(ids) and time.monotonic() < end:
+                time.sleep(0.2)
+            assert alive_robots(watcher) == set(ids)
+            # one fleet client sees all three, with their state
+            deadline = time.monotonic() + 15
+            while True:
+                out = subprocess.run([*CLI, "client", "--connect", ep, "fleet", "--json"],
+                                     capture_output=True, text=True, timeout=30)
+                assert out.returncode == 0, out.stderr
+                rows = json.loads(out.stdout.strip().splitlines()[-1])
+                if {r["state"] for r in rows} == {"IDLE"} or time.monotonic() > deadline:
+                    break
+                time.sleep(0.3)
+            assert [r["robot_id"] for r in rows] == ids
+            assert {r["state"] for r in rows} == {"IDLE"}
+            # commands reach exactly the addressed robot
+            out = subprocess.run([*CLI, "client", "--connect", ep, "--robot", "fleet-b", "arm"],
+                                 capture_output=True, text=True, timeout=30)
+            assert out.returncode == 0 and "state READY" in out.stdout, out.stderr
+            out = subprocess.run([*CLI, "client", "--connect", ep, "fleet", "--json"],
+                                 capture_output=True, text=True, timeout=30)
+            states = {r["robot_id"]: r["state"] for r in json.loads(out.stdout.strip().splitlines()[-1])}
+            assert states == {"fleet-a": "IDLE", "fleet-b": "READY", "fleet-c": "IDLE"}
+            out = subprocess.run([*CLI, "client", "--connect", ep, "--robot", "fleet-c", "status", "--json"],
+                                 capture_output=True, text=True, timeout=30)
+            assert json.loads(out.stdout)["state"] == "IDLE"
+            # a robot that stops leaves the fleet
+            procs[0].send_signal(signal.SIGTERM)
+            assert procs[0].wait(10) == 0
+            end = time.monotonic() + 5
+            while "fleet-a" in alive_robots(watcher) and time.monotonic() < end:
+                time.sleep(0.1)
+            assert alive_robots(watcher) == {"fleet-b", "fleet-c"}
+        finally:
+            watcher.close()
+            for p in procs:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in procs:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+                if p.stderr:
+                    p.stderr.close()
+
+
+def test_client_without_a_service_says_so(tmp_path):
+    port = free_port()
+    out = subprocess.run([*CLI, "client", "--connect", f"tcp/127.0.0.1:{port}", "status"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 3
+    assert "cannot open a Zenoh session" in out.stderr
