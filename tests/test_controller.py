@@ -183,6 +183,35 @@ def test_linear_surfaces_by_hand() -> None:
     assert out.u_P > 0  # speeds up
 
 
+def test_estimate_branches_by_hand() -> None:
+    """(26) and (42) corrected with non-zero estimates: u_sm = dA^ u_comp/(alpha_n - dA^), u_P = -St_P c/(T pi^)."""
+    ctl = SlidingModeController(cfg(), P)
+    ctl.rls_A.delta, ctl.rls_P.delta = 7.0, 0.3
+    # turning at 0.05 rad/s from heading -0.015, so x3(k+1) = 0 = thd(k+1): S_A = 0 while u_comp is not
+    # (it must undo the turn); 1 mm/s fast: |S_P| = 0.001 < |St_P| = 0.201/c - 0.2
+    th, w = -T * 0.05, 0.05
+    x = (0.0, 0.0, th, 0.201 * math.cos(th), 0.201 * math.sin(th), w)
+    out = ctl.step(x, line_ref(0.0), line_ref(T), line_ref(2 * T))
+    assert out.S_A == pytest.approx(0.0, abs=1e-15) and out.u_comp != 0.0
+    assert out.branch_A == "estimate" and out.branch_P == "estimate"
+    assert out.u_sm == pytest.approx(7.0 * out.u_comp / (AN - 7.0), rel=1e-12)
+    assert (AN - 7.0) * out.u_A == pytest.approx(AN * out.u_comp, rel=1e-12)  # alpha^ u_A = alpha_n u_comp
+    c = math.cos(T * w)
+    assert out.c == c and out.St_P == pytest.approx(0.201 / c - 0.2, rel=1e-12)
+    assert out.u_P == pytest.approx(-(0.201 / c - 0.2) * c / (T * (PN - 0.3)), rel=1e-9)
+    assert out.alpha_hat == AN - 7.0 and out.pi_hat == PN - 0.3
+
+
+def test_angles_are_wrapped_across_the_pi_seam() -> None:
+    """Heading -pi + 0.05 against a reference heading pi - 0.05: A = 0.1, not 0.1 - 2 pi."""
+    ref = [line_ref(k * T, heading=math.pi - 0.05) for k in range(3)]
+    th = -math.pi + 0.05
+    out = SlidingModeController(cfg(), P).step((0.0, 0.0, th, 0.2 * math.cos(th), 0.2 * math.sin(th), 0.0), *ref)
+    assert out.A_k == pytest.approx(0.1, abs=1e-12) and out.A_k1 == pytest.approx(0.1, abs=1e-12)
+    assert out.heading_error == pytest.approx(0.1, abs=1e-12)
+    assert abs(out.u_comp) < 0.2 / (1.5 * T * T * AN)  # a small correction, not a full turn
+
+
 def test_k0_uses_current_error_and_second_step_uses_stored_error() -> None:
     ctl = SlidingModeController(cfg(), P)
     x0 = (0.05, -0.02, 0.0, 0.2, 0.0, 0.0)
