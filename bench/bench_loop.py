@@ -6,9 +6,10 @@
    `asyncio.sleep`-until loop at the same period, in alternating blocks of the same run (so that
    background load hits both alike); idle and with both cores loaded by CPU-hog processes.
    The service runs in this process, RUNNING a circle, against a fake robot in its own process (pty).
-2. SIP bytes in -> command bytes out, measured at the robot end of a pty (the fake robot runs in
-   this process and stamps each SIP it writes; the service runs as a child process), with the
-   tick phase-locked to SIPs (the default) and on a free-running timer, plus the SIP age at tick.
+2. SIP bytes in -> command bytes out at the service's pty: fake robot (process) <-> a relay process
+   that only forwards bytes and timestamps SIPs going in and VEL packets coming out <-> the service
+   (process). With the tick phase-locked to SIPs (the default), on a free-running timer, and with
+   the controller inline instead of on its worker thread; plus the SIP age at tick.
 3. CPU % of one core and RSS of that service process at T = 0.1 s.
 """
 
@@ -141,8 +142,10 @@ def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True
 
     async def go() -> dict[str, Any]:
         from p3dx_rt.config import load_config
-        from p3dx_rt.services.robot_service import RobotService
+        from p3dx_rt.services.robot_service import RobotService, tune_process
         from p3dx_rt.services.sdnotify import SdNotifier
+
+        tune_process()  # as `p3dx-rt run` does
 
         cfg = load_config(port=port, loop={"period_s": PERIOD, "phase_lock": phase_lock, "stats_window": 100_000,
                                            "controller_thread": thread})
@@ -181,60 +184,103 @@ def proc_rss_mb(pid: int) -> float:
     return math.nan
 
 
+def relay_main(robot_tty: str) -> int:
+    """A byte relay between the fake robot's pty and a new pty for the service, in its own process.
+
+    It does nothing but forward and timestamp, so the stamps are taken right at the service's
+    pty: SIP bytes in (written toward the service) and VEL bytes out (read from the service).
+    """
+    import select
+    import tty
+
+    ser = os.open(robot_tty, os.O_RDWR | os.O_NOCTTY)
+    tty.setraw(ser)
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    print(os.ttyname(slave), flush=True)
+    sips: list[float] = []
+    vels: list[float] = []
+    stop = False
+
+    def on_term(*_: Any) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    while not stop:
+        try:
+            r, _, _ = select.select([ser, master], [], [], 0.2)
+        except InterruptedError:
+            continue
+        for fd in r:
+            try:
+                data = os.read(fd, 4096)
+            except OSError:
+                continue
+            if fd == ser:
+                try:
+                    os.write(master, data)
+                except OSError:
+                    continue
+                now = time.monotonic()
+                i = data.find(b"\xfa\xfb")
+                while i >= 0:
+                    if i + 3 < len(data) and data[i + 3] in (0x32, 0x33):
+                        sips.append(now)
+                    i = data.find(b"\xfa\xfb", i + 2)
+            else:
+                now = time.monotonic()
+                os.write(ser, data)
+                i = data.find(b"\xfa\xfb\x06\x0b")
+                while i >= 0:
+                    vels.append(now)
+                    i = data.find(b"\xfa\xfb\x06\x0b", i + 4)
+    print("RELAY " + json.dumps({"sips": sips, "vels": vels}), flush=True)
+    return 0
+
+
 async def latency_run(phase_lock: bool, duration: float, thread: bool = True) -> dict[str, Any]:
-    """Fake robot here (stamping SIPs at its pty), service in a child; match commands to SIPs."""
-    from p3dx_rt.arcos.commands import Cmd
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
-
-    robot = FakeRobot(FakeRobotConfig(seed=1))
-    server = FakeRobotServer(robot)
-    path = await server.serve_pty()
-    sip_times: list[float] = []
-    orig = server.runner.sink
-    assert orig is not None
-
-    def stamped(data: bytes) -> None:
-        orig(data)
-        # a SIP frame: FA FB n 0x32/0x33 ...; stamp after the bytes went to the OS
-        if len(data) > 3 and data[3] in (0x32, 0x33):
-            sip_times.append(time.monotonic())
-
-    server.runner.sink = stamped
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, str(Path(__file__).resolve()), "--child", f"serial://{path}",
-        "--phase-lock", "1" if phase_lock else "0", "--duration", str(duration),
-        "--thread", "1" if thread else "0",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
-    assert proc.stdout is not None
-    line = await asyncio.wait_for(proc.stdout.readline(), 30)
-    if not line.startswith(b"RUNNING"):
-        raise RuntimeError(f"child: {line!r}")
-    t_run = time.monotonic()
-    await asyncio.sleep(1.0)  # settle: phase lock converges, caches warm
-    cpu0, w0 = proc_cpu_s(proc.pid), time.monotonic()
-    await asyncio.sleep(max(1.0, duration - 2.5))
-    cpu1, w1 = proc_cpu_s(proc.pid), time.monotonic()
-    rss = proc_rss_mb(proc.pid)
-    out = b""
-    while True:
-        line = await asyncio.wait_for(proc.stdout.readline(), 30)
-        if not line:
-            break
-        out += line
-    await proc.wait()
-    await server.aclose()
-    result = json.loads(out.split(b"RESULT ", 1)[1])
-    # SIP -> command: for each VEL frame, the last SIP written before it
+    """Fake robot -> relay (stamps) -> service child; match each VEL to the SIP just before it."""
     import bisect
 
+    robot, robot_tty = start_fake_robot_pty()
+    relay = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--relay", robot_tty],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        assert relay.stdout is not None
+        svc_tty = relay.stdout.readline().decode().strip()
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, str(Path(__file__).resolve()), "--child", f"serial://{svc_tty}",
+            "--phase-lock", "1" if phase_lock else "0", "--duration", str(duration),
+            "--thread", "1" if thread else "0",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
+        assert proc.stdout is not None
+        line = await asyncio.wait_for(proc.stdout.readline(), 30)
+        if not line.startswith(b"RUNNING"):
+            raise RuntimeError(f"child: {line!r}")
+        t_run = time.monotonic()
+        await asyncio.sleep(1.0)  # settle: phase lock converges
+        cpu0, w0 = proc_cpu_s(proc.pid), time.monotonic()
+        await asyncio.sleep(max(1.0, duration - 2.5))
+        cpu1, w1 = proc_cpu_s(proc.pid), time.monotonic()
+        rss = proc_rss_mb(proc.pid)
+        out = await asyncio.wait_for(proc.stdout.read(), 30)
+        await proc.wait()
+    finally:
+        os.kill(relay.pid, signal.SIGTERM)
+        rout, _ = relay.communicate(timeout=10)
+        stop_procs([robot])
+    stamps = json.loads(rout.split(b"RELAY ", 1)[1])
+    result = json.loads(out.split(b"RESULT ", 1)[1])
+    sips = stamps["sips"]
     lat = []
-    for t, c in robot.received_commands:
-        # only the steady part: not the start, not the shutdown's VEL 0
-        if c.cmd != Cmd.VEL or t < t_run + 1.0 or t > w1:
+    for t in stamps["vels"]:
+        if t < t_run + 1.0 or t > w1:  # steady part only: not the start, not the shutdown's VEL 0
             continue
-        i = bisect.bisect_right(sip_times, t) - 1
+        i = bisect.bisect_right(sips, t) - 1
         if i >= 0:
-            lat.append(t - sip_times[i])
+            lat.append(t - sips[i])
     return {"sip_to_cmd": summary_ms(lat), "sip_age": result["sip_age"], "child": result,
             "cpu_pct": 100 * (cpu1 - cpu0) / (w1 - w0), "rss_mb": rss}
 
@@ -247,7 +293,10 @@ def main() -> int:
     ap.add_argument("--phase-lock", default="1", help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument("--thread", default="1", help=argparse.SUPPRESS)
+    ap.add_argument("--relay", metavar="TTY", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.relay:
+        return relay_main(args.relay)
     if args.child:
         return child_main(args.child, args.phase_lock == "1", args.duration, args.thread == "1")
 

@@ -39,9 +39,10 @@ async def _main(config: Any, *, zenoh: bool) -> int:
     import logging
     import signal
 
-    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.robot_service import RobotService, tune_process
 
     log = logging.getLogger("p3dx_rt.run")
+    tune_process()
     service = RobotService(config)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -35,7 +36,7 @@ from p3dx_rt.safety import (
 )
 from p3dx_rt.schedule import TickScheduler, TickTiming
 
-__all__ = ["RobotService", "CommandRejected", "ServiceState", "LISTENER_KINDS"]
+__all__ = ["RobotService", "CommandRejected", "ServiceState", "LISTENER_KINDS", "tune_process"]
 
 log = logging.getLogger("p3dx_rt.service")
 
@@ -196,6 +197,17 @@ def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
     return ctl, mapper
 
 
+def tune_process(switch_interval_s: float = 0.0005) -> None:
+    """Process-wide settings for the service process (called by `p3dx-rt run`, not by the class).
+
+    A shorter GIL switch interval bounds how long the controller worker or the timer thread can
+    wait for the interpreter while the loop thread is busy (default 5 ms -> 0.5 ms).
+    """
+    import sys
+
+    sys.setswitchinterval(switch_interval_s)
+
+
 class RobotService:
     """Loop + safety + driver + controller + systemd notify for one robot.
 
@@ -243,7 +255,6 @@ class RobotService:
         self.scheduler: TickScheduler | None = None
         self.client: Any | None = None
         self.latest: Any | None = None  # freshest RobotState
-        self.identity: Any | None = None
         self.connects = 0
         self.connect_failures = 0
         self.commands_written = 0
@@ -266,7 +277,6 @@ class RobotService:
         self._check_at = math.inf
         self._started_at = clock()
         self._ready_notified = False
-        self._compute_inflight: asyncio.Future[Any] | None = None
         self.compute_timeouts = 0
         self.compute_errors = 0
         self._miss_flag = False
@@ -399,6 +409,11 @@ class RobotService:
         """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
         self._loop = asyncio.get_running_loop()
         self._worker = _Worker(self._loop)
+        # build the controller (and import numpy/pydantic models) now, not inside the first command
+        if self._controller is None:
+            self._controller, self._mapper = self._controller_factory(self.config)
+        import p3dx_rt.mapping  # noqa: F401 - warm the import used on the write path
+        import p3dx_rt.trajectories  # noqa: F401
         # the precise timer needs our clock to be the real monotonic clock it sleeps on
         if self.config.loop.precise_timer and self.clock is time.monotonic:
             self._timer = _PreciseTimer(self._loop)
@@ -500,6 +515,10 @@ class RobotService:
             if not self._ready_notified:
                 self._ready_notified = True
                 self.notifier.ready(self.state.value)
+                # everything allocated so far lives for the whole run: keep it out of the
+                # cyclic GC's generations so full collections stay short (tail latency)
+                gc.collect()
+                gc.freeze()
             log.info("connected to %s (%s)", self.config.port, getattr(client, "identity", None))
             # wait for link loss (or shutdown)
             lost = asyncio.ensure_future(self._link_changed.wait())
@@ -741,7 +760,8 @@ class RobotService:
             self.notifier.watchdog(t_w)
         self.notifier.status(self.state.value)
         if self._listeners["telemetry"]:
-            self._publish("telemetry", self._telemetry(tick, st, ref, out, v, w))
+            self.last_telemetry = self._telemetry(tick, st, ref, out, v, w)
+            self._publish("telemetry", self.last_telemetry)
 
     async def _compute(self, traj: _Trajectory, st: Any, tt: float, ref_t: float) -> tuple[Any, Any, float, float] | None:
         """Controller step on the worker thread, bounded by what is left of the error budget."""
