@@ -54,6 +54,14 @@ def test_metrics_from_series() -> None:
     assert d["rms_position_error_m"] is None and d["settle_time_5cm_s"] is None
 
 
+def test_heading_error_is_wrapped() -> None:
+    """Robot at -pi + 0.05 on a line heading pi - 0.05: the recorded heading error is 0.1 rad, not 0.1 - 2 pi."""
+    th = -math.pi + 0.05
+    r = run(trajectory=Line(heading=math.pi - 0.05), ic=(0.0, 0.0, th, 0.2 * math.cos(th), 0.2 * math.sin(th), 0.0),
+            duration_s=0.3)
+    assert r.series["e_heading"][0] == pytest.approx(0.1, abs=1e-12)
+
+
 def test_initial_states() -> None:
     cfg = SimConfig(trajectory=Circle(), ic="paper")
     assert initial_state(cfg) == pytest.approx(PAPER_IC_PROJECTED)
