@@ -12,6 +12,7 @@ The step uses plain floats and the ``math`` module only: it is the real-time hot
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -244,7 +245,7 @@ class SlidingModeController:
             return vx * s, vy * s
         return vx, vy
 
-    def step(self, x: Any, ref_k: RefLike, ref_k1: RefLike, ref_k2: RefLike) -> ControlOutput:
+    def step(self, x: Sequence[float], ref_k: RefLike, ref_k1: RefLike, ref_k2: RefLike) -> ControlOutput:
         """Sample k: ``x = (x, y, theta, vx, vy, omega)`` measured now; references at k, k+1, k+2."""
         x1, x2, x3, x4, x5, x6 = x
         T = self._T

@@ -30,7 +30,7 @@ from p3dx_rt.model import PAPER_IC_PROJECTED, PAPER_IC_RAW, euler_step, lateral_
 from p3dx_rt.params import MassSchedule, RobotParams
 from p3dx_rt.plant import ServoConfig, ServoPlant, TorquePlant
 
-__all__ = ["SimConfig", "SimResult", "simulate", "initial_state", "compute_metrics", "IC_CHOICES"]
+__all__ = ["SimConfig", "SimResult", "simulate", "initial_state", "compute_metrics", "as_sampler", "IC_CHOICES"]
 
 IC_CHOICES = ("paper", "paper-raw", "reference", "reference-rest")
 
@@ -76,7 +76,7 @@ class SimConfig(BaseModel):
     @field_validator("trajectory")
     @classmethod
     def _check_traj(cls, v: Any) -> Any:
-        _build_trajectory(v)
+        as_sampler(v)
         return v
 
     def mapping_config(self) -> MappingConfig:
@@ -108,7 +108,7 @@ class SimConfig(BaseModel):
         }
 
 
-def _build_trajectory(spec: Any) -> Any:
+def as_sampler(spec: Any) -> Any:
     """A sampler (``sample(t) -> RefSample``) from a spec or an already built trajectory."""
     if hasattr(spec, "sample"):
         return spec
@@ -130,7 +130,7 @@ def initial_state(cfg: SimConfig, trajectory: Any = None) -> tuple[float, ...]:
         return tuple(PAPER_IC_PROJECTED)
     if ic == "paper-raw":
         return tuple(PAPER_IC_RAW)
-    r = (trajectory if trajectory is not None else _build_trajectory(cfg.trajectory)).sample(0.0)
+    r = (trajectory if trajectory is not None else as_sampler(cfg.trajectory)).sample(0.0)
     if ic == "reference":
         return (r.x, r.y, r.theta, r.vx, r.vy, r.omega)
     return (r.x, r.y, r.theta, 0.0, 0.0, 0.0)
@@ -209,7 +209,7 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
     p = cfg.params
     ctl_cfg = cfg.controller
     T = ctl_cfg.T
-    traj = _build_trajectory(cfg.trajectory)
+    traj = as_sampler(cfg.trajectory)
     n = int(round(cfg.duration_s / T))
     refs = [traj.sample(k * T) for k in range(n + 2)]
     ctl = SlidingModeController(ctl_cfg, p)

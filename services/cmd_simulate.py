@@ -218,8 +218,10 @@ def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> l
         plt.close(fig)
         paths.append(p)
 
+    from p3dx_rt.sim import as_sampler
+
     # reference drawn over the whole planned run, the robot up to where it stopped
-    traj = cfg.trajectory.build() if hasattr(cfg.trajectory, "build") else cfg.trajectory
+    traj = as_sampler(cfg.trajectory)
     tt = np.linspace(0.0, cfg.duration_s, 600)
     ref = np.array([[r.x, r.y] for r in (traj.sample(float(v)) for v in tt)])
     fig, ax = plt.subplots(figsize=(5.5, 5.0))
