@@ -107,7 +107,7 @@ class TimeoutsConfig(_Section):
 
 class ReconnectConfig(_Section):
     initial_s: float = Field(0.2, gt=0, le=10.0, description="first reconnect delay")
-    max_s: float = Field(5.0, gt=0, le=120.0, description="backoff cap")
+    max_s: float = Field(1.0, gt=0, le=120.0, description="backoff cap (reconnect <= this after the robot is back)")
     factor: float = Field(2.0, ge=1.0, le=10.0)
     connect_timeout_s: float = Field(3.0, gt=0, le=60.0)
 
@@ -301,7 +301,7 @@ shutdown_s = 0.6
 
 [reconnect]
 initial_s = 0.2
-max_s = 5.0
+max_s = 1.0                       # a returning robot is picked up within ~1 s
 factor = 2.0
 connect_timeout_s = 3.0
 
