@@ -95,6 +95,7 @@ class LoopStats:
         self.misses = 0
         self.skipped = 0
         self.no_sip_ticks = 0
+        self.failed = 0
         self.window_timeouts = 0
         self.consecutive_misses = 0
         self.max_consecutive_misses = 0
@@ -120,7 +121,8 @@ class LoopStats:
             escalate = self._miss() or escalate
         return escalate
 
-    def record(self, tick: TickStats) -> Verdict:
+    def record(self, tick: TickStats, *, failed: bool = False) -> Verdict:
+        """Account one tick; `failed` marks a tick that produced no command (e.g. controller timeout)."""
         self.ticks += 1
         self.last = tick
         for f in self.FIELDS:
@@ -132,7 +134,9 @@ class LoopStats:
         if tick.trigger == "window-timeout":
             self.window_timeouts += 1
         escalate = self.record_skipped(tick.skipped_before)
-        miss = tick.total > self.error_s
+        miss = failed or tick.total > self.error_s
+        if failed:
+            self.failed += 1
         warn = tick.total > self.warn_s
         if warn:
             self.warnings += 1
@@ -150,6 +154,7 @@ class LoopStats:
             "misses": self.misses,
             "skipped": self.skipped,
             "no_sip_ticks": self.no_sip_ticks,
+            "failed": self.failed,
             "window_timeouts": self.window_timeouts,
             "consecutive_misses": self.consecutive_misses,
             "max_consecutive_misses": self.max_consecutive_misses,

@@ -73,3 +73,10 @@ def test_no_sip_and_window_timeouts_counted() -> None:
 def test_bad_budget_rejected(kw: dict) -> None:
     with pytest.raises(ValueError):
         LoopStats(**kw)
+
+
+def test_failed_tick_is_a_miss_even_when_short() -> None:
+    ls = LoopStats(warn_s=0.03, error_s=0.15, escalate_after=2)
+    assert ls.record(tick(0, 0.001), failed=True).miss
+    v = ls.record(tick(1, 0.001), failed=True)
+    assert v.escalate and ls.failed == 2 and ls.summary()["failed"] == 2
