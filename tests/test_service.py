@@ -441,3 +441,35 @@ async def test_default_fake_url_runs_in_process() -> None:
         assert robot.watchdog_trips == 0
     finally:
         await r.close()
+
+
+@pytest.mark.slow
+async def test_pty_closed_faults_and_reconnects_through_a_stable_name(tmp_path: Path) -> None:
+    """Like udev's /dev/p3dx: the service opens a symlink; the pty behind it dies and comes back."""
+    robot = FakeRobot(FakeRobotConfig(seed=4))
+    server = FakeRobotServer(robot)
+    link = tmp_path / "p3dx"
+    link.symlink_to(await server.serve_pty())
+    r = await start(cfg(f"serial://{link}", reconnect={"initial_s": 0.1, "max_s": 0.3}))
+    svc = r.svc
+    try:
+        svc.arm()
+        svc.teleop(0.2, 0.0)
+        await asyncio.sleep(0.3)
+        await server.aclose()  # the pty master closes: the device is gone
+        t_cut = time.monotonic()
+        await wait_for(lambda: svc.state is not S.RUNNING and svc.connects == 1 and not svc.safety.linked,
+                       timeout=2)
+        assert time.monotonic() - t_cut < 0.5
+        assert "FAULT" in [h["to"] for h in svc.status()["history"]]
+        server = FakeRobotServer(robot)
+        link.unlink()
+        link.symlink_to(await server.serve_pty())
+        await wait_for(lambda: svc.state is S.IDLE and svc.connects == 2, timeout=4)
+        await asyncio.sleep(0.3)
+        assert svc.state is S.IDLE and not robot.motors_enabled
+        svc.arm()
+        assert svc.state is S.READY
+    finally:
+        await r.close()
+        await server.aclose()

@@ -83,3 +83,34 @@ async def test_sigterm_stops_the_robot_and_exits_zero(tmp_path: Path, transport:
         rest = await _recv_until(sock, lambda m: "STOPPING=1" in m, timeout=1)
         assert rest
         sock.close()
+
+
+@pytest.mark.slow
+async def test_run_with_only_a_config_file_uses_the_fake_robot_and_exits_zero(tmp_path: Path) -> None:
+    conf = tmp_path / "config.toml"
+    conf.write_text('robot_id = "cfg-only"\n[loop]\nperiod_s = 0.2\n')
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.setblocking(False)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
+    env.update({"NOTIFY_SOCKET": sock_path})
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "p3dx_rt.services.cli", "run", "--config", str(conf), "--no-zenoh", env=env,
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+    try:
+        await _recv_until(sock, lambda m: "READY=1" in m, timeout=20)
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGINT)  # Ctrl-C behaves like SIGTERM
+        rc = await asyncio.wait_for(proc.wait(), timeout=5)
+        elapsed = time.monotonic() - t_term
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    err = (await proc.stderr.read()).decode()
+    assert rc == 0, err
+    assert elapsed <= 1.0
+    assert "fake://" in err  # it connected to the in-process fake robot (log line)
+    await _recv_until(sock, lambda m: "STOPPING=1" in m, timeout=1)
+    sock.close()
