@@ -897,9 +897,9 @@ async def row_client_death(sig: str, runs: int = 10, *, seed: int = 8) -> Row:
 # child mode: the product's `p3dx-rt run`, plus a driver task that arms and starts a circle
 
 
-def child_main(drive: str, argv: list[str]) -> int:
-    """Run `p3dx_rt.services.cmd_run.run` unchanged; a small task arms and starts the circle and
-    prints RUNNING on stdout (the commanding side lives in this process for lack of Zenoh)."""
+def run_product_with_driver(driver: Callable[[Any], Awaitable[None]], argv: list[str]) -> int:
+    """Run `p3dx_rt.services.cmd_run.run(argv)` unchanged, plus ``driver(service)`` as a task on
+    the service's loop (arming and starting motion in-process, standing in for an operator)."""
     import argparse as _ap
 
     from p3dx_rt.services import cmd_run
@@ -908,18 +908,7 @@ def child_main(drive: str, argv: list[str]) -> int:
     orig_run = RobotService.run
 
     async def driven_run(self: RobotService) -> None:
-        async def drive_task() -> None:
-            while self.state is not S.IDLE:
-                await asyncio.sleep(0.02)
-            if drive == "idle":
-                print("IDLE", flush=True)
-                return
-            self.arm()
-            await asyncio.sleep(0.3)
-            self.start_trajectory(dict(CIRCLE))
-            print("RUNNING", flush=True)
-
-        t = asyncio.get_running_loop().create_task(drive_task())
+        t = asyncio.get_running_loop().create_task(driver(self))
         try:
             await orig_run(self)
         finally:
@@ -929,6 +918,24 @@ def child_main(drive: str, argv: list[str]) -> int:
     parser = _ap.ArgumentParser()
     cmd_run.add_arguments(parser)
     return cmd_run.run(parser.parse_args(argv))
+
+
+def child_main(drive: str, argv: list[str]) -> int:
+    """The product's `p3dx-rt run`; a driver arms, starts the circle and prints RUNNING on stdout
+    (the commanding side lives in this process so that the row needs no Zenoh)."""
+
+    async def driver(svc: Any) -> None:
+        while svc.state is not S.IDLE:
+            await asyncio.sleep(0.02)
+        if drive == "idle":
+            print("IDLE", flush=True)
+            return
+        svc.arm()
+        await asyncio.sleep(0.3)
+        svc.start_trajectory(dict(CIRCLE))
+        print("RUNNING", flush=True)
+
+    return run_product_with_driver(driver, argv)
 
 
 # ---------------------------------------------------------------------------------------------
