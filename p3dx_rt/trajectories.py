@@ -85,7 +85,10 @@ def _wrap_np(a: np.ndarray) -> np.ndarray:
 
 
 class _Spec(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    """Base of the trajectory specs: what remote clients send, so no type coercion ("1.0" or true
+    for a number is refused) wherever the spec is validated, also when nested in another model."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True)
 
     def build(self) -> Trajectory:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -311,6 +314,14 @@ class Waypoints(_Spec):
     points: list[tuple[Coord, Coord]] = Field(..., min_length=2, max_length=1000)
     speed: float = Field(0.3, gt=0, le=MAX_SPEED_M_S, description="speed limit, m/s")
     accel: float = Field(0.3, gt=0, le=10.0, description="tangential acceleration, m/s^2")
+
+    @field_validator("points", mode="before")
+    @classmethod
+    def _pairs_from_lists(cls, pts: Any) -> Any:
+        """JSON has no tuples: accept ``[[x, y], ...]`` from a decoded JSON document (strict mode would not)."""
+        if isinstance(pts, (list, tuple)):
+            return [tuple(p) if isinstance(p, list) else p for p in pts]
+        return pts
 
     @field_validator("points")
     @classmethod

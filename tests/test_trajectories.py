@@ -207,6 +207,41 @@ def test_invalid_specs_rejected_with_message(obj: dict, fragment: str) -> None:
     assert fragment in str(ei.value)
 
 
+@pytest.mark.parametrize(
+    ("obj", "field"),
+    [
+        ({"type": "circle", "radius": "1.0"}, "radius"),
+        ({"type": "circle", "center_y": True}, "center_y"),
+        ({"type": "line", "speed": "0.2"}, "speed"),
+        ({"type": "figure8", "period": False}, "period"),
+        ({"type": "waypoints", "points": [[0, 0], ["1", 0]]}, "points"),
+        ({"type": "velocity", "duration": "5"}, "duration"),
+    ],
+)
+def test_wrong_json_types_are_refused_not_coerced(obj: dict, field: str) -> None:
+    """Specs come from remote clients: a string or a boolean for a number is an error, in every path
+    (dict, JSON text, and nested in another model such as a command payload)."""
+    from pydantic import BaseModel
+
+    from p3dx_rt.trajectories import TrajectorySpec
+
+    class Outer(BaseModel):  # a lax model around the spec, like a payload schema
+        trajectory: TrajectorySpec
+
+    for attempt in (lambda: parse_trajectory(obj), lambda: parse_trajectory(json.dumps(obj)),
+                    lambda: Outer.model_validate_json(json.dumps({"trajectory": obj}))):
+        with pytest.raises(ValidationError) as ei:
+            attempt()
+        assert field in str(ei.value)
+
+
+def test_waypoints_accept_json_arrays_and_ints() -> None:
+    """Strictness must not reject what JSON can express: [[x, y], ...] lists and integer numbers."""
+    from_dict = parse_trajectory(json.loads('{"type": "waypoints", "points": [[0, 0], [1, 2]], "speed": 1}'))
+    assert from_dict == Waypoints(points=[(0.0, 0.0), (1.0, 2.0)], speed=1.0)
+    assert parse_trajectory('{"type": "circle", "radius": 2, "omega": 1}') == Circle(radius=2.0, omega=1.0)
+
+
 def test_json_nan_and_garbage_rejected() -> None:
     with pytest.raises(ValidationError):
         parse_trajectory('{"type": "circle", "radius": NaN}')
