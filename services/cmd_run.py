@@ -38,6 +38,7 @@ async def _main(config: Any, *, zenoh: bool) -> int:
     import asyncio
     import logging
     import signal
+    import sys
 
     from p3dx_rt.services.robot_service import RobotService, tune_process
 
@@ -53,7 +54,11 @@ async def _main(config: Any, *, zenoh: bool) -> int:
         if mod is None:
             log.warning("Zenoh interface not installed; running without it")
         else:
-            handle = await mod.attach(service, config)
+            try:
+                handle = await mod.attach(service, config)
+            except Exception as exc:  # noqa: BLE001 - a bad Zenoh config must not look like a crash
+                print(f"p3dx-rt run: cannot start the Zenoh interface: {exc}", file=sys.stderr)
+                return 2
     run = asyncio.create_task(service.run())
     try:
         await run

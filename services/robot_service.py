@@ -611,6 +611,13 @@ class RobotService:
         waiter = self._sip_waiter
         if waiter is not None and not waiter.done():
             waiter.set_result(st)
+            # the waiting tick resumes first; odom publishing (JSON, Zenoh) queues behind it
+            if self._loop is not None:
+                self._loop.call_soon(self._after_sip, st)
+                return
+        self._after_sip(st)
+
+    def _after_sip(self, st: Any) -> None:
         if self._listeners["odom"]:
             self._publish("odom", st.as_dict() if hasattr(st, "as_dict") else dict(vars(st)))
         self._schedule_check()
@@ -789,11 +796,19 @@ class RobotService:
             if not self.config.loop.controller_thread:
                 return job()  # inline: ~10 us, but a hung controller would hang the loop
             fut = worker.submit(job)
-            return await asyncio.wait_for(asyncio.shield(fut), timeout=max(0.001, budget))
-        except TimeoutError:
-            self.compute_timeouts += 1
-            self._force_miss()
-            return None
+            # no wait_for/shield: each wrapper costs a loop iteration on the latency path; on
+            # timeout the worker's future is resolved with a sentinel and its late result dropped
+            handle = self._loop.call_later(max(0.001, budget), _resolve_timeout, fut) if self._loop else None
+            try:
+                res = await fut
+            finally:
+                if handle is not None:
+                    handle.cancel()
+            if res is _TIMED_OUT:
+                self.compute_timeouts += 1
+                self._force_miss()
+                return None
+            return res
         except Exception as exc:  # noqa: BLE001 - a controller error stops motion, not the service
             self.compute_errors += 1
             log.error("controller step failed: %r", exc)
@@ -907,6 +922,14 @@ class RobotService:
             d["controller"] = {k: out_v for k, out_v in out.as_dict().items()
                                if isinstance(out_v, (int, float, str))}
         return d
+
+
+_TIMED_OUT = object()
+
+
+def _resolve_timeout(fut: asyncio.Future[Any]) -> None:
+    if not fut.done():
+        fut.set_result(_TIMED_OUT)
 
 
 def _quantise(v: float, w: float) -> Any:
