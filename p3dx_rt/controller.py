@@ -42,9 +42,12 @@ def state_vector(x: float, y: float, theta: float, v: float, omega: float) -> tu
 
 
 class ControllerConfig(BaseModel):
-    """Every constant of the controller, validated (see docs/controller.md for the meaning)."""
+    """Every constant of the controller, validated (see docs/controller.md for the meaning).
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    Infinite values are refused too: kappa = inf, say, would silently zero the angular input.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     T: float = Field(0.3, ge=0.05, le=1.0, description="sampling period, s")
     delta1: float = Field(0.4 / 0.3, description="x position error gain, 1/s; delta1*T in (0, 1)")

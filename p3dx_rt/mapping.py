@@ -32,9 +32,9 @@ _RAD2DEG = 180.0 / math.pi
 
 
 class MappingConfig(BaseModel):
-    """Limits and quantisation of the velocity interface."""
+    """Limits and quantisation of the velocity interface (finite numbers only: None switches a limit off)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     mode: Literal["nominal", "estimated"] = "nominal"
     v_max_m_s: float = Field(1.2, gt=0.0, description="|v| limit of the command")

@@ -72,6 +72,10 @@ def cfg(**kw: float | None) -> ControllerConfig:
         ("kappa", 0.0),
         ("vd_max", -0.1),
         ("vd_max", 0.0),  # would leave no desired heading (atan2(0, 0))
+        ("kappa", math.inf),  # would zero u_A without a word
+        ("dA_max", math.inf),
+        ("p_max", math.inf),
+        ("p0_P", math.nan),
         ("p0_A", -1.0),
     ],
 )

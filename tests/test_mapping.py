@@ -126,6 +126,8 @@ def test_non_finite_command_is_rejected_and_changes_nothing() -> None:
 def test_mapping_config_validation() -> None:
     with pytest.raises(ValidationError, match="v_max_m_s"):
         MappingConfig(v_max_m_s=0.0)
+    with pytest.raises(ValidationError, match="accel_m_s2"):
+        MappingConfig(accel_m_s2=math.inf)  # None, not inf, switches the limit off
     with pytest.raises(ValidationError, match="mode"):
         MappingConfig(mode="torque")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="T must be"):
