@@ -249,8 +249,14 @@ class SlidingModeController:
         return vx, vy
 
     def step(self, x: Sequence[float], ref_k: RefLike, ref_k1: RefLike, ref_k2: RefLike) -> ControlOutput:
-        """Sample k: ``x = (x, y, theta, vx, vy, omega)`` measured now; references at k, k+1, k+2."""
+        """Sample k: ``x = (x, y, theta, vx, vy, omega)`` measured now; references at k, k+1, k+2.
+
+        A non-finite state raises ValueError before anything is touched: one NaN would otherwise
+        stay in the RLS estimates for good.
+        """
         x1, x2, x3, x4, x5, x6 = x
+        if not math.isfinite(x1 + x2 + x3 + x4 + x5 + x6):  # one check: NaN/inf in any term
+            raise ValueError(f"controller state must be finite, got {tuple(x)!r}")
         T = self._T
         d1 = self._d1
         d2 = self._d2

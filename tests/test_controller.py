@@ -233,6 +233,20 @@ def test_k0_uses_current_error_and_second_step_uses_stored_error() -> None:
     assert again == out0
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_state_is_refused_and_changes_nothing(bad: float) -> None:
+    ctl = SlidingModeController(cfg(), P)
+    x = (0.05, -0.02, 0.1, 0.2, 0.0, 0.0)
+    ctl.step(x, line_ref(0.0), line_ref(T), line_ref(2 * T))
+    before = (ctl.k, ctl.rls_A.delta, ctl.rls_A.p, ctl.rls_P.delta, ctl.rls_P.p, ctl._e1_prev, ctl._uA_prev)
+    for i in range(6):
+        xs = list(x)
+        xs[i] = bad
+        with pytest.raises(ValueError, match="finite"):
+            ctl.step(tuple(xs), line_ref(T), line_ref(2 * T), line_ref(3 * T))
+    assert (ctl.k, ctl.rls_A.delta, ctl.rls_A.p, ctl.rls_P.delta, ctl.rls_P.p, ctl._e1_prev, ctl._uA_prev) == before
+
+
 def test_vd_saturation() -> None:
     ctl = SlidingModeController(cfg(vd_max=0.6), P)
     x = (-3.0, -3.0, 0.0, 0.0, 0.0, 0.0)
