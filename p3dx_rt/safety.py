@@ -389,11 +389,20 @@ class SafetySupervisor:
                 self.transition(S.READY, "stop settle timeout (robot still reports motion)")
                 self._emit("warning", {"reason": "robot did not report rest within stop_settle_s"})
 
-    def on_deadline_escalation(self, misses: int) -> None:
+    def on_deadline_escalation(self, misses: int) -> bool:
+        """N consecutive misses: a safe stop (FAULT) if the robot is being moved; returns whether it faulted.
+
+        In IDLE / READY the robot is already commanded to zero, so the escalation is only reported:
+        faulting there would just force a re-arm after a stall that moved nothing.
+        """
         self.counters.deadline_escalations += 1
-        self._fault(f"deadline escalation: {misses} consecutive misses")
-        if self.state is S.FAULT:
-            self.fault_cleared = True  # the loop is back if it got to call us; re-arm allowed
+        reason = f"deadline escalation: {misses} consecutive misses"
+        if self.state not in (S.RUNNING, S.STOPPING):
+            self._emit("warning", {"reason": reason, "action": f"none (state {self.state.value}, not moving)"})
+            return False
+        self._fault(reason)
+        self.fault_cleared = True  # the loop is back if it got to call us; re-arm allowed
+        return True
 
     # ------------------------------------------------------------------ commands
     def arm(self) -> dict[str, Any]:

@@ -757,8 +757,9 @@ class RobotService:
         verdict = self.stats.record(tick, failed=self._miss_flag)
         if verdict.escalate:
             log.error("deadline escalation: %d consecutive misses", verdict.consecutive_misses)
-            self._event("deadline_escalation", {"consecutive_misses": verdict.consecutive_misses})
-            sup.on_deadline_escalation(verdict.consecutive_misses)
+            faulted = sup.on_deadline_escalation(verdict.consecutive_misses)
+            self._event("deadline_escalation", {"consecutive_misses": verdict.consecutive_misses,
+                                                "safe_stop": faulted})
             self._write_zero()
         elif verdict.miss:
             self._event("deadline_miss", {"k": timing.k, "total_s": total, "budget_s": self.stats.error_s})

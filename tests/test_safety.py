@@ -313,10 +313,22 @@ def test_deadline_escalation_is_a_fault_rearmable() -> None:
     sup, clock, _, _ = connected()
     sup.arm()
     sup.start_trajectory()
-    sup.on_deadline_escalation(3)
+    assert sup.on_deadline_escalation(3) is True
     assert sup.state is S.FAULT and "deadline" in sup.fault_reason
+    assert sup.gate(0.3, 0.0, 0.3) == (0.0, 0.0)
     sup.arm()
     assert sup.state is S.READY
+
+
+@pytest.mark.parametrize("armed", [False, True])
+def test_deadline_escalation_while_not_moving_is_reported_only(armed: bool) -> None:
+    sup, clock, trs, evs = connected()
+    if armed:
+        sup.arm()
+    before = sup.state
+    assert sup.on_deadline_escalation(3) is False
+    assert sup.state is before and sup.counters.deadline_escalations == 1
+    assert any(k == "warning" and "deadline escalation" in d["reason"] for k, d in evs)
 
 
 @pytest.mark.parametrize("kw,reason", [({"stall": True}, "stall"), ({"bumpers": 0x0004}, "bumper")])
