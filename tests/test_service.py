@@ -473,3 +473,25 @@ async def test_pty_closed_faults_and_reconnects_through_a_stable_name(tmp_path: 
     finally:
         await r.close()
         await server.aclose()
+
+
+async def test_trajectory_lease_needs_heartbeats(pty_robot) -> None:
+    robot, _, path = pty_robot
+    r = await start(cfg(f"serial://{path}", loop={"period_s": 0.3}, timeouts={"lease_s": 0.4}))
+    svc = r.svc
+    try:
+        svc.arm()
+        svc.start_trajectory({"type": "line", "speed": 0.2}, owner="op")
+        for _ in range(6):  # alive for 0.9 s: 3 lease periods
+            await asyncio.sleep(0.15)
+            assert svc.heartbeat("op")["lease"] == "renewed"
+        assert svc.state is S.RUNNING
+        t_last = time.monotonic()
+        await wait_for(lambda: svc.state is not S.RUNNING, timeout=2)
+        # stopped within the lease (+ timer slack), not at the next 0.3 s tick boundary
+        assert 0.4 <= time.monotonic() - t_last < 0.55
+        assert "lease expired" in svc.safety.stop_latch
+        await asyncio.sleep(0.05)
+        assert vel_commands(robot)[-1][2] == 0
+    finally:
+        await r.close()
