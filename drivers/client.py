@@ -33,7 +33,7 @@ from typing import Any
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.framing import Frame, StreamParser
 from p3dx_rt.arcos.packets import (CONFIG_PAC, ENCODER_PAC, RESET_PACS, SIP_TYPES, SYNC2_REPLY, ConfigPacket,
-                                   EncoderPacket, PacketError, decode_config, decode_encoder, decode_sip,
+                                   EncoderPacket, PacketError, Sip, decode_config, decode_encoder, decode_sip,
                                    decode_sync_reply)
 from p3dx_rt.arcos.units import Odometry, RobotUnits, sip_to_state, units_for_subclass
 from p3dx_rt.state import RobotState
@@ -154,6 +154,7 @@ class ArcosClient:
         self.config: ConfigPacket | None = None
         self.config_note = "not requested"
         self.latest: RobotState | None = None
+        self.latest_sip: Sip | None = None            # raw wire fields of the last SIP (diagnostics)
         self.latest_encoder: EncoderPacket | None = None
         self.on_state: list[Callable[[RobotState], None]] = []
         self.on_link_lost: list[Callable[[ArcosConnectionError], None]] = []
@@ -433,6 +434,7 @@ class ArcosClient:
             self._last_sip_t = now
             self._sip_times.append(now)
             self.latest = st
+            self.latest_sip = sip
             for q in self._queues:
                 q.append(st)
             self._state_event.set()

@@ -288,6 +288,7 @@ class FakeRobot:
         self._t: float | None = None
         self._next_sip = math.inf
         self._last_rx = -math.inf
+        self._t_now = 0.0
         self._pending_junk = b""
         self.connected = False
         self._glide = [0.0, 0.0]
@@ -584,6 +585,7 @@ class FakeRobot:
     def tick(self, now: float) -> bytes:
         """Advance plant and timers to ``now``; returns SIPs (and ENCODER packets) that fell due."""
         self._advance_to(now)
+        self._t_now = now
         out: list[bytes] = []
         if self.conn is Conn.OPEN:
             if (not self.watchdog_tripped and not self.faults.ignore_watchdog
@@ -708,6 +710,7 @@ class FakeRobot:
             compass=0, sonar=tuple(self.sonar_ranges()) if self.sonar_on else (),
             grip_state=0, anport=0, analog=0, digin=0xFF, digout=0xFF,
             battery_x10=self.config.battery_dv, charge_state=0, rotvel=rotvel, fault_flags=0,
+            latvel=0, temperature=25, soc=100, uc_time=int(self._t_now * 1e6) & 0xFFFFFFFF,
         )
         pkt = encode_sip(sip)
         self.sips_sent += 1
