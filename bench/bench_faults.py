@@ -430,7 +430,9 @@ async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, ho
             await asyncio.sleep(0.3)
             moving = [c for _, c in list(rig.robot.received_commands)[n_cmd:] if c.cmd in MOTION_CMDS and c.int_arg]
             row.check("stays stopped until re-armed", svc.state in (S.IDLE, S.FAULT) and not moving)
-        row.extra = {"link": rig.link.stats(), "connects": svc.connects, "connect_failures": svc.connect_failures}
+        ls = rig.link.stats()
+        row.extra = {"connects": svc.connects, "connect_failures": svc.connect_failures, "refused_while_cut": ls["refused"],
+                     "bytes_lost_in_cuts": ls["up"]["cut_bytes"] + ls["down"]["cut_bytes"]}
         _finish_row(row, rig)
     return row
 
@@ -506,6 +508,65 @@ async def row_corruption(rate: float, *, per: str = "byte", seconds: float = 20.
         row.check("no corrupt SIP accepted", not forged)
         if forged:
             row.notes.append(f"{len(forged)} corrupted SIPs passed the checksum")
+        _finish_row(row, rig)
+    return row
+
+
+def forge_sip(chunk: bytes, d: int = 4) -> bytes | None:
+    """Rewrite a chunk that starts with a SIP so that it still passes the checksum: +d on the high
+    byte of xpos and -d on the high byte of ypos (both high bytes of checksum words, so the word
+    sum is unchanged): x jumps by +256*d mm, y by -256*d mm. None if the chunk is not a SIP."""
+    if len(chunk) < 12 or chunk[0] != 0xFA or chunk[1] != 0xFB or chunk[3] not in SIP_TYPES:
+        return None
+    b = bytearray(chunk)
+    body = 3                                 # index of the type byte; body[2] = xpos hi, body[4] = ypos hi
+    b[body + 2] = (b[body + 2] + d) & 0xFF
+    b[body + 4] = (b[body + 4] - d) & 0xFF
+    return bytes(b)
+
+
+async def row_forged_sip(runs: int = 10, *, seed: int = 10, d: int = 4) -> Row:
+    """A corrupted SIP that the 16-bit ARCOS checksum cannot catch (two compensating byte errors:
+    pose jumps ~1 m): does the service command something it would not have commanded otherwise?
+
+    Measured: the largest change between the velocity command of the tick that used the forged
+    SIP and the commands around it, against the normal tick-to-tick change while tracking."""
+    row = Row("forged SIP passing the checksum (1 m pose jump)")
+    async with Rig(front="tcp", seed=seed, capture=True) as rig:
+        svc = rig.service
+        cmds: list[tuple[float, float, float, int | None]] = []
+        svc.add_listener("telemetry", lambda t: cmds.append((t["t"], t["command"]["v_m_s"],
+                                                               t["command"]["omega_rad_s"], t["k"])))
+        jumps: list[float] = []
+        normal: list[float] = []
+        for i in range(runs):
+            if svc.state is not S.RUNNING:
+                _try_arm(svc)
+                if not await rig.start_circle():
+                    row.check("robot moves", False)
+                    continue
+            await asyncio.sleep(2.0)
+            row.runs += 1
+            n0 = len(cmds)
+            seq0 = rig.service.latest.seq if rig.service.latest is not None else 0
+            rig.link.tamper_down(lambda c: forge_sip(c, d))
+            await asyncio.sleep(1.0)
+            window = cmds[n0:]
+            steady = cmds[max(0, n0 - 10):n0]
+            dv = [abs(b[1] - a[1]) + 0.25 * abs(b[2] - a[2]) for a, b in zip(window, window[1:])]
+            dn = [abs(b[1] - a[1]) + 0.25 * abs(b[2] - a[2]) for a, b in zip(steady, steady[1:])]
+            if dv:
+                jumps.append(max(dv))
+            normal += dn
+            accepted = svc.client.stats()["sips"] if svc.client is not None else None
+            row.extra.setdefault("accepted_sips_after", []).append(accepted)
+            del seq0
+        base = max(normal) if normal else 0.0
+        worst = max(jumps) if jumps else 0.0
+        row.extra.update({"worst_command_change": round(worst, 3), "normal_command_change_max": round(base, 3),
+                          "limits_m_s": svc.config.limits.max_speed_m_s})
+        row.check("no command change beyond normal tracking (x1.5 + 0.05)", worst <= 1.5 * base + 0.05)
+        row.notes.append("command change = |dv| + 0.25 |domega| between consecutive ticks (m/s, rad/s)")
         _finish_row(row, rig)
     return row
 
@@ -678,6 +739,38 @@ async def row_controller_stall(runs: int = 10, *, stall_s: float = 1.0, seed: in
                 row.recover.append(t_ok - (t_stall + stall_s))
         row.extra["misses_total"] = svc.stats.misses
         row.extra["compute_timeouts"] = svc.compute_timeouts
+        _finish_row(row, rig)
+    return row
+
+
+async def row_loop_stall(runs: int = 5, *, stall_s: float = 1.0, seed: int = 9) -> Row:
+    """The whole event loop blocks for 1 s (a GC pause, a blocking call slipped in): WATCHDOG=1
+    must starve for the whole stall, the skipped ticks must be counted, nothing may move after."""
+    row = Row(f"event-loop stall {stall_s:g} s", goal_detect_s=None, goal_recover_s=None)
+    async with Rig(front="tcp", seed=seed, notify=True) as rig:
+        svc = rig.service
+        assert rig.notify is not None
+        loop = asyncio.get_running_loop()
+        for i in range(runs):
+            if svc.state is S.FAULT:
+                _try_arm(svc)
+            if not await rig.start_circle():
+                row.check("robot moves after re-arm", False)
+                continue
+            await asyncio.sleep(0.5)
+            row.runs += 1
+            bad0 = svc.stats.misses + svc.stats.skipped
+            t0 = time.monotonic()
+            loop.call_soon(time.sleep, stall_s)
+            await asyncio.sleep(0)
+            await asyncio.sleep(0.6)
+            wd = [t for t in rig.notify.times_of("WATCHDOG=1") if t >= t0 - 0.3]
+            gap = max((b - a for a, b in zip(wd, wd[1:])), default=0.0)
+            row.check("WATCHDOG=1 starves for the whole stall", gap >= stall_s)
+            row.extra.setdefault("watchdog_gap_s", []).append(round(gap, 3))
+            row.check("missed ticks counted", svc.stats.misses + svc.stats.skipped > bad0)
+            row.extra.setdefault("state_after", []).append(svc.state.value)
+            await wait_until(lambda: svc.state is not S.STOPPING, 4.0)
         _finish_row(row, rig)
     return row
 
@@ -978,6 +1071,11 @@ async def _b_corrupt(quick: bool) -> list[Row]:
     return rows
 
 
+@_row("forged_sip")
+async def _b_forged(quick: bool) -> list[Row]:
+    return [await row_forged_sip(3 if quick else 10)]
+
+
 @_row("sip_timing")
 async def _b_sip(quick: bool) -> list[Row]:
     secs = 6.0 if quick else 30.0
@@ -988,6 +1086,11 @@ async def _b_sip(quick: bool) -> list[Row]:
 @_row("controller_stall")
 async def _b_stall(quick: bool) -> list[Row]:
     return [await row_controller_stall(2 if quick else 10)]
+
+
+@_row("loop_stall")
+async def _b_loop_stall(quick: bool) -> list[Row]:
+    return [await row_loop_stall(2 if quick else 5)]
 
 
 @_row("sigkill")

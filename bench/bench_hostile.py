@@ -473,6 +473,41 @@ def fuzz_captured(corpus: list[bytes], n: int, seed: int = 12) -> dict[str, Any]
             "corpus_size": len(corpus), "kinds": dict(kinds)}
 
 
+def checksum_escapes(stream: bytes, trials_per_k: int, seed: int = 13) -> dict[str, Any]:
+    """How often does a SIP with k random byte errors still pass framing + checksum (a forged SIP)?
+
+    The ARCOS checksum is a 16-bit sum of big-endian words: one changed byte is always caught,
+    but two changes that cancel (+d and -d in bytes of the same parity) are not."""
+    from p3dx_rt.arcos.framing import StreamParser
+    from p3dx_rt.arcos.packets import SIP_TYPES
+
+    rnd = random.Random(seed)
+    frames = [f for f in _split_packets(stream) if len(f) > 6 and f[3] in SIP_TYPES]
+    out: dict[str, Any] = {"sip_frames": len(frames)}
+    if not frames:
+        return out
+    for k in (1, 2, 3, 4):
+        escapes = 0
+        for _ in range(trials_per_k):
+            orig = rnd.choice(frames)
+            buf = bytearray(orig)
+            for i in rnd.sample(range(2, len(buf)), k):
+                buf[i] = (buf[i] + rnd.randrange(1, 256)) & 0xFF
+            p = StreamParser()
+            got = p.feed(bytes(buf)) + p.flush()
+            if any(f.type in SIP_TYPES and f.body() != orig[3:-2] for f in got):
+                escapes += 1
+        out[f"k{k}"] = {"trials": trials_per_k, "escapes": escapes, "rate": escapes / trials_per_k}
+    return out
+
+
+def _split_packets(stream: bytes) -> list[bytes]:
+    """Whole valid packets (header..checksum) of a clean stream, as bytes."""
+    from p3dx_rt.arcos.framing import StreamParser, frame
+
+    return [frame(f.body()) for f in StreamParser(known_types=None).feed(stream)]
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -511,6 +546,9 @@ def main(argv: list[str] | None = None) -> int:
           f"exceptions, {fz['mismatches']} mismatches vs the reference parser ({fz['seconds']:.0f} s)")
     for s in fz["exception_samples"]:
         print(s)
+    esc = checksum_escapes(stream, 10_000 if args.quick else 250_000)
+    print("SIPs with k random byte errors that still pass the checksum: "
+          + ", ".join(f"k={k[1:]}: {v['escapes']}/{v['trials']}" for k, v in esc.items() if k.startswith("k")))
     ok = (sch["crashes"] == 0 and zen["crashes"] == 0 and zen["state_changes"] == 0 and zen["ok_replies"] == 0
           and zen["unanswered"] == 0 and zen["motion_on_wire"] == 0 and fz["exceptions"] == 0
           and fz["mismatches"] == 0)
@@ -535,10 +573,11 @@ def main(argv: list[str] | None = None) -> int:
             figure("captured-stream parser fuzz inputs", g, fz["inputs"], "inputs", ">= 1000000"),
             figure("captured-stream parser fuzz: exceptions", g, fz["exceptions"], "count", "== 0"),
             figure("captured-stream parser fuzz: reference mismatches", g, fz["mismatches"], "count", "== 0"),
-        ]
+        ] + [figure(f"corrupted SIPs ({k[1:]} byte errors) passing the checksum", g, round(v["rate"] * 1e6),
+                    "per 10^6") for k, v in esc.items() if k.startswith("k")]
         extra = {"schema": sch, "schema_strict": {k: sch_strict[k] for k in ("accepted", "accepted_by_kind")},
                  "zenoh": zen, "fuzz_captured": {k: v for k, v in fz.items() if k != "exception_samples"},
-                 "captured_bytes": len(stream), "quick": args.quick}
+                 "captured_bytes": len(stream), "checksum_escapes": esc, "quick": args.quick}
         path = write_results("hostile", figs, extra)
         print(f"wrote {path}")
     return 0 if ok else 1

@@ -294,6 +294,23 @@ class FaultLink:
         self.captured_down: bytearray | None = bytearray() if capture else None
         #: bytes handed to the host after the faults (what its parser sees), when ``capture`` is set
         self.delivered_down: bytearray | None = bytearray() if capture else None
+        self._tamper: Callable[[bytes], bytes | None] | None = None
+
+    def tamper_down(self, fn: Callable[[bytes], bytes | None]) -> None:
+        """One-shot: ``fn(chunk)`` may rewrite the next robot -> host chunk (return None to pass it
+        unchanged and stay armed). For crafted corruption, e.g. a SIP that still passes the checksum."""
+        self._tamper = fn
+
+    def _apply_tamper(self, data: bytes) -> bytes:
+        fn = self._tamper
+        if fn is None:
+            return data
+        out = fn(data)
+        if out is None:
+            return data
+        self._tamper = None
+        self.log("tampered")
+        return out
 
     @property
     def is_cut(self) -> bool:
@@ -389,7 +406,7 @@ class FaultyTransport(Transport):
         if link.is_cut:
             link.down.stats.cut_bytes += len(data)
             return
-        self._to_host.push(link.down.process(data, link.clock()))
+        self._to_host.push(link.down.process(link._apply_tamper(data), link.clock()))
 
     def _deliver_host(self, piece: bytes) -> None:
         if self.link.is_cut:

@@ -29,3 +29,30 @@ async def test_corrupt_sips_are_counted_and_never_accepted(per: str, rate: float
 async def test_late_and_lost_sips_follow_the_configured_timeouts(kind: str) -> None:
     row = await row_sip_timing(kind, seconds=4.0, seed=22)
     assert_row(row)
+
+
+@pytest.mark.slow
+async def test_checksum_valid_corruption_does_not_steer_the_robot() -> None:
+    """Two compensating byte errors pass the 16-bit ARCOS checksum (measured ~1e-3 of 2-byte
+    errors); the resulting 1 m pose jump must not change the command beyond normal tracking.
+    Fails today: nothing checks SIP plausibility (see docs/reliability.md, findings)."""
+    from bench.bench_faults import row_forged_sip
+
+    row = await row_forged_sip(1, seed=23)
+    assert_row(row)
+
+
+def test_forged_sip_passes_the_checksum_with_a_1m_jump() -> None:
+    from bench.bench_faults import forge_sip
+    from p3dx_rt.arcos.framing import StreamParser
+    from p3dx_rt.arcos.packets import SIP_STOPPED, Sip, decode_sip, encode_sip
+
+    sip = Sip(type=SIP_STOPPED, xpos=100, ypos=200, thpos=0, l_vel=0, r_vel=0, battery=130, stall_bumpers=0,
+              control=0, flags=1, compass=0, sonar=())
+    forged = forge_sip(encode_sip(sip), d=4)
+    assert forged is not None and forged != encode_sip(sip)
+    frames = StreamParser().feed(forged)
+    assert len(frames) == 1
+    got = decode_sip(frames[0])
+    assert (got.xpos, got.ypos) == (100 + 1024, 200 - 1024)
+    assert forge_sip(b"\xfa\xfb\x03\x00\x00\x00") is None
