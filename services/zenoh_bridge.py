@@ -202,16 +202,23 @@ class ZenohBridge:
 
     async def _open_in_background(self, config: zenoh.Config, retry_s: float) -> None:
         """Open the session off the loop; retry while the router is unreachable."""
+        loop = asyncio.get_running_loop()
         while not self._closed:
+            fut = loop.run_in_executor(None, zenoh.open, config)
             try:
-                self.session = await asyncio.to_thread(zenoh.open, config)
+                session = await asyncio.shield(fut)
+            except asyncio.CancelledError:
+                # closed while opening: whatever the thread opens must be closed, not leaked
+                fut.add_done_callback(_close_opened)
+                raise
             except Exception as exc:  # noqa: BLE001 - zenoh.ZError and config errors
                 log.warning("zenoh session not open (%s); retrying in %.0f s", exc, retry_s)
                 await asyncio.sleep(retry_s)
                 continue
             if self._closed:
-                await asyncio.to_thread(self.session.close)
+                await asyncio.to_thread(session.close)
                 return
+            self.session = session
             self.owns_session = True
             self.start()  # declarations do not wait for the network
             return
@@ -462,6 +469,11 @@ class ZenohBridge:
         message = str(rest.pop("reason", rest.pop("message", "")))[:2000]
         self._publish("events", S.Event, {"robot_id": self.robot_id, "t": _num(d.get("t"), self.clock()),
                                           "kind": kind, "message": message, "data": rest})
+
+
+def _close_opened(fut: asyncio.Future[Any]) -> None:
+    if not fut.cancelled() and fut.exception() is None:
+        fut.result().close()
 
 
 # ---------------------------------------------------------------------- payload adapters

@@ -91,8 +91,9 @@ def cmd(**kw: Any) -> dict:
 
 
 class Rig:
-    def __init__(self, svc: RobotService, robot: fr.FakeRobot, bridge, client: Client, task: asyncio.Task) -> None:
-        self.svc, self.robot, self.bridge, self.client, self.task = svc, robot, bridge, client, task
+    def __init__(self, svc: RobotService, robot: fr.FakeRobot, bridge, client: Client, task: asyncio.Task,
+                 ep: str) -> None:
+        self.svc, self.robot, self.bridge, self.client, self.task, self.ep = svc, robot, bridge, client, task, ep
 
     def velocity_args(self, since: float = -math.inf) -> list[tuple[int, int | None]]:
         return [(c.cmd, c.int_arg) for t, c in list(self.robot.received_commands)
@@ -115,7 +116,7 @@ async def rig():
     bridge = attach_zenoh(svc, zc.service_config([ep]), name)
     client = Client(ep, name)
     await asyncio.sleep(0.3)
-    yield Rig(svc, server.robot, bridge, client, task)
+    yield Rig(svc, server.robot, bridge, client, task, ep)
     client.close()
     await bridge.aclose()
     svc.request_shutdown()
@@ -265,3 +266,75 @@ async def test_bridge_close_withdraws_the_alive_token(rig):
     await rig.bridge.aclose()
     await asyncio.wait_for(gone.wait(), timeout=2.0)
     sub.undeclare()
+
+
+async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
+    import subprocess
+    import sys
+
+    rid = rig.svc.config.robot_id
+    base = [sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", rid, "--connect", rig.ep]
+
+    async def run(*argv: str) -> subprocess.CompletedProcess[str]:
+        return await asyncio.to_thread(subprocess.run, [*base, *argv], capture_output=True, text=True, timeout=30)
+
+    out = await run("status", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["state"] == "IDLE"
+    rec = tmp_path / "r.jsonl"
+    recording = asyncio.create_task(run("record", str(rec), "--duration", "2.5"))
+    watching = asyncio.create_task(run("watch", "--duration", "2.5", "--every", "0.5"))
+    await asyncio.sleep(0.8)
+    out = await run("line", "--speed", "0.2", "--length", "0.3", "--quiet")
+    assert out.returncode == 0 and "line started" in out.stdout, out.stderr
+    rec_out, watch_out = await recording, await watching
+    assert rec_out.returncode == 0 and watch_out.returncode == 0
+    lines = watch_out.stdout.splitlines()
+    assert any(f"{rid}: t=" in ln and "RUNNING" in ln for ln in lines), lines  # plain lines: no TTY
+    keys = [json.loads(ln)["key"].rsplit("/", 1)[-1] for ln in rec.read_text().splitlines()]
+    assert {"telemetry", "odom", "state"} <= set(keys)
+    out = await run("plot", str(rec))
+    assert out.returncode == 0 and rec.with_suffix(".png").exists(), out.stderr
+    out = await run("record", str(tmp_path / "x.mcap"), "--duration", "0.1")
+    assert out.returncode == 2 and "mcap" in out.stderr
+
+
+async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp_path):
+    """What `p3dx-rt run` calls: returns at once; the session comes up when the router does."""
+    from p3dx_rt.services.router import RouterProcess
+    from p3dx_rt.services.zenoh_bridge import attach
+
+    class Svc:  # attach() only needs robot_id / zenoh_config and the listener API
+        state = S.IDLE
+
+        def add_listener(self, kind, cb):
+            return lambda: None
+
+        def status(self):
+            return {"state": "IDLE"}
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfgfile = tmp_path / "robot.json5"
+    cfgfile.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [ep]},
+                                   "scouting": {"multicast": {"enabled": False}}}))
+    config = load_config(port="fake://", robot_id="bg1", zenoh_config=str(cfgfile))
+    t0 = time.monotonic()
+    bridge = await attach(Svc(), config, retry_s=0.3)
+    assert time.monotonic() - t0 < 0.2 and bridge.session is None
+    await asyncio.sleep(0.5)
+    assert bridge.session is None  # still no router
+    with RouterProcess(listen=[ep]):
+        await wait_for(lambda: bridge.session is not None, timeout=5)
+        watcher = zenoh.open(zc.client_config([ep]))
+        try:
+            def alive() -> list[str]:
+                return [str(r.ok.key_expr) for r in watcher.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok]
+            end = time.monotonic() + 3
+            got = await asyncio.to_thread(alive)
+            while got != ["p3dx/bg1/alive"] and time.monotonic() < end:
+                await asyncio.sleep(0.1)
+                got = await asyncio.to_thread(alive)
+            assert got == ["p3dx/bg1/alive"]
+        finally:
+            watcher.close()
+            await bridge.aclose()
