@@ -157,6 +157,10 @@ def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True
             await asyncio.sleep(0.02)
         svc.arm()
         svc.start_trajectory(CIRCLE)
+        errs: list[float] = []
+        t_start = time.monotonic()
+        svc.add_listener("telemetry", lambda d: d["position_error_m"] is not None
+                         and time.monotonic() - t_start > 3.0 and errs.append(d["position_error_m"]))
         print("RUNNING", flush=True)
         await asyncio.sleep(duration)
         st = svc.status()
@@ -164,7 +168,8 @@ def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True
         await asyncio.wait_for(task, 3)
         return {"sip_age": st["loop"]["sip_age"], "total": st["loop"]["total"], "compute": st["loop"]["compute"],
                 "write": st["loop"]["write"], "misses": st["loop"]["misses"],
-                "ticks": st["loop"]["ticks"], "window_timeouts": st["loop"]["window_timeouts"]}
+                "ticks": st["loop"]["ticks"], "window_timeouts": st["loop"]["window_timeouts"],
+                "rms_error_m": math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else None}
 
     res = asyncio.run(go())
     print("RESULT " + json.dumps(res), flush=True)
@@ -322,6 +327,9 @@ def main() -> int:
         figs.append(figure(f"SIP->command latency p50, pty ({name})", "loop", round(lat["p50"], 3), "ms"))
         figs.append(figure(f"SIP->command latency p99, pty ({name})", "loop", round(lat["p99"], 3), "ms", goal))
         figs.append(figure(f"SIP->command latency max, pty ({name})", "loop", round(lat["max"], 3), "ms"))
+        if res["child"].get("rms_error_m") is not None:
+            figs.append(figure(f"circle RMS position error after 3 s ({name})", "loop",
+                               round(res["child"]["rms_error_m"] * 1e3, 2), "mm"))
         sa = res["sip_age"]
         figs.append(figure(f"SIP age at tick p50 ({name})", "loop", round(sa["p50"] * 1e3, 3), "ms"))
         figs.append(figure(f"SIP age at tick p99 ({name})", "loop", round(sa["p99"] * 1e3, 3), "ms"))
