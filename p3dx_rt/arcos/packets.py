@@ -463,7 +463,7 @@ def decode_config(frame_: Frame) -> ConfigPacket:
         read += 1
     if read == 0:
         raise PacketError("CONFIG packet carries no data")
-    for idx, (name, kind) in enumerate(_CONFIG_FIELDS[:_CONFIG_REQUIRED]):
+    for name, kind in _CONFIG_FIELDS[:_CONFIG_REQUIRED]:
         values.setdefault(name, "" if kind == "s" else 0)
     return ConfigPacket(**values, fields_read=read)  # type: ignore[arg-type]
 
