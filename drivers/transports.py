@@ -10,6 +10,7 @@ URLs::
     serial:///dev/ttyUSB0?baud=115200    bare /dev/ttyS0 (9600 8N1, raw)
     tcp://127.0.0.1:8101                 tcp://host (port defaults to 8101)
     fake://?subclass=p3dx&mass=12:16:90&sip_ms=100&seed=1
+    proxy+<any of the above>?drop=0.01&delay_ms=5   (fault injection, see `proxy`)
 """
 
 from __future__ import annotations
@@ -82,6 +83,14 @@ def parse_port_url(url: str) -> PortSpec:
     if not isinstance(url, str) or not url.strip():
         raise ValueError("port URL is empty; use serial:///dev/ttyUSB0, /dev/ttyS0, tcp://host:8101 or fake://")
     url = url.strip()
+    if url.startswith("proxy+"):
+        from .proxy import controller_for
+
+        inner, _ctl = controller_for(url)
+        inner_spec = parse_port_url(inner)
+        if inner_spec.kind == "proxy":
+            raise ValueError(f"port URL {url!r}: a proxy cannot wrap another proxy")
+        return PortSpec("proxy", url, path=inner, options=MappingProxyType({}))
     if url.startswith("/"):
         path, _, query = url.partition("?")
         opts = _query(url, query)
@@ -302,4 +311,8 @@ _BACKENDS = {"serial": _open_serial, "tcp": _open_tcp, "fake": _open_fake}
 async def open_transport(url: str, *, on_bytes: OnBytes, on_lost: OnLost) -> Transport:
     """Open the link named by ``url``. Bad URLs raise ``ValueError``; I/O failures `ArcosConnectionError`."""
     spec = parse_port_url(url)
+    if spec.kind == "proxy":
+        from .proxy import open_proxy
+
+        return await open_proxy(url, on_bytes=on_bytes, on_lost=on_lost)
     return await _BACKENDS[spec.kind](spec, on_bytes, on_lost)

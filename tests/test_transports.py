@@ -210,3 +210,116 @@ async def test_fake_transport_echoes_sync_without_os_resources() -> None:
         while not sink.lost:
             await asyncio.sleep(0.01)
     assert sink.lost == [None]
+
+
+# ---- fault-injecting proxy ----------------------------------------------------------------------
+
+def test_proxy_url_splits_options_and_validates() -> None:
+    from p3dx_rt.drivers.proxy import split_proxy_url
+
+    inner, opts = split_proxy_url("proxy+fake://?subclass=p3dx&drop=0.1&seed=2&dir=rx")
+    assert inner == "fake://?subclass=p3dx&seed=2" and opts == {"drop": "0.1", "dir": "rx"}
+    inner, opts = split_proxy_url("proxy+/dev/ttyS0?baud=38400&delay_ms=3")
+    assert inner == "/dev/ttyS0?baud=38400" and opts == {"delay_ms": "3"}
+    assert parse_port_url("proxy+tcp://127.0.0.1:8101?corrupt=0.01").path == "tcp://127.0.0.1:8101"
+    for bad, msg in (("proxy+fake://?drop=2", "probability"), ("proxy+fake://?dir=up", "dir"),
+                     ("proxy+fake://?ctl=nobody", "no fault controller"), ("proxy+udp://x", "unknown scheme"),
+                     ("proxy+fake://?delay_ms=x", "could not convert")):
+        with pytest.raises(ValueError, match=msg):
+            parse_port_url(bad)
+
+
+async def _proxy_client(url: str, **kw):
+    from p3dx_rt.drivers.client import ArcosClient
+
+    client = ArcosClient(url, **kw)
+    async with asyncio.timeout(5):
+        await client.connect()
+    return client
+
+
+async def test_proxy_corrupt_split_duplicate_reorder_keep_the_stream_parsable() -> None:
+    from p3dx_rt.drivers.proxy import FaultController, Faults, register_controller, unregister_controller
+
+    ctl = FaultController(Faults(), seed=7)
+    register_controller("t1", ctl)
+    try:
+        # generous link-loss limit: this test is about parsing, not about stale-state handling
+        client = await _proxy_client("proxy+fake://?ctl=t1", sip_timeout_cycles=10)
+        ctl.set(corrupt=0.001, split=0.5, duplicate=0.1, reorder=0.05, dir="rx")
+        await asyncio.sleep(1.5)
+        p = client.stats()["parser"]
+        assert ctl.rx.split_chunks > 0 and ctl.rx.duplicated_chunks + ctl.rx.reordered_chunks > 0
+        assert client.connected, client.lost_error
+        assert client.stats_.sips >= 5                      # damaged SIPs are lost, the rest decode
+        assert p["bad_checksums"] == 0 or ctl.rx.corrupted_bytes > 0
+        assert ctl.tx.split_chunks == 0                     # dir=rx leaves commands alone
+        await client.disconnect()
+    finally:
+        unregister_controller("t1")
+
+
+async def test_proxy_delay_adds_latency_in_order() -> None:
+    from p3dx_rt.drivers.proxy import FaultController, Faults, proxy_factory
+
+    from p3dx_rt.drivers.client import ArcosClient
+
+    ctl = FaultController(Faults(delay_ms=40, jitter_ms=10))
+    client = ArcosClient("fake://", transport_factory=proxy_factory(ctl))
+    async with asyncio.timeout(5):
+        await client.connect()
+    # SYNC0..2 + CONFIG round trips each cost 2 x (40..50) ms
+    assert client.stats_.handshake_s >= 3 * 0.08
+    seqs: list[int] = []
+    client.on_state.append(lambda s: seqs.append(s.seq))
+    await asyncio.sleep(0.6)
+    assert seqs == sorted(seqs) and len(seqs) >= 4
+    await client.disconnect()
+
+
+async def test_proxy_silent_cut_is_detected_by_link_loss_and_restore_allows_reconnect() -> None:
+    from p3dx_rt.drivers.client import ArcosClient, ClientState
+    from p3dx_rt.drivers.errors import ArcosHandshakeError
+    from p3dx_rt.drivers.proxy import FaultController, proxy_factory
+
+    ctl = FaultController()
+    factory = proxy_factory(ctl)
+    client = ArcosClient("fake://", transport_factory=factory)
+    async with asyncio.timeout(5):
+        await client.connect()
+        ctl.cut()
+        t0 = asyncio.get_running_loop().time()
+        while client.state is not ClientState.LOST:
+            await asyncio.sleep(0.01)
+        detect = asyncio.get_running_loop().time() - t0
+    assert 0.2 <= detect <= 0.6 and "no SIP" in str(client.lost_error)
+    assert ctl.rx.blackholed_bytes > 0
+    again = ArcosClient("fake://", transport_factory=factory, step_timeout_s=0.1, max_silent=2)
+    with pytest.raises(ArcosHandshakeError, match="silent"):
+        async with asyncio.timeout(5):
+            await again.connect()                            # the cable is still out
+    ctl.restore()
+    again = ArcosClient("fake://", transport_factory=factory)
+    async with asyncio.timeout(5):
+        await again.connect()
+        await again.disconnect()
+
+
+async def test_proxy_cut_with_close_reports_transport_loss_and_writes_stay_synchronous() -> None:
+    from p3dx_rt.drivers.client import ClientState
+    from p3dx_rt.drivers.proxy import FaultController, Faults, register_controller, unregister_controller
+
+    ctl = FaultController(Faults(delay_ms=5, dir="rx"))
+    register_controller("t2", ctl)
+    try:
+        client = await _proxy_client("proxy+fake://?ctl=t2")
+        robot = client.transport.inner.robot                 # type: ignore[union-attr]
+        client.estop()
+        assert robot.command_names()[-1] == "E_STOP"        # tx untouched: still synchronous
+        ctl.cut(close=True)
+        async with asyncio.timeout(2):
+            while client.state is not ClientState.LOST:
+                await asyncio.sleep(0.01)
+        assert "link cut by fault injection" in str(client.lost_error)
+    finally:
+        unregister_controller("t2")
