@@ -8,8 +8,9 @@
    The service runs in this process, RUNNING a circle, against a fake robot in its own process (pty).
 2. SIP bytes in -> command bytes out at the service's pty: fake robot (process) <-> a relay process
    that only forwards bytes and timestamps SIPs going in and VEL packets coming out <-> the service
-   (process). With the tick phase-locked to SIPs (the default), on a free-running timer, and with
-   the controller inline instead of on its worker thread; plus the SIP age at tick.
+   (process). With the tick phase-locked to SIPs (the default), on a free-running timer, with
+   the controller inline instead of on its worker thread, and (where allowed) with the service and
+   the relay under SCHED_FIFO as the unit's optional RT setting gives; plus the SIP age at tick.
 3. CPU % of one core and RSS of that service process at T = 0.1 s.
 """
 
@@ -137,8 +138,10 @@ def lateness_comparison(block_s: float, blocks: int, hogs: int) -> dict[str, Any
 
 
 # ------------------------------------------------------------------------------------------ child
-def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True) -> int:
+def child_main(port: str, phase_lock: bool, duration: float, thread: bool = True, rt: bool = False) -> int:
     """The service as its own process (for SIP->command latency and CPU/RSS)."""
+    if rt and not set_fifo(20):
+        print("no SCHED_FIFO here", file=sys.stderr)
 
     async def go() -> dict[str, Any]:
         from p3dx_rt.config import load_config
@@ -189,7 +192,23 @@ def proc_rss_mb(pid: int) -> float:
     return math.nan
 
 
-def relay_main(robot_tty: str) -> int:
+def set_fifo(priority: int = 20) -> bool:
+    """SCHED_FIFO for this process (what the unit's optional CPUSchedulingPolicy=fifo gives)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def set_fifo_possible() -> bool:
+    """Whether this machine lets us use SCHED_FIFO (tried in a throw-away child)."""
+    r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
+                       capture_output=True)
+    return r.returncode == 0
+
+
+def relay_main(robot_tty: str, rt: bool = False) -> int:
     """A byte relay between the fake robot's pty and a new pty for the service, in its own process.
 
     It does nothing but forward and timestamp, so the stamps are taken right at the service's
@@ -198,6 +217,8 @@ def relay_main(robot_tty: str) -> int:
     import select
     import tty
 
+    if rt:
+        set_fifo(30)  # the measuring instrument outranks what it measures
     ser = os.open(robot_tty, os.O_RDWR | os.O_NOCTTY)
     tty.setraw(ser)
     master, slave = os.openpty()
@@ -245,12 +266,13 @@ def relay_main(robot_tty: str) -> int:
     return 0
 
 
-async def latency_run(phase_lock: bool, duration: float, thread: bool = True) -> dict[str, Any]:
+async def latency_run(phase_lock: bool, duration: float, thread: bool = True, rt: bool = False) -> dict[str, Any]:
     """Fake robot -> relay (stamps) -> service child; match each VEL to the SIP just before it."""
     import bisect
 
     robot, robot_tty = start_fake_robot_pty()
-    relay = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--relay", robot_tty],
+    relay = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--relay", robot_tty,
+                              "--rt", "1" if rt else "0"],
                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     try:
         assert relay.stdout is not None
@@ -258,7 +280,7 @@ async def latency_run(phase_lock: bool, duration: float, thread: bool = True) ->
         proc = await asyncio.create_subprocess_exec(
             sys.executable, str(Path(__file__).resolve()), "--child", f"serial://{svc_tty}",
             "--phase-lock", "1" if phase_lock else "0", "--duration", str(duration),
-            "--thread", "1" if thread else "0",
+            "--thread", "1" if thread else "0", "--rt", "1" if rt else "0",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
         assert proc.stdout is not None
         line = await asyncio.wait_for(proc.stdout.readline(), 30)
@@ -299,11 +321,12 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument("--thread", default="1", help=argparse.SUPPRESS)
     ap.add_argument("--relay", metavar="TTY", help=argparse.SUPPRESS)
+    ap.add_argument("--rt", default="0", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.relay:
-        return relay_main(args.relay)
+        return relay_main(args.relay, args.rt == "1")
     if args.child:
-        return child_main(args.child, args.phase_lock == "1", args.duration, args.thread == "1")
+        return child_main(args.child, args.phase_lock == "1", args.duration, args.thread == "1", args.rt == "1")
 
     block, blocks, lat_s = (3.0, 1, 6.0) if args.quick else (10.0, 2, 25.0)
     idle = lateness_comparison(block, blocks, hogs=0)
@@ -311,6 +334,9 @@ def main() -> int:
     locked = asyncio.run(latency_run(True, lat_s))
     timer = asyncio.run(latency_run(False, lat_s))
     inline = asyncio.run(latency_run(True, lat_s, thread=False))
+    can_fifo = set_fifo_possible()
+    fifo = asyncio.run(latency_run(True, lat_s, rt=True)) if can_fifo else None
+    fifo_inline = asyncio.run(latency_run(True, lat_s, thread=False, rt=True)) if can_fifo else None
 
     figs = []
     for name, res in (("idle", idle), ("loaded", loaded)):
@@ -321,7 +347,11 @@ def main() -> int:
         ratio = s["p99"] / b["p99"] if b["p99"] > 0 else math.nan
         figs.append(figure(f"wake lateness p99 ratio service/bare ({name})", "loop", round(ratio, 2), "x", "<= 1.5"))
         figs.append(figure(f"deadline misses during lateness runs ({name})", "loop", res["misses"], "count", "== 0"))
-    for name, res in (("phase-locked", locked), ("timer", timer), ("phase-locked, controller inline", inline)):
+    runs = [("phase-locked", locked), ("timer", timer), ("phase-locked, controller inline", inline)]
+    if fifo is not None and fifo_inline is not None:
+        runs.append(("phase-locked, SCHED_FIFO", fifo))
+        runs.append(("phase-locked, SCHED_FIFO, controller inline", fifo_inline))
+    for name, res in runs:
         lat = res["sip_to_cmd"]
         goal = "<= 1" if name == "phase-locked" else None
         figs.append(figure(f"SIP->command latency p50, pty ({name})", "loop", round(lat["p50"], 3), "ms"))
@@ -344,7 +374,7 @@ def main() -> int:
                                         "raw": {"idle": idle, "loaded": loaded,
                                                 "phase_locked": locked,
                                                 "timer": timer,
-                                                "inline": inline}})
+                                                "inline": inline, "fifo": fifo, "fifo_inline": fifo_inline}})
     w = max(len(f["name"]) for f in figs)
     for f in figs:
         mark = "" if f["pass"] is None else ("  PASS" if f["pass"] else "  FAIL")
