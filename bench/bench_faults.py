@@ -318,6 +318,21 @@ class Rig:
                 cycles = max(3, math.ceil(getattr(to, "link_lost_s", 0.3) / 0.1))
                 return ArcosClient(port_url, keepalive_s=to.keepalive_s, clock=clock, sip_timeout_cycles=cycles,
                                    transport_factory=link.open_transport)
+        elif self.front == "proxy":
+            # the drivers' URL-level proxy (`drivers/proxy.py`) through the service's own config path
+            from p3dx_rt.drivers.proxy import FaultController, register_controller
+
+            host, port = await self.server.serve_tcp("127.0.0.1", 0)
+            self.controller = FaultController(seed=self.seed)
+            register_controller(self.name, self.controller)
+            proxy_url = f"proxy+tcp://{host}:{port}?ctl={self.name}"
+            # the config's port validator does not know proxy+ URLs (yet): the client gets the URL
+            config = load_config(port=f"tcp://{host}:{port}", loop=loop_cfg, **ov)
+
+            def client_factory(port_url: str, *, clock: Callable[[], float]) -> Any:
+                to = config.timeouts
+                cycles = max(3, math.ceil(getattr(to, "link_lost_s", 0.3) / 0.1))
+                return ArcosClient(proxy_url, keepalive_s=to.keepalive_s, clock=clock, sip_timeout_cycles=cycles)
         elif self.front == "pty":
             register(self.name, self.server)
             self.proxy = PtyFaultProxy(f"fake://{self.name}", self.link)
@@ -351,6 +366,20 @@ class Rig:
         """The service task ended by itself, or a listener / the loop saw an exception."""
         return (self.task.done() and not self.service._shutdown.is_set()) or self.service.listener_errors > 0
 
+    def cut(self, mode: str) -> None:
+        if self.front == "proxy":
+            self.controller.cut(close=(mode == "close"))
+        elif self.proxy is not None:
+            self.proxy.cut(mode)
+        else:
+            self.link.cut(mode)
+
+    def restore(self) -> None:
+        if self.front == "proxy":
+            self.controller.restore()
+        else:
+            self.link.restore()
+
     async def start_circle(self, timeout: float = 4.0) -> bool:
         """Arm (re-arm) and start the circle; True once the true plant is moving."""
         svc = self.service
@@ -371,6 +400,10 @@ class Rig:
             await self.proxy.aclose()
         await self.server.aclose()
         unregister(self.name)
+        if self.front == "proxy":
+            from p3dx_rt.drivers.proxy import unregister_controller
+
+            unregister_controller(self.name)
         if self.notify is not None:
             self.notify.close()
         asyncio.get_running_loop().set_exception_handler(self._old_handler)
@@ -391,11 +424,14 @@ def _finish_row(row: Row, rig: Rig) -> None:
 
 
 async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, hold: tuple[float, float] = (0.5, 1.5),
-                       name: str | None = None, goal_recover_s: float | None = 2.0) -> Row:
-    """Cut the link while tracking; detect (state leaves RUNNING), restore, reconnect (IDLE), stay still."""
-    front = "tcp" if mode == "close" else "pty"
-    row = Row(name or f"link cut ({mode}{', pty' if front == 'pty' else ', tcp'})", goal_detect_s=0.5,
-              goal_recover_s=goal_recover_s)
+                       name: str | None = None, goal_recover_s: float | None = 2.0, front: str | None = None) -> Row:
+    """Cut the link while tracking; detect (state leaves RUNNING), restore, reconnect (IDLE), stay still.
+
+    ``front``: "tcp" (FaultLink around real TCP; default for close), "pty" (PtyFaultProxy; default
+    for silent) or "proxy" (the drivers' `proxy+tcp://...?ctl=` URL in the service's config)."""
+    front = front or ("tcp" if mode == "close" else "pty")
+    label = {"tcp": "tcp", "pty": "pty", "proxy": "proxy+tcp URL"}[front]
+    row = Row(name or f"link cut ({mode}, {label})", goal_detect_s=0.5, goal_recover_s=goal_recover_s)
     rng = random.Random(seed)
     async with Rig(front=front, seed=seed) as rig:
         svc = rig.service
@@ -407,10 +443,7 @@ async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, ho
             await asyncio.sleep(rng.uniform(0.2, 0.6))
             row.runs += 1
             t_cut = time.monotonic()
-            if rig.proxy is not None:
-                rig.proxy.cut(mode)
-            else:
-                rig.link.cut(mode)
+            rig.cut(mode)
             t_det = await wait_until(lambda: svc.state is not S.RUNNING, 3.0)
             row.check("cut detected", t_det is not None)
             if t_det is not None:
@@ -418,7 +451,7 @@ async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, ho
             row.check("FAULT after a cut", svc.state is S.FAULT or svc.state is S.CONNECTING)
             await asyncio.sleep(max(0.0, t_cut + rng.uniform(*hold) - time.monotonic()))
             t_rest = time.monotonic()
-            rig.link.restore()
+            rig.restore()
             t_rec = await wait_until(lambda: rearmable(svc), 15.0)
             row.check("reconnected", t_rec is not None)
             if t_rec is None:
@@ -431,8 +464,11 @@ async def row_link_cut(runs: int = 50, *, mode: str = "close", seed: int = 1, ho
             moving = [c for _, c in list(rig.robot.received_commands)[n_cmd:] if c.cmd in MOTION_CMDS and c.int_arg]
             row.check("stays stopped until re-armed", svc.state in (S.IDLE, S.FAULT) and not moving)
         ls = rig.link.stats()
+        lost = ls["up"]["cut_bytes"] + ls["down"]["cut_bytes"]
+        if rig.front == "proxy":
+            lost = rig.controller.rx.blackholed_bytes + rig.controller.tx.blackholed_bytes
         row.extra = {"connects": svc.connects, "connect_failures": svc.connect_failures, "refused_while_cut": ls["refused"],
-                     "bytes_lost_in_cuts": ls["up"]["cut_bytes"] + ls["down"]["cut_bytes"]}
+                     "bytes_lost_in_cuts": lost}
         _finish_row(row, rig)
     return row
 
@@ -498,9 +534,14 @@ async def row_corruption(rate: float, *, per: str = "byte", seconds: float = 20.
                      "running_fraction": round(running_ticks / max(1, total_ticks), 3),
                      "rms_error_m": round(math.sqrt(sum(e * e for e in errs) / len(errs)), 4) if errs else None,
                      "link_losses": svc.safety.counters.link_losses, "re_arms": restarts,
-                     "max_command_m_s": None}
+                     "faults": svc.safety.counters.faults}
         if baseline is not None:
             row.extra["rms_error_clean_m"] = round(baseline, 4)
+            rms = row.extra["rms_error_m"]
+            if per == "packet":
+                # a lost SIP now and then: the controller runs on a state one cycle older
+                row.check("tracking degrades gracefully (RMS <= 2 x clean + 2 cm)",
+                          rms is not None and rms <= 2 * baseline + 0.02)
         row.check("corruption injected", down.corrupted_bytes > 0)
         row.check("bad frames counted", (parser.get("bad_checksums", 0) + parser.get("junk_bytes", 0)
                                          + svc.safety.counters.link_losses) > 0)
@@ -1053,6 +1094,12 @@ async def _b_link_close(quick: bool) -> list[Row]:
 @_row("link_cut_silent")
 async def _b_link_silent(quick: bool) -> list[Row]:
     return [await row_link_cut(3 if quick else 50, mode="silent")]
+
+
+@_row("link_cut_proxy_url")
+async def _b_link_proxy(quick: bool) -> list[Row]:
+    return [await row_link_cut(3 if quick else 20, mode="close", front="proxy"),
+            await row_link_cut(3 if quick else 20, mode="silent", front="proxy")]
 
 
 @_row("link_cut_long")

@@ -204,8 +204,9 @@ def mutate(command: str, rnd: random.Random, kind: str | None = None) -> tuple[s
             p["trajectory"] = {"type": "spiral"}          # a field these commands do not have
     elif kind == "extra_field":
         obj = _get(p, rnd.choice(objs))
-        obj[rnd.choice(["extra", "__class__", "Owner", "schema_Version", "v", "speed_override", "x" * 300])] = \
-            rnd.choice([1, "x", None, [], {}])
+        names = [n for n in ("extra", "__class__", "Owner", "schema_Version", "Type", "speed_override", "x" * 300)
+                 if n not in obj]
+        obj[rnd.choice(names)] = rnd.choice([1, "x", None, [], {}])
     elif kind == "missing_field":
         req = [q for q in _paths(p) if q and q[-1] in REQUIRED and not (q[-1] == "owner" and command in
                                                                         ("arm", "disarm", "stop", "reset",
@@ -526,8 +527,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR)
     payloads = generate(n_pay, args.seed)
     print(f"hostile payloads: {len(payloads)} over {len(COMMANDS)} commands, kinds {dict(Counter(k for _, k, _ in payloads))}")
-    sch = schema_phase(payloads)
-    sch_strict = schema_phase(payloads, strict=True)
+    many = generate(10 * n_pay, args.seed + 100)       # the schema layer is cheap: ten times as many
+    sch = schema_phase(many)
+    sch_strict = schema_phase(many, strict=True)
     print(f"schema layer: {sch['crashes']} crashes, {sch['accepted']} accepted {sch['accepted_by_kind']} "
           f"({sch['seconds']:.1f} s)")
     for s in sch["accepted_samples"][:5]:
@@ -557,7 +559,8 @@ def main(argv: list[str] | None = None) -> int:
 
         g = "hostile input"
         figs = [
-            figure("hostile payloads generated", g, len(payloads), "payloads", ">= 10000"),
+            figure("hostile payloads generated (Zenoh phase)", g, len(payloads), "payloads", ">= 10000"),
+            figure("hostile payloads through the schema layer", g, len(many), "payloads", ">= 10000"),
             figure("schema layer: crashes", g, sch["crashes"], "count", "== 0"),
             figure("schema layer: hostile payloads accepted", g, sch["accepted"], "count", "== 0"),
             figure("schema layer (strict nested validation): accepted", g, sch_strict["accepted"], "count", "== 0"),

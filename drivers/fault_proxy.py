@@ -19,6 +19,14 @@ Layers:
   p3dx_rt.drivers.fault_proxy`` runs one as a process controlled by stdin lines or signals
   (SIGUSR1 = cut, SIGUSR2 = restore).
 
+Relation to `p3dx_rt.drivers.proxy` (the drivers' ``proxy+<url>`` transport, written at the same
+time): that one is the URL-level wrapper a port string can name; this module is the reliability
+harness's link. What it adds: a sans-I/O injector (time passed in), per-packet corruption, a
+one-shot tamper hook (crafted corruption such as a checksum-valid SIP), capture of the raw and the
+delivered robot -> host bytes, refusing new connections while a ``close`` cut lasts, and the TCP /
+pty fronts with a process mode. The fronts open their upstream with `open_transport`, so an
+upstream may itself be a ``proxy+...`` URL. The fault bench runs link-cut rows through both.
+
 Ordering: like a real byte stream, delay and jitter never reorder bytes (a piece is never due
 before the one queued ahead of it); only ``reorder`` does. With no delay configured, a write goes
 through synchronously, so the e-stop path stays synchronous through the proxy.

@@ -38,3 +38,12 @@ async def test_link_cut_silent_serial_detects_by_stale_state() -> None:
 @pytest.mark.slow
 async def test_sip_blackout_faults_within_the_stale_timeout() -> None:
     assert_row(await row_sip_blackout(1, seed=13))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["close", "silent"])
+async def test_link_cut_through_the_drivers_proxy_url(mode: str) -> None:
+    """The same row through `drivers/proxy.py` (`proxy+tcp://...?ctl=`), the URL-level proxy."""
+    row = await row_link_cut(1, mode=mode, seed=14, front="proxy")
+    assert_row(row)
+    assert row.extra["bytes_lost_in_cuts"] > 0 or mode == "close"
