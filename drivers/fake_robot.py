@@ -291,6 +291,7 @@ class FakeRobot:
         self._t_now = 0.0
         self._pending_junk = b""
         self.connected = False
+        self._server: FakeRobotServer | None = None
         self._glide = [0.0, 0.0]
         self.enc_left = self.enc_right = 0.0
         self._reset_session_state()
@@ -374,6 +375,27 @@ class FakeRobot:
     def standing_still(self) -> bool:
         v, w = self._plant_speeds()
         return abs(v) < 0.002 and abs(w) < math.radians(0.5)
+
+    # -- servers (contract: FakeRobot.serve_tcp / serve_pty / attach delegate to its FakeRobotServer) --
+    def server(self) -> FakeRobotServer:
+        """The asyncio side of this robot (created on first use; a closed one is replaced)."""
+        if self._server is None:
+            FakeRobotServer(self)
+        assert self._server is not None
+        return self._server
+
+    async def serve_tcp(self, host: str = "127.0.0.1", port: int = 8101) -> tuple[str, int]:
+        return await self.server().serve_tcp(host, port)
+
+    async def serve_pty(self) -> str:
+        return await self.server().serve_pty()
+
+    def attach(self, on_bytes: Callable[[bytes], None]) -> InProcessLink:
+        return self.server().attach(on_bytes)
+
+    async def aclose(self) -> None:
+        if self._server is not None:
+            await self._server.aclose()
 
     def command_names(self) -> list[str]:
         return [cmd.name for _, cmd in self.received_commands]
@@ -974,7 +996,10 @@ class FakeRobotServer:
     """Owns the asyncio side of one `FakeRobot`: tick task plus at most one server of each kind."""
 
     def __init__(self, robot: FakeRobot) -> None:
+        if robot._server is not None:
+            raise RuntimeError("this fake robot already has a running FakeRobotServer; close it first")
         self.robot = robot
+        robot._server = self
         self.runner = _Runner(robot)
         self._tcp: _TcpServer | None = None
         self._pty: _PtyServer | None = None
@@ -1025,6 +1050,8 @@ class FakeRobotServer:
         for link in self._links:
             link.close()
         await self.runner.stop()
+        if self.robot._server is self:
+            self.robot._server = None
 
     async def __aenter__(self) -> FakeRobotServer:
         return self

@@ -113,8 +113,10 @@ async def test_estop_is_on_the_wire_when_the_call_returns(robot: FakeRobot) -> N
         client.estop()
         assert names(robot)[-1] == "E_STOP"          # no await in between
         assert robot.estop_hold
-        client.check_timers(client.clock() + 10)     # keep-alive refreshes zero, not 400
-        assert robot.received_commands[-2][1].int_arg == 0 or names(robot)[-1] in ("PULSE", "RVEL")
+        n = len(robot.received_commands)
+        await asyncio.sleep(1.1)                     # two keep-alive periods
+        after = [c for _, c in list(robot.received_commands)[n:] if c.cmd in (C.Cmd.VEL, C.Cmd.RVEL)]
+        assert len(after) >= 2 and all(c.int_arg == 0 for c in after)   # refreshes zero, never the old 400
         await client.disconnect()
 
 

@@ -321,7 +321,6 @@ def test_seto_resets_odometry_without_confusing_a_delta_tracking_client() -> Non
         prev = s
         odo.update(s)
     # the ARIA-style delta odometry followed the reset home instead of reading a +22 m jump
-    assert odo.pose[0] == pytest.approx(h.robot.pose[0] + (odo.pose[0] - h.robot.pose[0]), abs=1e-9)
     assert abs(odo.pose[0] - h.robot.pose[0]) < 0.05
 
 
@@ -480,7 +479,26 @@ def test_config_validation_messages() -> None:
         FakeRobotConfig.from_options({"config": "maybe"})
 
 
-def test_sync2_vector_from_shared_file() -> None:
-    data = vectors()
-    hits = [v for v in data if "SYNC2" in json.dumps(v) and "FakeP3DX" in json.dumps(v)]
-    assert hits, "the shared vectors contain the SYNC2 reply example"
+def test_shared_vectors_handshake_bytes_and_every_command_vector_is_understood() -> None:
+    vec = {v["name"]: bytes.fromhex(v["hex"]) for v in vectors()}
+    h = Harness()
+    r = h.robot
+    assert r.feed(vec["SYNC0 (client->robot; robot echoes identical bytes)"], h.t) == vec[
+        "SYNC0 (client->robot; robot echoes identical bytes)"]
+    assert r.feed(vec["SYNC1 (client->robot; robot echoes identical bytes)"], h.t) == vec[
+        "SYNC1 (client->robot; robot echoes identical bytes)"]
+    assert r.feed(vec["SYNC2 (client->robot)"], h.t) == vec["SYNC2 reply (robot->client) with name/class/subclass"]
+    r.feed(vec["OPEN as ARIA sends it (int argument 1)"], h.t)
+    assert r.streaming
+    for v in vectors():
+        d = v.get("fields", {})
+        if not isinstance(d, dict) or d.get("direction") in ("robot->client", "both") or not isinstance(d.get("id"), int):
+            continue
+        if d["id"] in (1, 2):            # OPEN/CLOSE would end this session
+            continue
+        n_before = len(r.received_commands)
+        r.feed(bytes.fromhex(v["hex"]), h.t)
+        assert len(r.received_commands) == n_before + 1, v["name"]
+        assert r.received_commands[-1][1].cmd == d["id"], v["name"]
+    assert r.unknown_commands == 0
+    assert r.parser.stats.bad_checksums == 0
