@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import enum
 import logging
 import math
@@ -35,7 +36,7 @@ from p3dx_rt.arcos.framing import Frame, StreamParser
 from p3dx_rt.arcos.packets import (CONFIG_PAC, ENCODER_PAC, RESET_PACS, SIP_TYPES, SYNC2_REPLY, ConfigPacket,
                                    EncoderPacket, PacketError, Sip, decode_config, decode_encoder, decode_sip,
                                    decode_sync_reply)
-from p3dx_rt.arcos.units import Odometry, RobotUnits, sip_to_state, units_for_subclass
+from p3dx_rt.arcos.units import Odometry, RobotUnits, sip_to_state, units_for_subclass, unwrap_delta15, wrap_angle
 from p3dx_rt.state import RobotState
 
 from .errors import ArcosConnectionError, ArcosError, ArcosHandshakeError, ArcosProtocolError, ArcosTimeoutError
@@ -84,6 +85,8 @@ class ClientStats:
     max_sip_gap_s: float = 0.0
     max_tx_gap_s: float = 0.0
     callback_errors: int = 0
+    implausible_sips: int = 0
+    pose_rebases: int = 0
     baud_switch: str = "not tried"
 
 
@@ -116,6 +119,8 @@ class ArcosClient:
         confirm_timeout_s: float = 1.0,
         timer_period_s: float | None = None,
         state_queue: int = 64,
+        plausibility: bool = True,
+        rebase_after: int = 3,
         transport_factory: Callable[..., Awaitable[Transport]] = open_transport,
     ) -> None:
         if sip_timeout_cycles < 1:
@@ -146,6 +151,8 @@ class ArcosClient:
         self.confirm_timeout_s = confirm_timeout_s
         self.timer_period_s = timer_period_s if timer_period_s is not None else min(0.05, keepalive_s / 10)
         self._factory = transport_factory
+        self.plausibility = plausibility
+        self.rebase_after = max(1, rebase_after)
 
         self.state = ClientState.IDLE
         self.transport: Transport | None = None
@@ -180,6 +187,9 @@ class ArcosClient:
         self._motion: tuple[str, int, int] | None = None   # ("vel", v, w) or ("vel2", l, r)
         self._sip_times: collections.deque[float] = collections.deque(maxlen=51)
         self._start_baud: int | None = None
+        self._ref: tuple[int, int, int, float] | None = None      # last accepted SIP: x15, y15, th, t
+        self._suspects: list[tuple[Sip, float]] = []
+        self._frame: tuple[float, float, float] | None = None      # pose continuity after a rebase
 
     # ------------------------------------------------------------------------------------------
     # properties
@@ -276,6 +286,9 @@ class ArcosClient:
         self._seq = 0
         self._motion = None
         self._sip_times.clear()
+        self._ref = None
+        self._suspects = []
+        self._frame = None
         self.config_note = "not requested"
 
     async def _next_frame(self, timeout: float) -> Frame | None:
@@ -426,12 +439,16 @@ class ArcosClient:
                 self.stats_.sip_decode_errors += 1
                 return
             assert self.units is not None and self._odometry is not None
-            self._seq += 1
-            st = sip_to_state(sip, self.units, self._odometry, now, self._seq)
             if self.stats_.sips:
                 self.stats_.max_sip_gap_s = max(self.stats_.max_sip_gap_s, now - self._last_sip_t)
+            self._last_sip_t = now            # the link is alive even if this SIP is refused below
+            if self.plausibility and not self._plausible_or_rebase(sip, now):
+                return
+            self._seq += 1
+            st = sip_to_state(sip, self.units, self._odometry, now, self._seq)
+            if self._frame is not None:
+                st = self._in_frame(st)
             self.stats_.sips += 1
-            self._last_sip_t = now
             self._sip_times.append(now)
             self.latest = st
             self.latest_sip = sip
@@ -460,6 +477,69 @@ class ArcosClient:
             self._lose(f"robot sent a controller-reset packet (type {t:#04x})")
         else:
             self.stats_.other_packets += 1
+
+    # SIP plausibility: a corrupted SIP can pass the 16-bit checksum (two compensating byte errors);
+    # a pose jump the robot cannot drive or a wheel speed beyond its top speed is refused.
+    def _limits(self) -> tuple[float, float]:
+        # CONFIG Tops, but never above the P3-DX's absolute limits (AMRISim reports 9999 for the Tops)
+        cfg = self.config
+        v_top = min(cfg.trans_vel_top, 2200) if cfg is not None and cfg.trans_vel_top > 0 else 2200
+        w_top = min(cfg.rot_vel_top, 500) if cfg is not None and cfg.rot_vel_top > 0 else 500
+        return 1.5 * v_top, 1.5 * w_top
+
+    def _consistent(self, sip: Sip, ref: tuple[int, int, int, float], now: float) -> bool:
+        u = self.units
+        assert u is not None
+        v_lim, w_lim = self._limits()
+        dt = max(now - ref[3], 0.5 * self.sip_cycle_s)
+        dx = unwrap_delta15(sip.xpos & 0x7FFF, ref[0])
+        dy = unwrap_delta15(sip.ypos & 0x7FFF, ref[1])
+        dist_mm = math.hypot(dx, dy) * u.dist_conv
+        dth = abs(math.degrees(wrap_angle((sip.thpos - ref[2]) * u.angle_conv)))
+        wheels = max(abs(sip.l_vel), abs(sip.r_vel)) * u.vel_conv
+        return dist_mm <= v_lim * dt + 50.0 and dth <= w_lim * dt + 10.0 and wheels <= v_lim
+
+    def _plausible_or_rebase(self, sip: Sip, now: float) -> bool:
+        """True to accept ``sip``. A run of ``rebase_after`` mutually consistent SIPs away from the last
+        accepted one (a SETO, a simulator pose reset) is accepted with the pose kept continuous."""
+        ref = self._ref
+        here = (sip.xpos & 0x7FFF, sip.ypos & 0x7FFF, sip.thpos, now)
+        if ref is None or self._consistent(sip, ref, now):
+            self._ref = here
+            self._suspects.clear()
+            return True
+        self.stats_.implausible_sips += 1
+        if self._suspects:
+            prev, t_prev = self._suspects[-1]
+            if not self._consistent(sip, (prev.xpos & 0x7FFF, prev.ypos & 0x7FFF, prev.thpos, t_prev), now):
+                self._suspects.clear()
+        self._suspects.append((sip, now))
+        if len(self._suspects) < self.rebase_after:
+            log.warning("%s: implausible SIP refused (pose jump or wheel speed beyond the robot's limits)", self.url)
+            return False
+        # the robot really is somewhere else now: continue the published pose from where it was
+        assert self._odometry is not None and self.units is not None
+        self.stats_.pose_rebases += 1
+        self.stats_.implausible_sips -= len(self._suspects)
+        self._suspects.clear()
+        last = self.latest
+        self._odometry.reset()
+        raw = self._odometry.update(sip)
+        self._odometry.reset()
+        if last is not None:
+            ox, oy, oth = last.x, last.y, last.theta
+            dth = oth - raw[2]
+            c, s_ = math.cos(dth), math.sin(dth)
+            self._frame = (ox - (c * raw[0] - s_ * raw[1]), oy - (s_ * raw[0] + c * raw[1]), dth)
+        self._ref = here
+        log.warning("%s: robot pose jumped (SETO or reset?); odometry continued from the last pose", self.url)
+        return True
+
+    def _in_frame(self, st: RobotState) -> RobotState:
+        fx, fy, fth = self._frame  # type: ignore[misc]
+        c, s_ = math.cos(fth), math.sin(fth)
+        return dataclasses.replace(st, x=fx + c * st.x - s_ * st.y, y=fy + s_ * st.x + c * st.y,
+                                   theta=wrap_angle(st.theta + fth))
 
     def _on_transport_lost(self, exc: Exception | None) -> None:
         if self.state in (ClientState.CLOSING, ClientState.CLOSED):

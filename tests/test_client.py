@@ -372,3 +372,59 @@ async def test_bad_url_is_a_value_error_and_changes_nothing() -> None:
     with pytest.raises(ValueError, match="no scheme"):
         await client.connect()
     assert client.state is ClientState.CLOSED and client.transport is None
+
+
+# ---- SIP plausibility ------------------------------------------------------------------------------
+
+async def test_checksum_valid_forged_sip_is_refused_and_a_real_jump_is_absorbed(robot: FakeRobot) -> None:
+    from p3dx_rt.arcos.packets import SIP_MOVING, Sip, encode_sip
+
+    clock = FakeClock()
+    client = ArcosClient("fake://bot", clock=clock, sip_timeout_cycles=10_000)
+    async with asyncio.timeout(5):
+        await client.connect()
+        robot.faults.sips_paused = True
+        await asyncio.sleep(0.25)
+    deliver = client.transport._deliver                 # type: ignore[union-attr]  # noqa: SLF001
+
+    def sip(x: int, y: int = 0, th: int = 0) -> None:
+        clock.t += 0.1
+        deliver(encode_sip(Sip(type=SIP_MOVING, xpos=x, ypos=y, thpos=th, l_vel=100, r_vel=100, battery=130,
+                               flags=1)))
+
+    for x in (0, 10, 20):
+        sip(x)
+    assert client.latest.x == pytest.approx(0.020)
+    sip(30 + 1024, -1024)                               # two compensating byte errors: a 1.4 m jump
+    assert client.latest.x == pytest.approx(0.020) and client.stats_.implausible_sips == 1
+    sip(40)
+    assert client.latest.x == pytest.approx(0.040) and client.latest.y == 0.0
+    # a real discontinuity (SETO / simulator reset): three consistent SIPs elsewhere -> accepted,
+    # the published pose continues from where the robot was instead of jumping
+    sip(2000, 0, 1024)
+    sip(2010, 0, 1024)
+    assert client.latest.x == pytest.approx(0.040)
+    sip(2020, 0, 1024)
+    assert client.stats_.pose_rebases == 1 and client.stats_.implausible_sips == 1
+    assert client.latest.x == pytest.approx(0.040, abs=1e-9) and client.latest.theta == pytest.approx(0.0, abs=1e-9)
+    sip(2020, 10, 1024)                                 # +10 mm along the robot's y axis = its heading now
+    assert client.latest.x == pytest.approx(0.050, abs=1e-6) and client.latest.y == pytest.approx(0.0, abs=1e-6)
+    sip(2020, 20, 1024)
+    wild = Sip(type=SIP_MOVING, xpos=2020, ypos=20, thpos=1024, l_vel=9000, r_vel=9000, battery=130, flags=1)
+    clock.t += 0.1
+    deliver(encode_sip(wild))                           # wheel speed beyond any P3-DX
+    assert client.stats_.implausible_sips == 2
+    await client.disconnect()
+
+
+async def test_plausibility_check_can_be_switched_off(robot: FakeRobot) -> None:
+    from p3dx_rt.arcos.packets import SIP_MOVING, Sip, encode_sip
+
+    client = ArcosClient("fake://bot", plausibility=False)
+    async with asyncio.timeout(5):
+        await client.connect()
+        robot.faults.sips_paused = True
+        await asyncio.sleep(0.25)
+    client.transport._deliver(encode_sip(Sip(type=SIP_MOVING, xpos=2000, battery=130, flags=1)))  # type: ignore[union-attr]  # noqa: SLF001,E501
+    assert client.latest.x == pytest.approx(2.0) and client.stats_.implausible_sips == 0
+    await client.disconnect()
