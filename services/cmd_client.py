@@ -496,7 +496,12 @@ class _Keys:
 
 
 def estop(args: argparse.Namespace, remote: Remote) -> int:
-    remote.put("cmd/estop", {"schema_version": 1, "source": args.source[:64]})
+    z = remote.zenoh
+    # highest priority, sent at once (express), never dropped under congestion
+    remote.session.put(f"{remote.prefix}/cmd/estop",
+                       json.dumps({"schema_version": 1, "source": args.source[:64]}).encode(),
+                       encoding="application/json", priority=z.Priority.REAL_TIME, express=True,
+                       congestion_control=z.CongestionControl.BLOCK)
     t0 = time.monotonic()
     while time.monotonic() - t0 < remote.timeout:
         st = remote.status()
@@ -768,6 +773,9 @@ def run(args: argparse.Namespace) -> int:
         return plot(args)
     if args.owner is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", args.owner):
         print(f"p3dx-rt client: --owner {args.owner!r}: letters, digits, _ . - only (max 64)", file=sys.stderr)
+        return USAGE
+    if args.robot == "*" and args.sub != "watch":
+        print("p3dx-rt client: --robot '*' is only for watch (commands go to one robot at a time)", file=sys.stderr)
         return USAGE
     if args.robot != "*" and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", args.robot):
         print(f"p3dx-rt client: --robot {args.robot!r}: letters, digits, _ . - only", file=sys.stderr)

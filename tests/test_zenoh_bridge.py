@@ -338,3 +338,56 @@ async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp
         finally:
             watcher.close()
             await bridge.aclose()
+
+
+async def test_hostile_payloads_are_all_answered_with_errors_and_change_nothing(rig):
+    """A few hundred generated bad payloads on every command key: each query gets a reply_err."""
+    import random
+
+    rnd = random.Random(7)
+    c = rig.client
+    c.declare_owner()
+    junk_values = [None, True, "x", -1, 1e308, [], {}, [[[[]]]], "NaN", 10**30, -0.0, "a" * 300]
+    fields = ["schema_version", "owner", "v_m_s", "omega_rad_s", "trajectory", "seq", "type", "radius", "zzz"]
+
+    def payload() -> bytes:
+        kind = rnd.randrange(6)
+        if kind == 0:
+            return bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 64)))
+        if kind == 1:
+            return b"[" * rnd.randrange(1, 5000)
+        if kind == 2:
+            return b'{"schema_version": 1, "owner": "op1", "v_m_s": ' + rnd.choice([b"NaN", b"Infinity", b"1e999"]) \
+                + b', "omega_rad_s": 0}'
+        if kind == 3:
+            return json.dumps({rnd.choice(fields): rnd.choice(junk_values) for _ in range(rnd.randrange(1, 5))}).encode()
+        if kind == 4:
+            return json.dumps({"schema_version": rnd.choice([0, 2, "1", None]), "owner": "op1",
+                               "trajectory": CIRCLE}).encode()
+        return json.dumps({"schema_version": 1, "owner": "op1",
+                           "trajectory": {"type": rnd.choice(["circle", "spiral", "line", "waypoints"]),
+                                          "radius": rnd.choice(junk_values), "points": rnd.choice(junk_values)}}).encode()
+
+    keys = ["cmd/trajectory", "cmd/start", "cmd/teleop", "cmd/heartbeat", "cmd/arm", "cmd/reset", "cmd/nope"]
+    cases = [(rnd.choice(keys), payload()) for _ in range(300)]
+
+    def fire() -> list[tuple[str, int, int]]:
+        out = []
+        for key, body in cases:
+            oks = errs = 0
+            for r in c.session.get(f"p3dx/{rig.svc.config.robot_id}/{key}", payload=body, timeout=3.0):
+                if r.ok is not None:
+                    oks += 1
+                else:
+                    errs += 1
+                    assert json.loads(r.err.payload.to_bytes())["ok"] is False
+            out.append((key, oks, errs))
+        return out
+
+    results = await asyncio.to_thread(fire)
+    # heartbeat with a valid owner could pass; everything else must be refused
+    wrong = [(k, o, e) for k, o, e in results if e != 1 or o != 0]
+    assert not wrong, wrong[:5]
+    assert rig.svc.state is S.IDLE
+    assert all(arg in (0, None) for _, arg in rig.velocity_args())
+    assert rig.bridge.counters["payload_errors"] + rig.svc.safety.counters.rejected >= len(cases)

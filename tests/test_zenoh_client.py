@@ -102,3 +102,9 @@ def test_teleop_keys():
     assert (v, w) == (0.1, 0.1)
     assert cc._apply_key("space", v, w) == (0.0, 0.0)
     assert cc._apply_key(None, 0.3, -0.2) == (0.3, -0.2)
+
+
+def test_wildcard_robot_only_for_watch():
+    out = subprocess.run([sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", "*", "estop"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "only for watch" in out.stderr
