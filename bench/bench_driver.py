@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import signal
 import statistics
 import subprocess
@@ -73,6 +74,7 @@ async def measure(url: str, seconds: float, handshakes: int) -> dict[str, list[f
     client = ArcosClient(url)
     arrivals: list[float] = []
     e2e: list[float] = []
+    gen: list[int] = []
     proc_cost: list[float] = []
 
     def on_state(st) -> None:  # noqa: ANN001
@@ -81,6 +83,7 @@ async def measure(url: str, seconds: float, handshakes: int) -> dict[str, list[f
         if sip is not None and sip.uc_time is not None:
             now_us = int(time.monotonic() * 1e6) & 0xFFFFFFFF
             e2e.append(((now_us - sip.uc_time) & 0xFFFFFFFF) / 1e6)
+            gen.append(sip.uc_time)
 
     client.on_state.append(on_state)
     await client.connect()
@@ -101,7 +104,9 @@ async def measure(url: str, seconds: float, handshakes: int) -> dict[str, list[f
     await asyncio.sleep(seconds)
     await client.disconnect()
     intervals = [b - a for a, b in zip(arrivals, arrivals[1:])]
-    return {"handshake": hs, "connect": conn, "intervals": intervals, "e2e": e2e, "proc": proc_cost}
+    gen_iv = [((b - a) & 0xFFFFFFFF) / 1e6 for a, b in zip(gen, gen[1:])]
+    return {"handshake": hs, "connect": conn, "intervals": intervals, "e2e": e2e, "proc": proc_cost,
+            "gen_intervals": gen_iv}
 
 
 def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
@@ -114,6 +119,8 @@ def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
         figure(f"{kind}: SIP rate", g, round(rate, 3), "Hz", ">= 9.5"),
         figure(f"{kind}: SIP interval jitter (std)", g, round(jitter, 3), "ms", "<= 5"),
         figure(f"{kind}: worst SIP interval deviation from 100 ms", g, round(worst, 3), "ms", "<= 30"),
+        figure(f"{kind}: fake robot's own SIP generation jitter (std, uC time)", g,
+               round(statistics.pstdev(m["gen_intervals"]) * 1e3, 3) if len(m["gen_intervals"]) > 1 else None, "ms"),
         figure(f"{kind}: handshake SYNC0..2 (median of {len(m['handshake'])})", g,
                round(statistics.median(m["handshake"]) * 1e3, 3), "ms", "<= 100"),
         figure(f"{kind}: connect incl. OPEN + CONFIG (median)", g, round(statistics.median(m["connect"]) * 1e3, 3),
@@ -169,12 +176,16 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="3 s per transport instead of 20 s")
     args = ap.parse_args()
     seconds, handshakes = (3.0, 3) if args.quick else (20.0, 10)
+    load_before = os.getloadavg()
     figs = asyncio.run(main_async(seconds, handshakes))
+    load_after = os.getloadavg()
     width = max(len(f["name"]) for f in figs)
     for f in figs:
         ok = {True: "ok", False: "MISS", None: ""}[f["pass"]]
         print(f"{f['name']:<{width}}  {f['value']:>10} {f['unit']:<6} {f['goal'] or '':<8} {ok}")
-    path = write_results("driver", figs, {"seconds_per_transport": seconds, "quick": args.quick})
+    print(f"load average before/after: {load_before[0]:.2f} / {load_after[0]:.2f} (2-core machine shared by the team)")
+    path = write_results("driver", figs, {"seconds_per_transport": seconds, "quick": args.quick,
+                                          "loadavg_1min_before_after": [round(load_before[0], 2), round(load_after[0], 2)]})
     print(f"wrote {path}")
     return 0
 
