@@ -391,3 +391,73 @@ async def test_hostile_payloads_are_all_answered_with_errors_and_change_nothing(
     assert rig.svc.state is S.IDLE
     assert all(arg in (0, None) for _, arg in rig.velocity_args())
     assert rig.bridge.counters["payload_errors"] + rig.svc.safety.counters.rejected >= len(cases)
+
+
+async def test_vel_arrow_keys_and_rich_watch_on_a_real_terminal(rig):
+    """`client vel` reads arrow keys from a real pty; `client watch` draws its dashboard on one."""
+    import os
+    import subprocess
+    import sys
+
+    rid = rig.svc.config.robot_id
+    base = [sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", rid, "--connect", rig.ep]
+    master, slave = os.openpty()
+    proc = subprocess.Popen([*base, "vel"], stdin=slave, stdout=slave, stderr=subprocess.PIPE)
+    os.close(slave)
+    chunks: list[bytes] = []
+
+    def drain() -> None:
+        import select
+
+        while True:
+            r, _, _ = select.select([master], [], [], 0.05)
+            if not r:
+                return
+            try:
+                chunks.append(os.read(master, 4096))
+            except OSError:
+                return
+
+    try:
+        await wait_for(lambda: (drain() or True) and b"arrows:" in b"".join(chunks), timeout=15)
+        await wait_for(lambda: rig.svc.state is S.RUNNING, timeout=5)  # the zero setpoint stream started it
+        os.write(master, b"\x1b[A")
+        await asyncio.sleep(0.15)
+        os.write(master, b"\x1b[A")
+        await wait_for(lambda: (m := rig.svc.safety.motion) is not None and abs(m.v - 0.1) < 1e-9, timeout=3)
+        os.write(master, b"\x1b[D")
+        await wait_for(lambda: abs(rig.svc.safety.motion.omega - 0.1) < 1e-9, timeout=3)
+        assert any(c_ == Cmd.VEL and arg and arg > 0 for c_, arg in rig.velocity_args())
+        os.write(master, b"q")
+        rc = await asyncio.to_thread(proc.wait, 10)
+        assert rc == 0, proc.stderr.read()
+        await wait_for(lambda: rig.svc.state is not S.RUNNING, timeout=3)
+        drain()
+        assert b"v=+0.10 m/s" in b"".join(chunks)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        proc.stderr.close()
+        os.close(master)
+    # the dashboard on a terminal
+    master, slave = os.openpty()
+    proc = subprocess.Popen([*base, "watch", "--duration", "1.5"], stdin=subprocess.DEVNULL, stdout=slave,
+                            stderr=subprocess.PIPE)
+    os.close(slave)
+    chunks.clear()
+    try:
+        end = time.monotonic() + 20
+        while proc.poll() is None and time.monotonic() < end:
+            drain()
+            await asyncio.sleep(0.05)
+        drain()
+        screen = b"".join(chunks).decode(errors="replace")
+        assert proc.wait(5) == 0
+        assert "p3dx-rt watch" in screen and rid in screen and "position error" in screen
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        proc.stderr.close()
+        os.close(master)
