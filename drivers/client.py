@@ -121,6 +121,7 @@ class ArcosClient:
         state_queue: int = 64,
         plausibility: bool = True,
         rebase_after: int = 3,
+        baud_recovery: bool = True,
         transport_factory: Callable[..., Awaitable[Transport]] = open_transport,
     ) -> None:
         if sip_timeout_cycles < 1:
@@ -152,6 +153,7 @@ class ArcosClient:
         self.timer_period_s = timer_period_s if timer_period_s is not None else min(0.05, keepalive_s / 10)
         self._factory = transport_factory
         self.plausibility = plausibility
+        self.baud_recovery = baud_recovery
         self.rebase_after = max(1, rebase_after)
 
         self.state = ClientState.IDLE
@@ -334,6 +336,9 @@ class ArcosClient:
                                               f"reply (is it powered, is the port/baud right?); saw: "
                                               + "; ".join(seen[-8:]))
                 step = 0
+                if silent == 2 and self.baud_recovery and self.transport is not None and self.transport.kind == "serial":
+                    await self._close_at_every_baud()
+                    seen.append("sent CLOSE 1 at every HOST baud rate (robot left at another speed?)")
                 continue
             silent = 0
             if fr.type in SIP_TYPES:
@@ -370,6 +375,24 @@ class ArcosClient:
                 return
             seen.append(f"packet type {fr.type:#04x} instead of the SYNC2 reply; restarting at SYNC0")
             step = 0
+
+    async def _close_at_every_baud(self) -> None:
+        """A robot left open at a higher speed by a client that died hears nothing at ours: like ARIA,
+        send CLOSE 1 at each HOST speed (ARCOS returns to its default speed on CLOSE), then go back."""
+        tr = self.transport
+        assert tr is not None
+        start = tr.baud
+        for baud in (9600, 38400, 115200, 19200, 57600):
+            if tr.closed:
+                return
+            tr.set_baud(baud)
+            self._write(C.close(1))
+            await asyncio.sleep(0.03)           # let the 9 bytes leave at this speed
+        if start is not None and not tr.closed:
+            tr.set_baud(start)
+        self._parser.reset()
+        while not self._hs_frames.empty():
+            self._hs_frames.get_nowait()
 
     async def _request_config(self) -> None:
         """CONFIG with a 1 s wait, re-requested every 200 ms; absence is tolerated and reported."""

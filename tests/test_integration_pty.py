@@ -186,3 +186,21 @@ def test_cli_pty_prints_path_first_and_exits_on_sigterm() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+async def test_pty_robot_left_at_115200_by_a_dead_client_is_recovered() -> None:
+    async with asyncio.timeout(25):
+        async with FakeRobotServer(FakeRobot()) as server:
+            path = await server.serve_pty()
+            first = ArcosClient(path, hostbaud=115200)
+            await first.connect()
+            assert server.robot.line_baud == 115200
+            first._timer_task.cancel()           # noqa: SLF001 - dies without CLOSE, robot stays at 115200
+            first.transport.close()               # type: ignore[union-attr]
+            await asyncio.sleep(0.2)
+            second = ArcosClient(path, step_timeout_s=0.3)   # starts at 9600: hears only garbage
+            await second.connect()
+            assert any("every HOST baud rate" in line for line in second.handshake_log)
+            assert server.robot.line_baud == 9600 and second.transport.baud == 9600  # type: ignore[union-attr]
+            await second.wait_for(lambda s: True, 1.0)
+            await second.disconnect()
