@@ -300,7 +300,8 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
 
 
 async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp_path):
-    """What `p3dx-rt run` calls: returns at once; the session comes up when the router does."""
+    """What `p3dx-rt run` calls: returns at once; the session comes up when the router does,
+    and comes back by itself when the router restarts."""
     from p3dx_rt.services.router import RouterProcess
     from p3dx_rt.services.zenoh_bridge import attach
 
@@ -335,6 +336,20 @@ async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp
                 await asyncio.sleep(0.1)
                 got = await asyncio.to_thread(alive)
             assert got == ["p3dx/bg1/alive"]
+        finally:
+            watcher.close()
+    # the router restarts: the client-mode session reconnects and re-declares by itself
+    with RouterProcess(listen=[ep]):
+        watcher = zenoh.open(zc.client_config([ep]))
+        try:
+            def status() -> list[bytes]:
+                return [r.ok.payload.to_bytes() for r in watcher.get("p3dx/bg1/status", timeout=0.5) if r.ok]
+            end = time.monotonic() + 10
+            got_s = await asyncio.to_thread(status)
+            while not got_s and time.monotonic() < end:
+                await asyncio.sleep(0.2)
+                got_s = await asyncio.to_thread(status)
+            assert got_s and json.loads(got_s[0])["state"] == "IDLE"
         finally:
             watcher.close()
             await bridge.aclose()
