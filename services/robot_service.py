@@ -412,8 +412,13 @@ class RobotService:
         # build the controller (and import numpy/pydantic models) now, not inside the first command
         if self._controller is None:
             self._controller, self._mapper = self._controller_factory(self.config)
-        import p3dx_rt.mapping  # noqa: F401 - warm the import used on the write path
+        import p3dx_rt.drivers.client  # noqa: F401 - import everything before the first tick
+        import p3dx_rt.mapping  # noqa: F401 - (the write path)
         import p3dx_rt.trajectories  # noqa: F401
+        # what exists now (modules, models, the controller) lives for the whole run: take it out
+        # of the cyclic GC's generations so later collections stay short; done before any tick
+        gc.collect()
+        gc.freeze()
         # the precise timer needs our clock to be the real monotonic clock it sleeps on
         if self.config.loop.precise_timer and self.clock is time.monotonic:
             self._timer = _PreciseTimer(self._loop)
@@ -483,8 +488,11 @@ class RobotService:
             try:
                 client = self._make_client()
                 await asyncio.wait_for(client.connect(), timeout=rc.connect_timeout_s)
+                self._link_changed.clear()
                 self._attach(client)
                 first = await self._wait_first_state(client, rc.connect_timeout_s)
+                if self._link_changed.is_set():
+                    raise ConnectionError("link lost while waiting for the first SIP")
                 if first is None:
                     raise TimeoutError("no SIP after connecting")
             except asyncio.CancelledError:
@@ -506,7 +514,6 @@ class RobotService:
                 continue
             self.connects += 1
             backoff = rc.initial_s
-            self._link_changed.clear()
             self.safety.on_connected()
             self._write_zero()
             self._send_enable(False)
@@ -515,10 +522,6 @@ class RobotService:
             if not self._ready_notified:
                 self._ready_notified = True
                 self.notifier.ready(self.state.value)
-                # everything allocated so far lives for the whole run: keep it out of the
-                # cyclic GC's generations so full collections stay short (tail latency)
-                gc.collect()
-                gc.freeze()
             log.info("connected to %s (%s)", self.config.port, getattr(client, "identity", None))
             # wait for link loss (or shutdown)
             lost = asyncio.ensure_future(self._link_changed.wait())
@@ -542,7 +545,7 @@ class RobotService:
 
     async def _wait_first_state(self, client: Any, timeout: float) -> Any:
         deadline = self.clock() + timeout
-        while self.clock() < deadline:
+        while self.clock() < deadline and not self._link_changed.is_set():
             st = getattr(client, "latest", None)
             if st is not None:
                 if self.latest is None or self.latest is not st:
