@@ -28,13 +28,13 @@ import termios
 import time
 import tty
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.commands import Cmd, Command, decode_command
-from p3dx_rt.arcos.framing import StreamParser, frame, make_frame
+from p3dx_rt.arcos.framing import StreamParser, frame
 
 if TYPE_CHECKING:
     from .transports import OnBytes, OnLost, PortSpec, Transport
