@@ -291,6 +291,9 @@ class FakeRobot:
         self._t_now = 0.0
         self._pending_junk = b""
         self.connected = False
+        self.stop_button = False          # the red STOP button is pressed
+        self.estall = False               # motors cut by the button; cleared by ENABLE 1 after release
+        self.bumpers = (0, 0)             # (front, rear) segment masks, bit k = segment k
         self._server: FakeRobotServer | None = None
         self._glide = [0.0, 0.0]
         self.enc_left = self.enc_right = 0.0
@@ -397,6 +400,38 @@ class FakeRobot:
         if self._server is not None:
             await self._server.aclose()
 
+    # -- physical inputs (tests, demos) --------------------------------------------------------
+    def press_stop_button(self) -> None:
+        """The red STOP button: motors cut at once (E-stall), FLAGS bits 5 and 6 set."""
+        self.stop_button = True
+        self.estall = True
+        self.motors_enabled = False
+        self._zero_setpoints()
+        self.estop_hold = True
+        self.plant.estop()
+        self.events.append((self._t or 0.0, "stop button pressed"))
+
+    def release_stop_button(self) -> None:
+        """Bit 5 clears; the motors stay off (bit 6) until the client sends ENABLE 1."""
+        self.stop_button = False
+        self.events.append((self._t or 0.0, "stop button released"))
+
+    def set_bumpers(self, front: int = 0, rear: int = 0) -> None:
+        """Bumper contact as segment masks (5 segments on a P3-DX). With BUMPSTALL enabled for that
+        side, contact halts the robot and sets both stall bits until it clears."""
+        for label, m in (("front", front), ("rear", rear)):
+            if not 0 <= m <= 0x7F:
+                raise ValueError(f"{label} bumper mask must be 0..0x7F (bit k = segment k), got {m}")
+        self.bumpers = (front, rear)
+        if self.bump_stalled:
+            self._zero_setpoints()
+            self.plant.stop()
+
+    @property
+    def bump_stalled(self) -> bool:
+        front, rear = self.bumpers
+        return bool((front and self.bumpstall & 1) or (rear and self.bumpstall & 2))
+
     def command_names(self) -> list[str]:
         return [cmd.name for _, cmd in self.received_commands]
 
@@ -501,13 +536,18 @@ class FakeRobot:
         return b""
 
     def _motion_allowed(self) -> bool:
-        return not self.estop_hold
+        return not self.estop_hold and not self.bump_stalled
 
     def _handle_open(self, cmd: Command, now: float) -> bytes:
         n, arg = cmd.cmd, cmd.int_arg
         lim, c = self.limits, self.config
         if n == Cmd.ENABLE:
             on = bool(arg)
+            if on and self.stop_button:
+                self.ignored_commands += 1   # the button cuts the motors until it is released
+                return b""
+            if on:
+                self.estall = False
             if on != self.motors_enabled:
                 self.motors_enabled = on
                 self._zero_setpoints()
@@ -712,7 +752,18 @@ class FakeRobot:
         f = 1 if self.motors_enabled else 0
         if self.sonar_on:
             f |= 0b11110
+        if self.stop_button:
+            f |= 1 << 5
+        if self.estall:
+            f |= 1 << 6
         return f
+
+    def _stall_bumpers(self) -> int:
+        front, rear = self.bumpers
+        v = (front << 9) | (rear << 1)
+        if self.bump_stalled:
+            v |= 0x0101
+        return v
 
     def _sip_bytes(self) -> bytes:
         from p3dx_rt.arcos.packets import SIP_MOVING, SIP_STOPPED, Sip, encode_sip
@@ -728,7 +779,7 @@ class FakeRobot:
             control = round(_wrap_pi(self.head_target) / (2 * math.pi) * ANGLE_UNITS_PER_TURN)
         sip = Sip(
             type=SIP_MOVING if moving else SIP_STOPPED, xpos=rx, ypos=ry, thpos=rth, l_vel=lv, r_vel=rv,
-            battery=self.config.battery_dv, stall_bumpers=0, control=control, flags=self._flags(),
+            battery=self.config.battery_dv, stall_bumpers=self._stall_bumpers(), control=control, flags=self._flags(),
             compass=0, sonar=tuple(self.sonar_ranges()) if self.sonar_on else (),
             grip_state=0, anport=0, analog=0, digin=0xFF, digout=0xFF,
             battery_x10=self.config.battery_dv, charge_state=0, rotvel=rotvel, fault_flags=0,

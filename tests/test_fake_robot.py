@@ -502,3 +502,43 @@ def test_shared_vectors_handshake_bytes_and_every_command_vector_is_understood()
         assert r.received_commands[-1][1].cmd == d["id"], v["name"]
     assert r.unknown_commands == 0
     assert r.parser.stats.bad_checksums == 0
+
+
+def test_stop_button_cuts_motors_until_released_and_reenabled() -> None:
+    h = Harness()
+    h.open()
+    h.send(C.vel(300))
+    h.run(1.5)
+    h.robot.press_stop_button()
+    s = h.run(0.3)[-1]
+    assert s.estop_pressed and s.estall and not s.motors_enabled
+    h.send(C.enable(1))                         # refused while the button is down
+    h.send(C.vel(300))
+    h.run(1.5)
+    assert not h.robot.motors_enabled and h.robot.standing_still
+    h.robot.release_stop_button()
+    s = h.run(0.2)[-1]
+    assert not s.estop_pressed and s.estall and not s.motors_enabled
+    h.send(C.enable(1))
+    s = h.run(0.2)[-1]
+    assert s.motors_enabled and not s.estall
+
+
+def test_bumpers_reported_and_bumpstall_halts() -> None:
+    h = Harness()
+    h.open()
+    h.robot.set_bumpers(front=0b00100)
+    s = h.run(0.2)[-1]
+    assert s.bumpers_front == 0b00100 and s.bumpers_rear == 0 and not s.stall_left
+    h.robot.set_bumpers()
+    h.send(C.bumpstall(1))                       # stall on front contact
+    h.send(C.vel(300))
+    h.run(1.5)
+    h.robot.set_bumpers(front=0b00001)
+    h.send(C.vel(300))                           # refused while stalled
+    s = h.run(2.5)[-1]
+    assert s.stall_left and s.stall_right and h.robot.standing_still
+    h.robot.set_bumpers(rear=0b10000)            # rear contact does not stall with BUMPSTALL 1
+    assert not h.robot.bump_stalled
+    with pytest.raises(ValueError, match="front bumper mask"):
+        h.robot.set_bumpers(front=0x100)
