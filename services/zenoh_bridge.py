@@ -356,6 +356,8 @@ class ZenohBridge:
             return False
 
     def _handle_client(self, owner: str, alive: bool) -> None:
+        if not _valid_id(owner):  # such a name can own nothing (commands validate owner ids)
+            return
         if alive:
             self.owners.add(owner)
             return
@@ -398,7 +400,13 @@ class ZenohBridge:
     def _reply_model(self, query: zenoh.Query, key: str, model: type[S._Outbound], data: dict[str, Any]) -> None:
         """Reply on our concrete key (the query's may be a wildcard such as p3dx/*/status)."""
         try:
-            payload = model.model_validate(S.sanitize(data)).to_json()
+            try:
+                payload = model.model_validate(S.sanitize(data)).to_json()
+            except ValueError as exc:  # our own data broke the schema: say so rather than time out
+                self.counters["publish_errors"] += 1
+                err = S.CommandError(command=key.rsplit("/", 1)[-1][:32], reason=f"reply not encodable: {exc}"[:2000])
+                query.reply_err(err.to_json(), encoding=_JSON)
+                return
             query.reply(key, payload, encoding=_JSON)
         finally:
             query.drop()

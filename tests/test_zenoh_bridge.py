@@ -476,3 +476,17 @@ async def test_vel_arrow_keys_and_rich_watch_on_a_real_terminal(rig):
             proc.wait(5)
         proc.stderr.close()
         os.close(master)
+
+
+async def test_odd_client_tokens_do_not_break_status(rig):
+    c = rig.client
+    rid = rig.svc.config.robot_id
+    toks = [c.session.liveliness().declare_token(f"p3dx/{rid}/clients/{name}")
+            for name in ("-starts-with-dash", "x" * 70, "sp ace", "ok-1")]
+    try:
+        await wait_for(lambda: "ok-1" in rig.bridge.owners)
+        ok, st = await c.query("status")
+        assert ok and st["owners"] == ["ok-1"], st
+    finally:
+        for t in toks:
+            t.undeclare()
