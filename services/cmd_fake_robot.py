@@ -3,7 +3,8 @@
 ``p3dx-rt fake-robot --listen tcp://127.0.0.1:8101`` serves one ARCOS client at a time, like
 MobileSim; ``p3dx-rt fake-robot --pty`` creates a pseudo-terminal and prints its path as the first
 line on stdout (nothing else goes to stdout), for clients that expect a serial port. Logs go to
-stderr. SIGTERM / SIGINT stop it cleanly (exit status 0).
+stderr. SIGTERM / SIGINT stop it cleanly (exit status 0); SIGUSR1 presses / releases the robot's red
+STOP button.
 """
 
 from __future__ import annotations
@@ -82,6 +83,15 @@ def run(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
+
+        def toggle_stop_button() -> None:
+            if robot.stop_button:
+                robot.release_stop_button()
+            else:
+                robot.press_stop_button()
+            log.warning("STOP button %s", "pressed" if robot.stop_button else "released")
+
+        loop.add_signal_handler(signal.SIGUSR1, toggle_stop_button)
         try:
             if args.pty:
                 path = await server.serve_pty()

@@ -176,6 +176,9 @@ def test_cli_pty_prints_path_first_and_exits_on_sigterm() -> None:
                 await client.connect()
                 assert client.identity is not None and client.identity.subclass == "p3dx-sh"
                 await client.wait_for(lambda s: True, 1.0)
+                proc.send_signal(signal.SIGUSR1)           # press the STOP button
+                st = await client.wait_for(lambda s: s.estop_pressed, 2.0)
+                assert not st.motors_enabled
                 await client.disconnect()
 
         asyncio.run(use())
