@@ -260,6 +260,15 @@ def _ensure_armed(remote: Remote, status: dict[str, Any] | None, no_arm: bool) -
     return None
 
 
+def _heartbeat_period(wanted: float, status: dict[str, Any] | None) -> float:
+    """At least four heartbeats per service lease, whatever the lease is configured to."""
+    try:
+        lease = float(status["service"]["config"]["timeouts"]["lease_s"])  # type: ignore[index]
+    except (KeyError, TypeError, ValueError):
+        return wanted
+    return max(0.02, min(wanted, lease / 4.0))
+
+
 class _Heartbeat(threading.Thread):
     """Renews the owner's lease; it stops when the process stops (or is frozen), and so does the robot."""
 
@@ -339,7 +348,7 @@ def drive(args: argparse.Namespace, remote: Remote) -> int:
         rc = _ensure_armed(remote, status, args.no_arm)
         if rc is not None:
             return rc
-        hb = _Heartbeat(remote, args.heartbeat)
+        hb = _Heartbeat(remote, _heartbeat_period(args.heartbeat, status))
         hb.start()
         reply = remote.command("trajectory", owner=remote.owner, trajectory=spec)
         if reply is None:

@@ -108,3 +108,10 @@ def test_wildcard_robot_only_for_watch():
     out = subprocess.run([sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", "*", "estop"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "only for watch" in out.stderr
+
+
+def test_heartbeat_period_follows_the_service_lease():
+    st = {"service": {"config": {"timeouts": {"lease_s": 0.4}}}}
+    assert cc._heartbeat_period(0.2, st) == pytest.approx(0.1)
+    assert cc._heartbeat_period(0.2, {"service": {"config": {"timeouts": {"lease_s": 5.0}}}}) == 0.2
+    assert cc._heartbeat_period(0.2, None) == 0.2
