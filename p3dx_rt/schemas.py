@@ -347,7 +347,8 @@ def parse_payload(model: type[M], data: bytes | bytearray | memoryview | str, *,
     if not data.strip():
         raise PayloadError(f"empty payload; expected a JSON {model.__name__} object")
     try:
-        return model.model_validate_json(data)
+        # strict all the way down: the nested trajectory models are lax on their own ("1.0" -> 1.0)
+        return model.model_validate_json(data, strict=True)
     except ValidationError as exc:
         errors = exc.errors(include_url=False, include_context=False, include_input=False)
         # keep `input` only for the schema-version message

@@ -113,6 +113,10 @@ def test_out_of_range_and_wrong_types_rejected(model, patch, field):
         ({"type": "waypoints", "points": [[0, 0]]}, "points"),
         ({"type": "circle", "center_x": 1e9}, "center_x"),
         ({"type": "circle", "extra": 1}, "extra"),
+        ({"type": "circle", "radius": "1.0"}, "radius"),  # no lax coercion inside the trajectory either
+        ({"type": "circle", "radius": True}, "radius"),
+        ({"type": "waypoints", "points": [["0", 0], [1, 1]]}, "points"),
+        ({"type": "circle", "direction": 1}, "direction"),
     ],
 )
 def test_bad_trajectories_rejected(traj, needle):
