@@ -261,10 +261,11 @@ class Status(_Outbound):
     t: Finite
     state: StateName
     service: dict[str, Any] = Field(default_factory=dict, description="the service's own status()")
+    loop: dict[str, Any] = Field(default_factory=dict, description="loop statistics (= service.loop), for convenience")
     bridge: dict[str, int] = Field(default_factory=dict, description="Zenoh bridge counters")
     owners: list[OwnerId] = Field(default_factory=list, description="clients with a live token")
 
-    @field_validator("service")
+    @field_validator("service", "loop")
     @classmethod
     def _finite(cls, v: dict[str, Any]) -> dict[str, Any]:
         _check_finite_tree(v)

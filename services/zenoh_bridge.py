@@ -383,6 +383,7 @@ class ZenohBridge:
             "t": self.clock(),
             "state": _state_name(st.get("state")) or _state_name(self.service.state),
             "service": st,
+            "loop": st.get("loop") or {},
             "bridge": self._counters(),
             "owners": sorted(self.owners),
         }
