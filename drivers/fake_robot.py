@@ -295,6 +295,8 @@ class FakeRobot:
         self.estall = False               # motors cut by the button; cleared by ENABLE 1 after release
         self.bumpers = (0, 0)             # (front, rear) segment masks, bit k = segment k
         self._server: FakeRobotServer | None = None
+        #: called after a client's CLOSE ended an open session (the TCP server then closes the socket)
+        self.on_client_close: Callable[[], None] | None = None
         self._glide = [0.0, 0.0]
         self.enc_left = self.enc_right = 0.0
         self._reset_session_state()
@@ -457,9 +459,12 @@ class FakeRobot:
         self._end_session(now, "disconnect")
 
     def _end_session(self, now: float, why: str) -> None:
-        if self.conn is Conn.OPEN:
+        was_open = self.conn is Conn.OPEN
+        if was_open:
             self.events.append((now, f"close:{why}"))
         self._reset_session_state()
+        if was_open and why == "CLOSE" and self.on_client_close is not None:
+            self.on_client_close()
         self.line_baud = self.config.serial_baud
         self._next_sip = math.inf
 
@@ -912,19 +917,12 @@ class _TcpServer:
         self.runner.sink = s.write
         log.info("client connected from %s", s.transport.get_extra_info("peername"))
         # A CLOSE ends the ARCOS session; like AMRISim we then close the socket.
-        self._watch = asyncio.get_running_loop().create_task(self._close_on_wait(s))
+        self.robot.on_client_close = lambda: self._close_after_close(s)
 
-    async def _close_on_wait(self, s: _TcpSession) -> None:
-        was_open = False
-        while s.active:
-            if self.robot.streaming:
-                was_open = True
-            elif was_open:
-                log.info("client sent CLOSE; closing its socket")
-                if s.transport is not None:
-                    s.transport.close()
-                return
-            await asyncio.sleep(0.02)
+    def _close_after_close(self, s: _TcpSession) -> None:
+        if s.active and s.transport is not None:
+            log.info("client sent CLOSE; closing its socket")
+            s.transport.close()
 
     def session_ended(self, s: _TcpSession) -> None:
         if not s.active:
@@ -932,6 +930,7 @@ class _TcpServer:
         s.active = False
         self.active = None
         self.runner.sink = None
+        self.robot.on_client_close = None
         self.robot.disconnect(self.robot.clock())
         log.info("client disconnected; waiting for the next one")
 
