@@ -11,6 +11,7 @@ import pytest
 from test_integration_pty import drive_and_check
 
 from p3dx_rt.drivers.client import ArcosClient, ClientState
+from p3dx_rt.drivers.errors import ArcosConnectionError, ArcosHandshakeError
 from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
 
 pytestmark = pytest.mark.timeout(60)
@@ -53,8 +54,9 @@ async def test_tcp_second_client_is_refused_while_one_is_connected(tcp_robot) ->
         first = ArcosClient(url)
         await first.connect()
         other = ArcosClient(url, step_timeout_s=0.3, max_silent=2)
-        with pytest.raises(Exception) as info:
+        with pytest.raises((ArcosConnectionError, ArcosHandshakeError)) as info:
             await other.connect()
+        # the fake accepts and closes at once: the client sees the link drop during the handshake
         assert "link lost" in str(info.value) or "silent" in str(info.value)
         assert server.tcp_refused == 1 and first.connected
         await first.disconnect()
