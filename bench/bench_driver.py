@@ -102,11 +102,12 @@ async def measure(url: str, seconds: float, handshakes: int) -> dict[str, list[f
     await client.enable_motors()
     client.set_velocity(200, 10)
     await asyncio.sleep(seconds)
+    tx_gap = client.stats_.max_tx_gap_s
     await client.disconnect()
     intervals = [b - a for a, b in zip(arrivals, arrivals[1:])]
     gen_iv = [((b - a) & 0xFFFFFFFF) / 1e6 for a, b in zip(gen, gen[1:])]
     return {"handshake": hs, "connect": conn, "intervals": intervals, "e2e": e2e, "proc": proc_cost,
-            "gen_intervals": gen_iv}
+            "gen_intervals": gen_iv, "tx_gap": [tx_gap]}
 
 
 def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
@@ -132,6 +133,8 @@ def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
         figure(f"{kind}: bytes in -> latest updated (parse+decode), median", g,
                round(pct(m["proc"], 50) * 1e6, 2), "us", "<= 200"),
         figure(f"{kind}: bytes in -> latest updated, p99", g, round(pct(m["proc"], 99) * 1e6, 2), "us", "<= 1000"),
+        figure(f"{kind}: largest gap between packets the client sent (keep-alive)", g,
+               round(m["tx_gap"][0] * 1e3, 1), "ms", "<= 500"),
         figure(f"{kind}: SIPs measured", g, len(iv) + 1, "count"),
     ]
 

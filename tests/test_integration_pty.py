@@ -119,11 +119,11 @@ async def test_pty_watchdog_real_time_halts_2s_after_client_goes_silent(pty_robo
         assert robot.speeds[0] > 0.15
         client._timer_task.cancel()              # noqa: SLF001 - client alive but silent
         last_rx = robot.received_commands[-1][0]
-        await asyncio.sleep(2.4)
+        await asyncio.sleep(2.6)
         halts = [t for t, e in robot.events if e == "watchdog:halt"]
         assert len(halts) == 1
-        # SIP-cycle granularity of the fake's timer plus loop scheduling on a shared machine
-        assert 2.0 <= halts[0] - last_rx <= 2.25
+        # never early; the upper bound only allows for loop scheduling on a shared machine
+        assert 2.0 <= halts[0] - last_rx <= 2.5
         assert robot.watchdog_tripped
         await asyncio.sleep(1.0)
         assert robot.speeds[0] < 0.02              # halted

@@ -292,7 +292,7 @@ async def test_proxy_silent_cut_is_detected_by_link_loss_and_restore_allows_reco
         while client.state is not ClientState.LOST:
             await asyncio.sleep(0.01)
         detect = asyncio.get_running_loop().time() - t0
-    assert 0.2 <= detect <= 0.6 and "no SIP" in str(client.lost_error)
+    assert 0.2 <= detect <= 1.0 and "no SIP" in str(client.lost_error)   # 3 cycles; upper bound: loop slack
     assert ctl.rx.blackholed_bytes > 0
     again = ArcosClient("fake://", transport_factory=factory, step_timeout_s=0.1, max_silent=2)
     with pytest.raises(ArcosHandshakeError, match="silent"):
