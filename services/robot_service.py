@@ -91,7 +91,7 @@ class _Worker:
 
 
 class _PreciseTimer:
-    """Wake the loop at an absolute `time.monotonic()` instant with ~0.1 ms precision.
+    """Wake the loop at an absolute `time.monotonic()` instant with ~0.1 ms precision when idle.
 
     asyncio's own timers go through epoll, whose timeout CPython rounds *up* to whole
     milliseconds, so `asyncio.sleep` wakes 0.5-1 ms late on average. One daemon thread doing
@@ -131,11 +131,20 @@ class _PreciseTimer:
                 return
 
     async def sleep_until(self, when: float) -> None:
+        """Whichever comes first: the thread's precise wake, or the loop's own (<= 1 ms late) timer.
+
+        Idle, the thread wins by ~0.5 ms. Under CPU load its path needs two scheduler wake-ups
+        (thread, then loop) where the loop's own timer needs one, so the loop timer bounds the tail.
+        """
         fut = self.loop.create_future()
         with self._cv:
             self._req = (when, fut)
             self._cv.notify()
-        await fut
+        handle = self.loop.call_at(when, self._resolve, fut)
+        try:
+            await fut
+        finally:
+            handle.cancel()
 
     def close(self) -> None:
         with self._cv:
