@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     rls = "arcos preset: RLS off vs on (ARCOS plant, 12->16 kg)"
     variants = {"RLS off (default)": {}, "RLS on, nominal mapping": dict(p0_A=10.0, p0_P=10.0),
                 "RLS on, estimated mapping": dict(p0_A=10.0, p0_P=10.0, mapping="estimated")}
-    servos = {"2.5 N m servo": RobotParams(), "0.18 N m servo (torque-limited)": RobotParams(max_wheel_torque_nm=0.18)}
+    servos = {"2.5 N m servo": RobotParams(), "0.15 N m servo (torque-limited)": RobotParams(max_wheel_torque_nm=0.15)}
     starts = {"paper IC": "paper", "start (-3,-3) at rest": (-3.0, -3.0, 0.0, 0.0, 0.0, 0.0)}
     for sname, params in servos.items():
         for icname, ic in starts.items():

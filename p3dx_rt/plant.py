@@ -304,6 +304,9 @@ class ServoConfig(BaseModel):
     servo_dt_s: float = Field(0.005, gt=0, le=0.05, description="servo / integration step")
     kp_nm_per_m_s: float = Field(5.0, gt=0, description="per-wheel proportional gain (N m per m/s)")
     ki_nm_per_m: float = Field(20.0, ge=0, description="per-wheel integral gain (N m per m)")
+    accel_feedforward: bool = Field(
+        True, description="add the set-point acceleration times the nominal inertia to the PI torque; without it "
+        "the integrator must store the ramp torque and the wheels overshoot (and briefly reverse) at every ramp end")
     estop_decel_m_s2: float = Field(5.0, gt=0, description="set-point decel after E-stop (torque clamp usually binds first)")
     estop_rot_decel_deg_s2: float = Field(1000.0, gt=0)
     torque_loss_fraction: float = Field(0.0, ge=0, lt=1, description="fraction of wheel torque lost to slip")
@@ -375,6 +378,9 @@ class ServoPlant:
         # implicit-P denominators with nominal gains: sum mode b = 2 pi_n, difference mode b = D alpha_n
         self._c_sum = 1.0 + c.kp_nm_per_m_s * c.servo_dt_s * 2.0 * p.pi
         self._c_diff = 1.0 + c.kp_nm_per_m_s * c.servo_dt_s * p.axle_distance_m * p.alpha
+        # nominal inverse gains for the feed-forward: u_P = m_n a_v / k_p, u_A = m_n a_om / k_a
+        self._ff_p = p.mass_kg / self._k_p
+        self._ff_a = p.mass_kg / self._k_a
         m_min = self.mass.min_mass()
         for name, b_true, b_nom in (
             ("translation", 2.0 * p.pi_for_mass(m_min), 2.0 * p.pi),
@@ -410,6 +416,8 @@ class ServoPlant:
         self._om = st[5]
         self._cmd_v, self._cmd_om = self._v, self._om
         self._sp_v, self._sp_om = self._v, self._om
+        self._sp_prev_v = self._sp_last_v = self._sp_v
+        self._sp_prev_om = self._sp_last_om = self._sp_om
         self._estop = False
         self._z_l = self._z_r = 0.0
         self._tau_l = self._tau_r = 0.0
@@ -479,6 +487,8 @@ class ServoPlant:
             self._tau_l = self._tau_r = 0.0
         self._cmd_v, self._cmd_om = (self._cmd_v, self._cmd_om) if enabled else (0.0, 0.0)
         self._sp_v, self._sp_om = self._v, self._om
+        self._sp_prev_v = self._sp_last_v = self._sp_v
+        self._sp_prev_om = self._sp_last_om = self._sp_om
 
     # ---- simulation ----------------------------------------------------------------------------
     def advance(self, dt: float) -> None:
@@ -496,6 +506,9 @@ class ServoPlant:
     def _servo_step(self, h: float) -> None:
         c = self.config
         # 1. set-point profile
+        sp_v0, sp_om0 = self._sp_v, self._sp_om
+        self._sp_last_v, self._sp_last_om = self._sp_prev_v, self._sp_prev_om
+        self._sp_prev_v, self._sp_prev_om = sp_v0, sp_om0
         if self._estop:
             self._sp_v = _ramp(self._sp_v, 0.0, c.estop_decel_m_s2, c.estop_decel_m_s2, h)
             er = math.radians(c.estop_rot_decel_deg_s2)
@@ -503,18 +516,36 @@ class ServoPlant:
         else:
             self._sp_v = _ramp(self._sp_v, self._cmd_v, self.trans_accel, self.trans_decel, h)
             self._sp_om = _ramp(self._sp_om, self._cmd_om, self.rot_accel, self.rot_decel, h)
+        if self._sp_v == 0.0 and self._sp_om == 0.0 and (sp_v0 != 0.0 or sp_om0 != 0.0):
+            # arriving at standstill: drop the stored ramp torque, as motor firmware resets its
+            # integrators on a stop, so that a heavy payload does not creep backwards afterwards
+            self._z_l = self._z_r = 0.0
         hd = self._half_d
         # 2. per-wheel PI on the measured speeds
         if self.enabled:
             kp, ki = c.kp_nm_per_m_s, c.ki_nm_per_m
-            e_l = (self._sp_v - hd * self._sp_om) - self._meas_l
-            e_r = (self._sp_v + hd * self._sp_om) - self._meas_r
-            z_l = self._z_l + e_l * h
-            z_r = self._z_r + e_r * h
+            if c.accel_feedforward:
+                # the feed-forward supplies this step's acceleration, so the PI only corrects the
+                # error over the window the measurement covers (the last step), without ramp lead
+                ref_v, ref_om = 0.5 * (self._sp_last_v + sp_v0), 0.5 * (self._sp_last_om + sp_om0)
+            else:
+                ref_v, ref_om = self._sp_v, self._sp_om
+            e_l = (ref_v - hd * ref_om) - self._meas_l
+            e_r = (ref_v + hd * ref_om) - self._meas_r
+            if self._estop:
+                # E-stop brakes on the proportional term alone: no stored torque, no reversal
+                z_l = z_r = 0.0
+            else:
+                z_l = self._z_l + e_l * h
+                z_r = self._z_r + e_r * h
             # the implicit P term is diagonal in the sum/difference modes of the two wheels
             raw_s = kp * (e_r + e_l) + ki * (z_r + z_l)
             raw_d = kp * (e_r - e_l) + ki * (z_r - z_l)
             ts, td = raw_s / self._c_sum, raw_d / self._c_diff
+            if c.accel_feedforward:
+                # torque that gives the set-point's acceleration on the nominal (bare) robot
+                ts += (self._sp_v - sp_v0) / h * self._ff_p
+                td += (self._sp_om - sp_om0) / h * self._ff_a
             tr, tl = 0.5 * (ts + td), 0.5 * (ts - td)
             lim = self.params.max_wheel_torque_nm
             self._sat_r = abs(tr) > lim

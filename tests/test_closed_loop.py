@@ -108,11 +108,11 @@ def test_rls_off_is_the_better_arcos_default() -> None:
     assert off["rms_position_error_m"] < on_nominal["rms_position_error_m"]
     assert off["settle_time_5cm_s"] < on_est["settle_time_5cm_s"]
     assert on_est["final_pi_hat"] == pytest.approx(0.05 * RobotParams().pi, rel=1e-6)  # at the floor
-    # torque-limited servos (0.18 N m per wheel binds above ~14.5 kg at 0.3 m/s^2): same ranking
-    weak = RobotParams(max_wheel_torque_nm=0.18)
+    # torque-limited servos (0.15 N m per wheel binds during the 0.3 m/s^2 ramps): same ranking
+    weak = RobotParams(max_wheel_torque_nm=0.15)
     off_w = issue_case("arcos", "arcos", params=weak).metrics
     on_w = issue_case("arcos", "arcos", params=weak, p0_A=10.0, p0_P=10.0).metrics
-    assert off_w["peak_wheel_torque_nm"] == pytest.approx(0.18)
+    assert off_w["peak_wheel_torque_nm"] == pytest.approx(0.15)
     assert off_w["rms_position_error_m"] <= 0.010 < on_w["rms_position_error_m"]
 
 

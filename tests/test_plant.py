@@ -358,3 +358,35 @@ def test_fast_matches_rk4_on_random_single_samples(x0: tuple, tr: float, tl: flo
     b = integrate_zoh_rk4(x0, tr, tl, t0, dt, P, sched, h=2.5e-4)
     # at the extremes (omega ~ 80 rad/s after 0.5 s of 4 N m) the RK4 reference itself is off ~1e-8
     assert max(abs(u - v) for u, v in zip(a, b)) < 1e-7
+
+
+@pytest.mark.parametrize("mass", [10.0, 12.0, 16.0])
+@pytest.mark.parametrize("how,v0", [("stop", 0.3), ("estop", 0.6)])
+def test_servo_never_reverses_after_a_stop(mass: float, how: str, v0: float) -> None:
+    """A stop must end at rest: the fake robot's wheels may not creep backwards after STOP/E_STOP."""
+    p = ServoPlant(mass=MassSchedule.constant(mass))
+    p.set_velocity(v0, 0.0)
+    p.advance(6.0)
+    getattr(p, how)()
+    lowest = 0.0
+    for _ in range(400):
+        p.advance(0.01)
+        lowest = min(lowest, p.v, *p.wheel_speeds)
+    assert lowest > -1e-3, f"reversed at {lowest * 1000:.1f} mm/s"
+    assert abs(p.v) < 1e-3
+
+
+def test_feedforward_removes_the_ramp_end_overshoot() -> None:
+    def overshoot(ff: bool, mass: float) -> float:
+        p = ServoPlant(mass=MassSchedule.constant(mass), config=ServoConfig(accel_feedforward=ff))
+        p.trans_accel = 1.0
+        p.set_velocity(0.2, 0.0)
+        peak = 0.0
+        for _ in range(300):
+            p.advance(0.01)
+            peak = max(peak, p.v)
+        return peak / 0.2 - 1.0
+
+    assert overshoot(False, 10.0) > 0.10
+    assert overshoot(True, 10.0) < 0.01
+    assert overshoot(True, 12.0) < overshoot(True, 16.0) < overshoot(False, 16.0)
