@@ -328,7 +328,7 @@ def main() -> int:
     if args.child:
         return child_main(args.child, args.phase_lock == "1", args.duration, args.thread == "1", args.rt == "1")
 
-    block, blocks, lat_s = (3.0, 1, 6.0) if args.quick else (10.0, 3, 25.0)
+    block, blocks, lat_s = (3.0, 1, 6.0) if args.quick else (5.0, 6, 25.0)
     idle = lateness_comparison(block, blocks, hogs=0)
     loaded = lateness_comparison(block, blocks, hogs=os.cpu_count() or 2)
     locked = asyncio.run(latency_run(True, lat_s))
