@@ -2,9 +2,8 @@
 
     .venv/bin/python -m bench.bench_soak [--minutes 10] [--quick]     (1 h: --minutes 60)
 
-The service runs as a subprocess - the product's own `cmd_run` with `--port fake://` (the fake
-robot in-process, as `p3dx-rt run` does by default) and the real Zenoh bridge on a private
-loopback port; a driver task inside it arms and keeps an endless circle running (restarting it if
+The service runs as a subprocess - the product's own `cmd_run`, talking to the fake robot (in
+this process) over a real pty, with the real Zenoh bridge on a private loopback port; a driver task inside it arms and keeps an endless circle running (restarting it if
 anything stops it), and prints loop statistics once per interval. This process subscribes to the
 telemetry (so it really flows), samples the child's RSS and CPU from /proc, and reports deadline
 misses, RSS growth (MB/h, least-squares fit after a warm-up), CPU and p99 wake lateness per
@@ -110,8 +109,14 @@ async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict
     env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
     env.update({"P3DX_RT_LOOP__PERIOD_S": "0.1", "PYTHONPATH": str(ROOT)})
     robot_id = f"soak{os.getpid()}"
+    # The fake robot lives here, not in the service: its command history (a 10^5-entry deque,
+    # ~25 entries/s) would otherwise be measured as the service's RSS growth.
+    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+
+    robot_server = FakeRobotServer(FakeRobot(FakeRobotConfig(seed=1)))
+    pty_path = await robot_server.serve_pty()
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "bench.bench_soak", "--child", str(interval_s), "--", "--port", "fake://?seed=1",
+        sys.executable, "-m", "bench.bench_soak", "--child", str(interval_s), "--", "--port", f"serial://{pty_path}",
         "--robot-id", robot_id, "--zenoh-config", str(cfg_path), "--log-level", "WARNING",
         cwd=str(ROOT), env=env, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     lines: list[dict[str, Any]] = []
@@ -175,6 +180,7 @@ async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict
         await asyncio.wait_for(reader, 5)
         if proc.stderr is not None:
             stderr_tail = (await proc.stderr.read())[-2000:]
+        await robot_server.aclose()
         tmp.cleanup()
     wall = samples[-1][0] - samples[0][0] if len(samples) > 1 else 0.0
     warm = min(60.0, 0.2 * wall)
@@ -240,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  ticks {res['ticks']}, deadline misses {res['misses']} (total {res['misses_total']}), "
           f"trajectory restarts {res['restarts']}")
     print(f"  RSS {res['rss_start_mb']:.1f} -> {res['rss_end_mb']:.1f} MB, growth {res['rss_growth_mb_h']} MB/h")
-    print(f"  CPU {res['cpu_pct']:.2f} % of a core (service + in-process fake robot + Zenoh)")
+    print(f"  CPU {res['cpu_pct']:.2f} % of a core (service + Zenoh; the fake robot runs in the bench process)")
     print(f"  p99 wake lateness per {interval:g} s: {[round(x, 2) for x in res['lateness_p99_ms'] if x is not None]} ms")
     print(f"  telemetry received {res['telemetry_received']} ({res['telemetry_rate_hz']:.1f} Hz)")
     if res["exit"] != 0:
@@ -260,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
             figure("soak deadline misses", g, res["misses"], "count", "== 0"),
             figure("soak RSS growth (linear fit)", g, None if res["rss_growth_mb_h"] is None
                    else round(res["rss_growth_mb_h"], 3), "MB/h", "<= 2"),
-            figure("soak RSS at end (service + fake + Zenoh)", g, round(res["rss_end_mb"], 1), "MB"),
-            figure("soak CPU (service + fake + Zenoh)", g, round(res["cpu_pct"], 2), "% of a core"),
+            figure("soak RSS at end (service + Zenoh)", g, round(res["rss_end_mb"], 1), "MB"),
+            figure("soak CPU (service + Zenoh)", g, round(res["cpu_pct"], 2), "% of a core"),
             figure("soak p99 wake lateness, worst interval", g, None if res["lateness_p99_max_ms"] is None
                    else round(res["lateness_p99_max_ms"], 3), "ms"),
             figure("soak p99 tick total, worst interval", g, None if res["total_p99_max_ms"] is None
