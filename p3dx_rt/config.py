@@ -47,7 +47,7 @@ class LoopConfig(_Section):
     period_s: float = Field(0.3, ge=0.05, le=1.0, description="control period T, s")
     phase_lock: bool = Field(True, description="run ticks on SIP arrival inside a window around each deadline")
     sip_window_s: float = Field(0.05, gt=0, le=0.2, description="phase-lock window half-width, s")
-    precise_timer: bool = Field(True, description="wake ticks from a timer thread (asyncio rounds to 1 ms)")
+    precise_timer: bool = Field(True, description="wake ticks through a timerfd (asyncio rounds to 1 ms)")
     controller_thread: bool = Field(
         True, description="run the controller step on a worker thread, bounded by the error budget"
     )
@@ -274,7 +274,7 @@ log_level = "INFO"
 period_s = 0.3                    # control period T, 0.05 .. 1.0 s
 phase_lock = true                 # tick on SIP arrival within +-sip_window_s of each deadline
 sip_window_s = 0.05                # (capped at 0.4 T)
-precise_timer = true              # wake from a timer thread: ~0.1 ms instead of asyncio's ~1 ms
+precise_timer = true              # wake through a timerfd: ~0.2 ms late instead of asyncio's ~0.8 ms
 controller_thread = true          # controller on a worker: a hung step costs one budget, not the loop
 budget_warn_fraction = 0.1        # tick total > 0.1 T: warning
 budget_error_fraction = 0.5       # tick total > 0.5 T (or a skipped tick): deadline miss

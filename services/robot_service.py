@@ -91,65 +91,80 @@ class _Worker:
 
 
 class _PreciseTimer:
-    """Wake the loop at an absolute `time.monotonic()` instant with ~0.1 ms precision when idle.
+    """Wake the loop at an absolute `time.monotonic()` instant through a Linux timerfd.
 
-    asyncio's own timers go through epoll, whose timeout CPython rounds *up* to whole
-    milliseconds, so `asyncio.sleep` wakes 0.5-1 ms late on average. One daemon thread doing
-    `time.sleep` (clock_nanosleep) and waking the loop through its self-pipe is more precise and
-    costs one thread wake per tick.
+    asyncio's own timers go through the epoll timeout, which CPython rounds *up* to whole
+    milliseconds, so `asyncio.sleep` wakes 0.5-1 ms late on average. A timerfd armed with an
+    absolute CLOCK_MONOTONIC expiry makes the loop's epoll return exactly at the deadline: one
+    wake-up of the loop thread, no helper thread (an earlier helper-thread version had a worse tail
+    under CPU load: two wake-ups, and the GIL could be held by a preempted helper).
+    `create()` returns None where timerfd is unavailable; the tick then uses `asyncio.sleep`.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self.loop = loop
-        self._cv = threading.Condition()
-        self._req: tuple[float, asyncio.Future[None]] | None = None
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="p3dx-timer", daemon=True)
-        self._thread.start()
+    CLOCK_MONOTONIC = 1
+    TFD_NONBLOCK = 0o4000
+    TFD_CLOEXEC = 0o2000000
+    TFD_TIMER_ABSTIME = 1
 
-    @staticmethod
-    def _resolve(fut: asyncio.Future[None]) -> None:
-        if not fut.done():
+    def __init__(self, loop: asyncio.AbstractEventLoop, libc: Any, fd: int) -> None:
+        import ctypes
+
+        class _Timespec(ctypes.Structure):
+            _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+        class _Itimerspec(ctypes.Structure):
+            _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+        self.loop = loop
+        self._libc = libc
+        self._fd = fd
+        self._ts, self._its = _Timespec, _Itimerspec
+        self._byref = ctypes.byref
+        self._fut: asyncio.Future[None] | None = None
+        loop.add_reader(fd, self._ready)
+
+    @classmethod
+    def create(cls, loop: asyncio.AbstractEventLoop) -> _PreciseTimer | None:
+        try:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            fd = libc.timerfd_create(cls.CLOCK_MONOTONIC, cls.TFD_NONBLOCK | cls.TFD_CLOEXEC)
+        except (OSError, AttributeError):
+            return None
+        if fd < 0:
+            return None
+        return cls(loop, libc, fd)
+
+    def _ready(self) -> None:
+        try:
+            os.read(self._fd, 8)
+        except (BlockingIOError, InterruptedError):
+            return
+        fut = self._fut
+        if fut is not None and not fut.done():
             fut.set_result(None)
 
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._req is None and not self._closed:
-                    self._cv.wait()
-                if self._closed:
-                    return
-                assert self._req is not None
-                when, fut = self._req
-                self._req = None
-            delay = when - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            try:
-                self.loop.call_soon_threadsafe(self._resolve, fut)
-            except RuntimeError:  # loop closed
-                return
-
     async def sleep_until(self, when: float) -> None:
-        """Whichever comes first: the thread's precise wake, or the loop's own (<= 1 ms late) timer.
-
-        Idle, the thread wins by ~0.5 ms. Under CPU load its path needs two scheduler wake-ups
-        (thread, then loop) where the loop's own timer needs one, so the loop timer bounds the tail.
-        """
+        sec = int(when)
+        spec = self._its(self._ts(0, 0), self._ts(sec, int((when - sec) * 1e9)))
         fut = self.loop.create_future()
-        with self._cv:
-            self._req = (when, fut)
-            self._cv.notify()
-        handle = self.loop.call_at(when, self._resolve, fut)
+        self._fut = fut
+        if self._libc.timerfd_settime(self._fd, self.TFD_TIMER_ABSTIME, self._byref(spec), None) != 0:
+            self._fut = None
+            await asyncio.sleep(max(0.0, when - time.monotonic()))
+            return
         try:
             await fut
         finally:
-            handle.cancel()
+            self._fut = None
 
     def close(self) -> None:
-        with self._cv:
-            self._closed = True
-            self._cv.notify()
+        with contextlib.suppress(Exception):
+            self.loop.remove_reader(self._fd)
+        with contextlib.suppress(OSError):
+            os.close(self._fd)
 
 
 class _Trajectory:
@@ -430,7 +445,7 @@ class RobotService:
         gc.freeze()
         # the precise timer needs our clock to be the real monotonic clock it sleeps on
         if self.config.loop.precise_timer and self.clock is time.monotonic:
-            self._timer = _PreciseTimer(self._loop)
+            self._timer = _PreciseTimer.create(self._loop)
         now = self.clock()
         lc = self.config.loop
         self.scheduler = TickScheduler(self.T, origin=now + self.T, phase_lock=lc.phase_lock,
