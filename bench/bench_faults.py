@@ -572,7 +572,8 @@ async def row_forged_sip(runs: int = 10, *, seed: int = 10, d: int = 4) -> Row:
 
     Measured: the largest change between the velocity command of the tick that used the forged
     SIP and the commands around it, against the normal tick-to-tick change while tracking."""
-    row = Row("forged SIP passing the checksum (1 m pose jump)")
+    jump = math.hypot(256 * d, 256 * d) / 1000
+    row = Row(f"forged SIP passing the checksum ({jump:.2g} m pose jump)")
     async with Rig(front="tcp", seed=seed, capture=True) as rig:
         svc = rig.service
         cmds: list[tuple[float, float, float, int | None]] = []
@@ -606,7 +607,9 @@ async def row_forged_sip(runs: int = 10, *, seed: int = 10, d: int = 4) -> Row:
         worst = max(jumps) if jumps else 0.0
         row.extra.update({"worst_command_change": round(worst, 3), "normal_command_change_max": round(base, 3),
                           "limits_m_s": svc.config.limits.max_speed_m_s})
-        row.check("no command change beyond normal tracking (x1.5 + 0.08)", worst <= 1.5 * base + 0.08)
+        # a refused SIP is a lost SIP: the tick runs on a state one cycle old (~0.1 here); being
+        # steered by the forged pose moved the command by 0.6-0.7 before the driver checked plausibility
+        row.check("no command change above 0.2 (a quarter of the speed limit)", worst <= 0.2)
         row.notes.append("command change = |dv| + 0.25 |domega| between consecutive ticks (m/s, rad/s)")
         _finish_row(row, rig)
     return row
@@ -1120,7 +1123,7 @@ async def _b_corrupt(quick: bool) -> list[Row]:
 
 @_row("forged_sip")
 async def _b_forged(quick: bool) -> list[Row]:
-    return [await row_forged_sip(3 if quick else 10)]
+    return [await row_forged_sip(3 if quick else 10, d=4), await row_forged_sip(3 if quick else 10, d=1)]
 
 
 @_row("sip_timing")

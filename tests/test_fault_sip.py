@@ -32,13 +32,15 @@ async def test_late_and_lost_sips_follow_the_configured_timeouts(kind: str) -> N
 
 
 @pytest.mark.slow
-async def test_checksum_valid_corruption_does_not_steer_the_robot() -> None:
+@pytest.mark.parametrize("d", [4, 1], ids=["1.4m-jump", "0.36m-jump"])
+async def test_checksum_valid_corruption_does_not_steer_the_robot(d: int) -> None:
     """Two compensating byte errors pass the 16-bit ARCOS checksum (measured ~1e-3 of 2-byte
-    errors); the resulting 1 m pose jump must not change the command beyond normal tracking.
-    Fails today: nothing checks SIP plausibility (see docs/reliability.md, findings)."""
+    errors); the resulting pose jump must not steer the command. The driver's plausibility check
+    refuses the 1.4 m jump (without it the command moved by 0.6-0.7); the 0.36 m jump is inside
+    its bound (1.5 x top speed x SIP gap + 5 cm = 0.38 m) and still steers it: fails today."""
     from bench.bench_faults import row_forged_sip
 
-    row = await row_forged_sip(1, seed=23)
+    row = await row_forged_sip(1, seed=23, d=d)
     assert_row(row)
 
 
