@@ -238,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="1 minute")
     ap.add_argument("--interval", type=float, default=None, help="seconds per statistics line")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--topic", default="soak", help="results file bench/results/<topic>.json (default soak)")
     args = ap.parse_args(argv)
     minutes = args.minutes if args.minutes is not None else (1.0 if args.quick else 10.0)
     interval = args.interval or (10.0 if minutes <= 2 else 30.0)
@@ -255,8 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_write:
         from bench.common import RESULTS_DIR, figure, write_results
 
-        g = "soak"
-        png = RESULTS_DIR / "soak.png"
+        g = "soak" if args.topic == "soak" else f"soak ({minutes:g} min)"
+        png = RESULTS_DIR / f"{args.topic}.png"
         try:
             plot(res, png)
         except Exception as exc:  # noqa: BLE001 - the numbers matter more than the picture
@@ -276,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             figure("soak exit status after SIGTERM", g, res["exit"], "code", "== 0"),
         ]
         extra = {"soak": {k: v for k, v in res.items() if k not in ("stderr_tail",)}, "plot": str(png.name)}
-        path = write_results("soak", figs, extra)
+        path = write_results(args.topic, figs, extra)
         print(f"wrote {path}")
     return 0 if ok else 1
 

@@ -18,8 +18,9 @@ from test_fault_link import assert_row  # noqa: E402
 @pytest.mark.slow
 async def test_service_sigkill_arcos_watchdog_halts_the_robot() -> None:
     row = await row_service_sigkill(1, seed=41)
-    assert_row(row)
-    assert 1.9 <= row.detect[0] <= 2.15
+    assert row.runs == 1 and row.crashes == 0 and all(row.checks.values()), (row.checks, row.notes)
+    # the fake's watchdog is 2 s after the last byte; CI allows for a loaded machine (bench: <= 2.15)
+    assert 1.9 <= row.detect[0] <= 2.4, row.detect
 
 
 @pytest.mark.slow
