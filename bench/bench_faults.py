@@ -1195,6 +1195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="few repetitions (minutes, not tens of minutes)")
     ap.add_argument("--only", help=f"comma-separated subset of: {', '.join(ROWS)}")
     ap.add_argument("--no-write", action="store_true", help="do not write bench/results/faults.json")
+    ap.add_argument("--write", action="store_true", help="with --quick: write the results anyway (they replace the full run's)")
     ap.add_argument("--merge", action="store_true",
                     help="with --only: replace just these rows in the existing faults.json, keep the others")
     args = ap.parse_args(argv)
@@ -1211,7 +1212,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         if r.notes or r.extra:
             print(f"  {r.name}: {json.dumps(r.extra, default=str)} {' | '.join(r.notes[:3])}")
-    if not args.no_write:
+    if not args.no_write and (args.write or not args.quick):
         from bench.common import RESULTS_DIR, figure, write_results
 
         kept: list[dict[str, Any]] = []

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import copy
 import json
-import math
 import random
 import sys
 import time
@@ -519,6 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fuzz", type=int, default=None, help="captured-stream fuzz inputs (default 10^6)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--write", action="store_true", help="with --quick: write the results anyway (they replace the full run's)")
     args = ap.parse_args(argv)
     n_pay = args.payloads or (2000 if args.quick else 10_000)
     n_fuzz = args.fuzz or (20_000 if args.quick else 1_000_000)
@@ -554,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = (sch["crashes"] == 0 and zen["crashes"] == 0 and zen["state_changes"] == 0 and zen["ok_replies"] == 0
           and zen["unanswered"] == 0 and zen["motion_on_wire"] == 0 and fz["exceptions"] == 0
           and fz["mismatches"] == 0)
-    if not args.no_write:
+    if not args.no_write and (args.write or not args.quick):
         from bench.common import figure, write_results
 
         g = "hostile input"

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import signal
 import sys
@@ -238,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="1 minute")
     ap.add_argument("--interval", type=float, default=None, help="seconds per statistics line")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--write", action="store_true", help="with --quick: write the results anyway (they replace the full run's)")
     ap.add_argument("--topic", default="soak", help="results file bench/results/<topic>.json (default soak)")
     args = ap.parse_args(argv)
     minutes = args.minutes if args.minutes is not None else (1.0 if args.quick else 10.0)
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     if res["exit"] != 0:
         print(res["stderr_tail"])
     ok = res["misses"] == 0 and res["rss_growth_mb_h"] is not None and res["rss_growth_mb_h"] <= 2.0
-    if not args.no_write:
+    if not args.no_write and (args.write or not args.quick):
         from bench.common import RESULTS_DIR, figure, write_results
 
         g = "soak" if args.topic == "soak" else f"soak ({minutes:g} min)"
