@@ -224,7 +224,7 @@ def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
 def tune_process(switch_interval_s: float = 0.0005) -> None:
     """Process-wide settings for the service process (called by `p3dx-rt run`, not by the class).
 
-    A shorter GIL switch interval bounds how long the controller worker or the timer thread can
+    A shorter GIL switch interval bounds how long the controller worker thread can
     wait for the interpreter while the loop thread is busy (default 5 ms -> 0.5 ms).
     """
     import sys
