@@ -167,8 +167,11 @@ def run(args: argparse.Namespace) -> int:
             procs.procs.append(("circle", circle))
             rc = circle.wait(args.duration + 60)
         say(f"client finished (exit {rc}); the robot was stopped by its owner")
-        time.sleep(0.6)
         status = _status(zenoh_endpoint)
+        settle = time.monotonic() + 5.0
+        while status and status.get("state") == "STOPPING" and time.monotonic() < settle:
+            time.sleep(0.3)  # braking to rest; the service then holds READY with zero velocity
+            status = _status(zenoh_endpoint)
         procs.stop(recorder, signal.SIGINT)
         svc_rc = procs.stop(service, signal.SIGTERM)
         procs.stop(fake, signal.SIGTERM)
