@@ -36,7 +36,7 @@ from p3dx_rt.arcos.framing import Frame, StreamParser
 from p3dx_rt.arcos.packets import (CONFIG_PAC, ENCODER_PAC, RESET_PACS, SIP_TYPES, SYNC2_REPLY, ConfigPacket,
                                    EncoderPacket, PacketError, Sip, decode_config, decode_encoder, decode_sip,
                                    decode_sync_reply)
-from p3dx_rt.arcos.units import Odometry, RobotUnits, sip_to_state, units_for_subclass, unwrap_delta15, wrap_angle
+from p3dx_rt.arcos.units import Odometry, RobotUnits, sip_omega, sip_to_state, units_for_subclass, unwrap_delta15, wrap_angle
 from p3dx_rt.state import RobotState
 
 from .errors import ArcosConnectionError, ArcosError, ArcosHandshakeError, ArcosProtocolError, ArcosTimeoutError
@@ -189,7 +189,8 @@ class ArcosClient:
         self._motion: tuple[str, int, int] | None = None   # ("vel", v, w) or ("vel2", l, r)
         self._sip_times: collections.deque[float] = collections.deque(maxlen=51)
         self._start_baud: int | None = None
-        self._ref: tuple[int, int, int, float] | None = None      # last accepted SIP: x15, y15, th, t
+        # last accepted SIP: x15, y15, th, t, its fastest wheel (mm/s), its turn rate (deg/s)
+        self._ref: tuple[int, int, int, float, float, float] | None = None
         self._suspects: list[tuple[Sip, float]] = []
         self._frame: tuple[float, float, float] | None = None      # pose continuity after a rebase
 
@@ -503,30 +504,48 @@ class ArcosClient:
 
     # SIP plausibility: a corrupted SIP can pass the 16-bit checksum (two compensating byte errors);
     # a pose jump the robot cannot drive or a wheel speed beyond its top speed is refused.
-    def _limits(self) -> tuple[float, float]:
-        # CONFIG Tops, but never above the P3-DX's absolute limits (AMRISim reports 9999 for the Tops)
+    def _limits(self) -> tuple[float, float, float, float]:
+        """Speed and acceleration bounds for plausibility: CONFIG Tops, capped at the P3-DX's absolute
+        limits (AMRISim reports 9999 for the Tops), speeds with a 1.5x margin."""
         cfg = self.config
-        v_top = min(cfg.trans_vel_top, 2200) if cfg is not None and cfg.trans_vel_top > 0 else 2200
-        w_top = min(cfg.rot_vel_top, 500) if cfg is not None and cfg.rot_vel_top > 0 else 500
-        return 1.5 * v_top, 1.5 * w_top
 
-    def _consistent(self, sip: Sip, ref: tuple[int, int, int, float], now: float) -> bool:
+        def top(value: int | None, cap: float) -> float:
+            return min(value, cap) if value else cap
+
+        v_top = top(cfg.trans_vel_top if cfg else None, 2200)
+        w_top = top(cfg.rot_vel_top if cfg else None, 500)
+        a_top = top(cfg.trans_accel_top if cfg else None, 2000)
+        aw_top = top(cfg.rot_accel_top if cfg else None, 500)
+        return 1.5 * v_top, 1.5 * w_top, 1.5 * a_top, 1.5 * aw_top
+
+    def _sip_ref(self, sip: Sip, now: float) -> tuple[int, int, int, float, float, float]:
         u = self.units
         assert u is not None
-        v_lim, w_lim = self._limits()
-        dt = max(now - ref[3], 0.5 * self.sip_cycle_s)
+        wheels = max(abs(sip.l_vel), abs(sip.r_vel)) * u.vel_conv
+        return (sip.xpos & 0x7FFF, sip.ypos & 0x7FFF, sip.thpos, now, wheels, abs(math.degrees(sip_omega(sip, u))))
+
+    def _consistent(self, sip: Sip, ref: tuple[int, int, int, float, float, float], now: float) -> bool:
+        """Could the robot have gone from ``ref`` to ``sip``? Within one SIP cycle it can neither move
+        further than its speed at ``ref`` plus what its acceleration adds, nor exceed its top speed."""
+        u = self.units
+        assert u is not None
+        v_lim, w_lim, a_lim, aw_lim = self._limits()
+        # SIPs leave the robot one cycle apart; bunched arrivals must not shrink the interval
+        dt = max(now - ref[3], self.sip_cycle_s)
         dx = unwrap_delta15(sip.xpos & 0x7FFF, ref[0])
         dy = unwrap_delta15(sip.ypos & 0x7FFF, ref[1])
         dist_mm = math.hypot(dx, dy) * u.dist_conv
         dth = abs(math.degrees(wrap_angle((sip.thpos - ref[2]) * u.angle_conv)))
         wheels = max(abs(sip.l_vel), abs(sip.r_vel)) * u.vel_conv
-        return dist_mm <= v_lim * dt + 50.0 and dth <= w_lim * dt + 10.0 and wheels <= v_lim
+        v_max = min(v_lim, ref[4] + a_lim * dt + 20.0)
+        w_max = min(w_lim, ref[5] + aw_lim * dt + 5.0)
+        return (dist_mm <= v_max * dt + 30.0 and dth <= w_max * dt + 5.0 and wheels <= v_max)
 
     def _plausible_or_rebase(self, sip: Sip, now: float) -> bool:
         """True to accept ``sip``. A run of ``rebase_after`` mutually consistent SIPs away from the last
         accepted one (a SETO, a simulator pose reset) is accepted with the pose kept continuous."""
         ref = self._ref
-        here = (sip.xpos & 0x7FFF, sip.ypos & 0x7FFF, sip.thpos, now)
+        here = self._sip_ref(sip, now)
         if ref is None or self._consistent(sip, ref, now):
             self._ref = here
             self._suspects.clear()
@@ -534,7 +553,7 @@ class ArcosClient:
         self.stats_.implausible_sips += 1
         if self._suspects:
             prev, t_prev = self._suspects[-1]
-            if not self._consistent(sip, (prev.xpos & 0x7FFF, prev.ypos & 0x7FFF, prev.thpos, t_prev), now):
+            if not self._consistent(sip, self._sip_ref(prev, t_prev), now):
                 self._suspects.clear()
         self._suspects.append((sip, now))
         if len(self._suspects) < self.rebase_after:
