@@ -163,9 +163,11 @@ class ServiceConfig(BaseSettings):
     @field_validator("port")
     @classmethod
     def _port_scheme(cls, v: str) -> str:
-        if v.startswith("/dev/") or "://" in v and v.split("://", 1)[0] in ("fake", "tcp", "serial"):
+        inner = v.removeprefix("proxy+")  # the fault-injecting proxy wraps any other port
+        if inner.startswith("/dev/") or "://" in inner and inner.split("://", 1)[0] in ("fake", "tcp", "serial"):
             return v
-        raise ValueError("must be fake://..., tcp://host[:port], serial:///dev/... or a /dev/... path")
+        raise ValueError("must be fake://..., tcp://host[:port], serial:///dev/..., a /dev/... path, "
+                         "or one of these behind proxy+")
 
     @classmethod
     def settings_customise_sources(

@@ -95,3 +95,11 @@ def test_config_is_frozen_and_summary_is_json() -> None:
 def test_phase_lock_window_capped_for_short_periods() -> None:
     assert load_config(loop={"period_s": 0.05}).loop.effective_window_s == pytest.approx(0.02)
     assert load_config().loop.effective_window_s == pytest.approx(0.05)
+
+
+def test_port_accepts_the_fault_proxy_prefix_and_refuses_junk_behind_it() -> None:
+    from p3dx_rt.config import ServiceConfig
+
+    assert ServiceConfig(port="proxy+tcp://127.0.0.1:8101").port == "proxy+tcp://127.0.0.1:8101"
+    with pytest.raises(ValueError, match="port"):
+        ServiceConfig(port="proxy+ftp://x")
