@@ -24,7 +24,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import figure, write_results  # noqa: E402
+from bench.common import figure, pct, write_results  # noqa: E402
 from p3dx_rt.controller import ControllerConfig, SlidingModeController  # noqa: E402
 from p3dx_rt.mapping import MappingConfig, VelocityMapper  # noqa: E402
 from p3dx_rt.params import MassSchedule, RobotParams  # noqa: E402
@@ -79,10 +79,6 @@ def time_step(n_rounds: int) -> tuple[list[float], list[float]]:
         gc.enable()
     return step_us, map_us
 
-
-def pct(values: list[float], q: float) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, int(q * len(v)))]
 
 
 def speed(cfg: SimConfig, repeats: int) -> float:

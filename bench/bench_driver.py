@@ -30,16 +30,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.common import figure, write_results  # noqa: E402
+from bench.common import figure, pct, write_results  # noqa: E402
 from p3dx_rt.drivers.client import ArcosClient  # noqa: E402
 
-
-def pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    if not xs:
-        return float("nan")
-    k = min(len(xs) - 1, max(0, round(q / 100 * (len(xs) - 1))))
-    return xs[k]
 
 
 def start_fake(*args: str) -> tuple[subprocess.Popen[str], str]:
@@ -126,13 +119,13 @@ def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
                round(statistics.median(m["handshake"]) * 1e3, 3), "ms", "<= 100"),
         figure(f"{kind}: connect incl. OPEN + CONFIG (median)", g, round(statistics.median(m["connect"]) * 1e3, 3),
                "ms", "<= 250"),
-        figure(f"{kind}: SIP written by fake -> client latest, median", g, round(pct(m["e2e"], 50) * 1e3, 3), "ms",
+        figure(f"{kind}: SIP written by fake -> client latest, median", g, round(pct(m["e2e"], 0.50) * 1e3, 3), "ms",
                "<= 5"),
-        figure(f"{kind}: SIP written by fake -> client latest, p99", g, round(pct(m["e2e"], 99) * 1e3, 3), "ms",
+        figure(f"{kind}: SIP written by fake -> client latest, p99", g, round(pct(m["e2e"], 0.99) * 1e3, 3), "ms",
                "<= 20"),
         figure(f"{kind}: bytes in -> latest updated (parse+decode), median", g,
-               round(pct(m["proc"], 50) * 1e6, 2), "us", "<= 200"),
-        figure(f"{kind}: bytes in -> latest updated, p99", g, round(pct(m["proc"], 99) * 1e6, 2), "us", "<= 1000"),
+               round(pct(m["proc"], 0.50) * 1e6, 2), "us", "<= 200"),
+        figure(f"{kind}: bytes in -> latest updated, p99", g, round(pct(m["proc"], 0.99) * 1e6, 2), "us", "<= 1000"),
         figure(f"{kind}: largest gap between packets the client sent (keep-alive)", g,
                round(m["tx_gap"][0] * 1e3, 1), "ms", "<= 500"),
         figure(f"{kind}: SIPs measured", g, len(iv) + 1, "count"),

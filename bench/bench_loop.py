@@ -32,15 +32,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.common import figure, write_results  # noqa: E402
+from bench.common import figure, pct, write_results  # noqa: E402
 
 PERIOD = 0.1
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25, "phase": -math.pi / 2}
 
-
-def pct(vals: list[float], q: float) -> float:
-    s = sorted(vals)
-    return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
 
 
 def summary_ms(vals: list[float]) -> dict[str, float]:

@@ -39,7 +39,7 @@ if str(ROOT) not in sys.path:
 
 import zenoh  # noqa: E402
 
-from bench.common import figure, write_results  # noqa: E402
+from bench.common import figure, pct, write_results  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.drivers import fake_robot as fr  # noqa: E402
 from p3dx_rt.services import zenoh_config as zc  # noqa: E402
@@ -48,13 +48,6 @@ from p3dx_rt.services.router import RouterProcess, free_port  # noqa: E402
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.2, "phase": -math.pi / 2}
 
-
-def pct(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    if not s:
-        return math.nan
-    k = min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))
-    return s[k]
 
 
 def ms(x: float) -> float:
@@ -134,6 +127,20 @@ async def until_state(link: Link, states: set[str], timeout: float = 8.0) -> str
     return st
 
 
+async def connect_idle(ep: str, robot_id: str) -> Link:
+    """Connect to a service that is still starting (retry for 10 s) and wait until it is IDLE."""
+    for _ in range(100):
+        try:
+            link = Link(ep, robot_id)
+            break
+        except zenoh.ZError:
+            await asyncio.sleep(0.1)
+    else:
+        raise AssertionError("service did not come up")
+    assert await until_state(link, {"IDLE"}, 20) == "IDLE"
+    return link
+
+
 async def rearm(link: Link) -> bool:
     """ESTOP -> (wait for rest) reset -> IDLE -> arm -> READY."""
     end = time.monotonic() + 10
@@ -175,14 +182,7 @@ async def bench_subprocess_service(n_estop: int, n_set: int, tmp: Path) -> dict[
     out: dict[str, list[float]] = {"estop": [], "setpoint": []}
     link = None
     try:
-        for _ in range(100):
-            try:
-                link = Link(ep, "bench")
-                break
-            except zenoh.ZError:
-                await asyncio.sleep(0.1)
-        assert link is not None, "service did not come up"
-        assert await until_state(link, {"IDLE"}, 20) == "IDLE"
+        link = await connect_idle(ep, "bench")
         for i in range(n_estop):
             if not await rearm(link):
                 break
@@ -283,14 +283,7 @@ async def bench_estop_mid_tick(n: int) -> dict[str, Any]:
     during = 0
     link = None
     try:
-        for _ in range(100):
-            try:
-                link = Link(ep, "benchtick")
-                break
-            except zenoh.ZError:
-                await asyncio.sleep(0.1)
-        assert link is not None, "service did not come up"
-        assert await until_state(link, {"IDLE"}, 20) == "IDLE"
+        link = await connect_idle(ep, "benchtick")
         for _ in range(n):
             if not await rearm(link):
                 break

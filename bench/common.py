@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 import platform
 from pathlib import Path
@@ -23,6 +24,17 @@ def machine() -> str:
     except OSError:
         pass
     return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def pct(values: list[float], q: float) -> float:
+    """Nearest-rank percentile, ``q`` as a fraction (0.99 = p99); NaN for no values.
+
+    One definition for every benchmark, so that p99 figures of different scripts compare.
+    """
+    s = sorted(values)
+    if not s:
+        return math.nan
+    return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
 
 
 def figure(name: str, group: str, value: float | None, unit: str, goal: str | None = None,
