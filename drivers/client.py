@@ -16,10 +16,10 @@ timers through `check_timers(now)`, which a background task calls every ``timer_
 call it directly with an injected clock instead of sleeping. Handshake steps wait on the loop with
 the configured timeouts.
 
-Size: one state machine over one transport - the handshake, CONFIG, the SIP intake with its
-plausibility check and pose rebasing, keep-alive, link loss and the odometry frame all read and
-write the same connection state. The codec, the units, the transports and the errors are their
-own modules; the plausibility check (about 150 lines) is the next candidate to move out.
+Size: one state machine over one transport - the handshake, CONFIG, the SIP intake and pose
+rebasing, keep-alive, link loss and the odometry frame all read and write the same connection
+state. The codec, the units, the SIP plausibility check (`p3dx_rt.arcos.plausibility`), the
+transports and the errors are their own modules.
 """
 
 from __future__ import annotations
@@ -53,13 +53,12 @@ from p3dx_rt.arcos.packets import (
     decode_sip,
     decode_sync_reply,
 )
+from p3dx_rt.arcos.plausibility import MotionBounds, SipPlausibility, Verdict
 from p3dx_rt.arcos.units import (
     Odometry,
     RobotUnits,
-    sip_omega,
     sip_to_state,
     units_for_subclass,
-    unwrap_delta15,
 )
 from p3dx_rt.model import wrap_angle
 from p3dx_rt.state import RobotState
@@ -231,12 +230,8 @@ class ArcosClient:
         self._motion: tuple[str, int, int] | None = None  # ("vel", v, w) or ("vel2", l, r)
         self._sip_times: collections.deque[float] = collections.deque(maxlen=51)
         self._start_baud: int | None = None
-        # last accepted SIP: x15, y15, th, t, its fastest wheel (mm/s), its turn rate (deg/s)
-        self._ref: tuple[int, int, int, float, float, float] | None = None
-        self._suspects: list[tuple[Sip, float]] = []
+        self._plaus: SipPlausibility | None = None  # made with the units, at connect
         self._frame: tuple[float, float, float] | None = None  # pose continuity after a rebase
-        self._refused_run = 0  # implausible SIPs in a row
-        self._first_refusal = ""  # why the first of them was refused
         self._rx_window = (-math.inf, 0)  # (window start, bytes in it)
 
     # ------------------------------------------------------------------------------------------
@@ -379,11 +374,8 @@ class ArcosClient:
         self._seq = 0
         self._motion = None
         self._sip_times.clear()
-        self._ref = None
-        self._suspects = []
+        self._plaus = None
         self._frame = None
-        self._refused_run = 0
-        self._first_refusal = ""
         self._rx_window = (-math.inf, 0)
         self.config_note = "not requested"
 
@@ -477,6 +469,14 @@ class ArcosClient:
                         f"{self.url}: robot {reply.name!r} reports subclass {reply.subclass!r}: {exc}"
                     ) from None
                 self._odometry = Odometry(self.units)
+                if self.plausibility:
+                    self._plaus = SipPlausibility(
+                        self.units,
+                        cycle_s=self.sip_cycle_s,
+                        rebase_after=self.rebase_after,
+                        refuse_limit=self.implausible_limit,
+                        bounds=MotionBounds.from_config(self.config),
+                    )
                 seen.append(f"SYNC2 reply: {reply.name}/{reply.robot_class}/{reply.subclass}")
                 return
             seen.append(f"packet type {fr.type:#04x} instead of the SYNC2 reply; restarting at SYNC0")
@@ -594,8 +594,22 @@ class ArcosClient:
             if self.stats_.sips:
                 self.stats_.max_sip_gap_s = max(self.stats_.max_sip_gap_s, now - self._last_sip_t)
             self._last_sip_t = now  # the link is alive even if this SIP is refused below
-            if self.plausibility and not self._plausible_or_rebase(sip, now):
-                return
+            plaus = self._plaus
+            if plaus is not None:
+                verdict = plaus.check(sip, now)
+                if verdict is not Verdict.ACCEPT:
+                    st_ = self.stats_
+                    st_.implausible_sips, st_.pose_rebases = plaus.refused, plaus.rebases
+                    if verdict is Verdict.REBASE:
+                        self._rebase(sip)
+                    elif verdict is Verdict.FAULT:
+                        st_.implausible_faults = plaus.faults
+                        self._lose(plaus.fault_reason)
+                        return
+                    else:
+                        if plaus.run == 1:
+                            log.info("%s: implausible SIP refused: %s", self.url, plaus.first_refusal)
+                        return
             self._seq += 1
             st = sip_to_state(sip, self.units, self._odometry, now, self._seq)
             if self._frame is not None:
@@ -616,6 +630,9 @@ class ArcosClient:
         elif t == CONFIG_PAC:
             try:
                 self.config = decode_config(fr)
+                if self._plaus is not None:
+                    self._plaus.bounds = MotionBounds.from_config(self.config)
+                    self._plaus.cycle_s = self.sip_cycle_s
                 self.stats_.config_packets += 1
                 self._config_event.set()
             except (PacketError, ValueError):
@@ -630,74 +647,10 @@ class ArcosClient:
         else:
             self.stats_.other_packets += 1
 
-    # SIP plausibility: a corrupted SIP can pass the 16-bit checksum (two compensating byte errors);
-    # a pose jump the robot cannot drive or a wheel speed beyond its top speed is refused.
-    def _limits(self) -> tuple[float, float, float, float]:
-        """Speed and acceleration bounds for plausibility: CONFIG Tops, capped at the P3-DX's absolute
-        limits (AMRISim reports 9999 for the Tops), speeds with a 1.5x margin."""
-        cfg = self.config
-
-        def top(value: int | None, cap: float) -> float:
-            return min(value, cap) if value else cap
-
-        v_top = top(cfg.trans_vel_top if cfg else None, 2200)
-        w_top = top(cfg.rot_vel_top if cfg else None, 500)
-        a_top = top(cfg.trans_accel_top if cfg else None, 2000)
-        aw_top = top(cfg.rot_accel_top if cfg else None, 500)
-        return 1.5 * v_top, 1.5 * w_top, 1.5 * a_top, 1.5 * aw_top
-
-    def _sip_ref(self, sip: Sip, now: float) -> tuple[int, int, int, float, float, float]:
-        u = self.units
-        assert u is not None
-        wheels = max(abs(sip.l_vel), abs(sip.r_vel)) * u.vel_conv
-        return (sip.xpos & 0x7FFF, sip.ypos & 0x7FFF, sip.thpos, now, wheels, abs(math.degrees(sip_omega(sip, u))))
-
-    def _consistent(self, sip: Sip, ref: tuple[int, int, int, float, float, float], now: float) -> bool:
-        """Could the robot have gone from ``ref`` to ``sip``? Within one SIP cycle it can neither move
-        further than its speed at ``ref`` plus what its acceleration adds, nor exceed its top speed."""
-        u = self.units
-        assert u is not None
-        v_lim, w_lim, a_lim, aw_lim = self._limits()
-        # SIPs leave the robot one cycle apart; bunched arrivals must not shrink the interval
-        dt = max(now - ref[3], self.sip_cycle_s)
-        dx = unwrap_delta15(sip.xpos & 0x7FFF, ref[0])
-        dy = unwrap_delta15(sip.ypos & 0x7FFF, ref[1])
-        dist_mm = math.hypot(dx, dy) * u.dist_conv
-        dth = abs(math.degrees(wrap_angle((sip.thpos - ref[2]) * u.angle_conv)))
-        wheels = max(abs(sip.l_vel), abs(sip.r_vel)) * u.vel_conv
-        v_max = min(v_lim, ref[4] + a_lim * dt + 20.0)
-        w_max = min(w_lim, ref[5] + aw_lim * dt + 5.0)
-        return dist_mm <= v_max * dt + 30.0 and dth <= w_max * dt + 5.0 and wheels <= v_max
-
-    def _plausible_or_rebase(self, sip: Sip, now: float) -> bool:
-        """True to accept ``sip``. A run of ``rebase_after`` mutually consistent SIPs away from the last
-        accepted one (a SETO, a simulator pose reset) is accepted with the pose kept continuous."""
-        ref = self._ref
-        here = self._sip_ref(sip, now)
-        absurd = self._absurd(sip)
-        if absurd is None and (ref is None or self._consistent(sip, ref, now)):
-            self._ref = here
-            self._suspects.clear()
-            self._refused_run = 0
-            return True
-        self.stats_.implausible_sips += 1
-        if not self._refuse(absurd or "pose jump or wheel speed beyond what the robot can do since the last SIP"):
-            return False
-        if absurd is not None:  # a value no P3-DX can have never starts a rebase
-            return False
-        if self._suspects:
-            prev, t_prev = self._suspects[-1]
-            if not self._consistent(sip, self._sip_ref(prev, t_prev), now):
-                self._suspects.clear()
-        self._suspects.append((sip, now))
-        if len(self._suspects) < self.rebase_after:
-            return False
-        # the robot really is somewhere else now: continue the published pose from where it was
-        assert self._odometry is not None and self.units is not None
-        self.stats_.pose_rebases += 1
-        self.stats_.implausible_sips -= len(self._suspects)
-        self._suspects.clear()
-        self._refused_run = 0
+    def _rebase(self, sip: Sip) -> None:
+        """The robot really is somewhere else now (a SETO, a simulator reset): continue the published
+        pose from the last one by moving the odometry frame."""
+        assert self._odometry is not None
         last = self.latest
         self._odometry.reset()
         raw = self._odometry.update(sip)
@@ -707,36 +660,7 @@ class ArcosClient:
             dth = oth - raw[2]
             c, s_ = math.cos(dth), math.sin(dth)
             self._frame = (ox - (c * raw[0] - s_ * raw[1]), oy - (s_ * raw[0] + c * raw[1]), dth)
-        self._ref = here
         log.warning("%s: robot pose jumped (SETO or reset?); odometry continued from the last pose", self.url)
-        return True
-
-    def _absurd(self, sip: Sip) -> str | None:
-        """Why ``sip`` carries a value no P3-DX can report (wheel or turn speed beyond 1.5 x its top),
-        whatever came before it; None if it has none."""
-        u = self.units
-        assert u is not None
-        v_lim, w_lim, _, _ = self._limits()
-        for name, raw in (("left wheel", sip.l_vel), ("right wheel", sip.r_vel)):
-            if abs(raw) * u.vel_conv > v_lim:
-                return f"{name} speed {raw * u.vel_conv:.0f} mm/s (raw {raw}) beyond the {v_lim:.0f} mm/s limit"
-        w = abs(math.degrees(sip_omega(sip, u)))
-        if w > w_lim:
-            return f"turn rate {w:.0f} deg/s beyond the {w_lim:.0f} deg/s limit"
-        return None
-
-    def _refuse(self, why: str) -> bool:
-        """Count one refused SIP; after ``implausible_limit`` in a row the link is faulted (one warning,
-        then the service resyncs by reconnecting). Returns False once the link is faulted."""
-        self._refused_run += 1
-        if self._refused_run == 1:
-            self._first_refusal = why
-            log.info("%s: implausible SIP refused: %s", self.url, why)
-        if self._refused_run < self.implausible_limit:
-            return True
-        self.stats_.implausible_faults += 1
-        self._lose(f"{self._refused_run} implausible SIPs in a row (first: {self._first_refusal}); resynchronising")
-        return False
 
     def _in_frame(self, st: RobotState) -> RobotState:
         fx, fy, fth = self._frame  # type: ignore[misc]

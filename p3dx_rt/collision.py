@@ -280,6 +280,12 @@ class CollisionGuard:
         n = g.n
         self.t_react = cfg.reaction_s + period_s
         self._max_turn = math.radians(cfg.max_turn_deg)
+        # beyond this free distance an echo cannot lower a cap before it is read again or goes stale
+        # (stopping distance from top speed, the slow zone, plus the travel toward it while it ages),
+        # so carving it (which only ever raises a free distance) cannot change a command
+        v = max_speed_m_s
+        d_stop = v * self.t_react + v * v / (2.0 * cfg.decel_m_s2)
+        self._carve_horizon = cfg.clearance_m + max(cfg.slow_zone_m, d_stop) + v * cfg.max_age_s + 0.05
         # per-sonar latest reading: time, odometry pose at that SIP, derived free distances
         self._t = [-_INF] * n
         self._px = [0.0] * n
@@ -303,7 +309,8 @@ class CollisionGuard:
         self.readings = 0
         self.limited_commands = 0
         self.blocked_rotations = 0
-        self.state: GuardState | None = None
+        self._state: GuardState | None = None
+        self._pending: tuple[float, bool] | None = None  # (time, limited) of the last `limit`
 
     # ------------------------------------------------------------------ input
     def observe(
@@ -318,14 +325,30 @@ class CollisionGuard:
         sonar_on: bool = True,
     ) -> None:
         """Feed one SIP: its time and odometry pose, and the sonar readings new in it ((number, m))."""
+        if self.observe_pose(t, x, y, theta, v, sonar_on=sonar_on):
+            self.observe_readings(readings)
+
+    def observe_pose(self, t: float, x: float, y: float, theta: float, v: float, *, sonar_on: bool = True) -> bool:
+        """The first half of `observe`: the SIP's time, pose and speed, which age every reading.
+
+        Cheap, so that the service can run it before the tick and leave `observe_readings` (the
+        expensive part) until the command is on the wire. False if the SIP is unusable.
+        """
         if not all(map(math.isfinite, (t, x, y, theta, v))):
-            return  # a broken SIP teaches nothing; the old readings age out
+            return False  # a broken SIP teaches nothing; the old readings age out
         self._sip_t, self._x, self._y, self._th, self._v = t, x, y, theta, v
         self.sonar_on = bool(sonar_on)
-        if not sonar_on:
+        return self.sonar_on
+
+    def observe_readings(self, readings: Iterable[tuple[int, float]]) -> None:
+        """The second half of `observe`: the SIP's new readings, placed at the pose `observe_pose` got."""
+        t = self._sip_t
+        if t is None or not self.sonar_on:
             return
+        x, y, theta = self._x, self._y, self._th
         g = self.geo
         b, W, F, R, rs = g.b, g.W, g.F, g.R, g.r_sweep
+        horizon = self._carve_horizon
         c, s = math.cos(theta), math.sin(theta)
         fresh: dict[int, None] = {}
         for item in readings:
@@ -351,7 +374,7 @@ class CollisionGuard:
             r = self._range[i]
             fwd = _free_distance(g.fwd[i], r, b, W, F)
             rev = _free_distance(g.rev[i], r, b, W, R)
-            if (fwd < _INF or rev < _INF) and r >= _MIN_VALID_RANGE_M:
+            if (fwd < horizon or rev < horizon) and r >= _MIN_VALID_RANGE_M:
                 fwd, rev = self._carve(i, fwd, rev)
             self._fwd[i], self._rev[i] = fwd, rev
 
@@ -458,22 +481,31 @@ class CollisionGuard:
                 who = unknown[0]
         return DirectionState(lim, free, reason, who, tuple(unknown))
 
+    def _fresh(self, now: float, i: int) -> bool:
+        return now - self._t[i] <= self.config.max_age_s and abs(_wrap(self._th - self._pth[i])) <= self._max_turn
+
+    def _rotation(self, now: float) -> tuple[float, int | None]:
+        """The smallest gap between a fresh echo and the circle the corners sweep, and its sonar."""
+        gap, gap_sonar = _INF, None
+        if self.sonar_on and self._sip_t is not None:
+            x, y = self._x, self._y
+            for i in range(self.geo.n):
+                if not self._fresh(now, i):
+                    continue
+                gi = self._gap[i] - math.hypot(x - self._px[i], y - self._py[i])
+                if gi < gap:
+                    gap, gap_sonar = gi, i
+        return gap, gap_sonar
+
     def evaluate(self, now: float) -> GuardState:
         """The caps at `now` (also stored as `state`)."""
         front = self._direction(now, +1)
         rear = self._direction(now, -1)
-        gap, gap_sonar = _INF, None
+        gap, gap_sonar = self._rotation(now)
         near, near_sonar = _INF, None
         if self.sonar_on and self._sip_t is not None:
-            x, y, th, max_age, max_turn = self._x, self._y, self._th, self.config.max_age_s, self._max_turn
             for i in range(self.geo.n):
-                if now - self._t[i] > max_age or abs(_wrap(th - self._pth[i])) > max_turn:
-                    continue
-                moved = math.hypot(x - self._px[i], y - self._py[i])
-                gi = self._gap[i] - moved
-                if gi < gap:
-                    gap, gap_sonar = gi, i
-                if self._range[i] < near:
+                if self._fresh(now, i) and self._range[i] < near:
                     near, near_sonar = self._range[i], i
         xy = None
         if near_sonar is not None:
@@ -481,8 +513,19 @@ class CollisionGuard:
             xy = (sx + near * math.cos(h), sy + near * math.sin(h))
         rotate_ok = gap >= self.config.rotate_clearance_m
         st = GuardState(now, front, rear, rotate_ok, gap, gap_sonar, False, near, near_sonar, xy)
-        self.state = st
+        self._state = st
+        self._pending = None
         return st
+
+    @property
+    def state(self) -> GuardState | None:
+        """The caps at the last `limit` (or `evaluate`), built when asked for: `limit` itself only
+        works out the one direction the command needs."""
+        pending = self._pending
+        if pending is not None:
+            st = self.evaluate(pending[0])
+            st.limited = pending[1]
+        return self._state
 
     def limit(self, now: float, v: float, omega: float) -> tuple[float, float]:
         """The command lowered to what the guard allows at `now`. Never raises, never reverses."""
@@ -490,20 +533,20 @@ class CollisionGuard:
             return v, omega
         if not (math.isfinite(v) and math.isfinite(omega)):
             return 0.0, 0.0
-        st = self.evaluate(now)
         out_v, out_w = v, omega
         if abs(v) < _ROTATE_IN_PLACE_M_S:
-            if omega != 0.0 and not st.rotate_ok:
+            if omega != 0.0 and self._rotation(now)[0] < self.config.rotate_clearance_m:
                 out_w = 0.0
                 self.blocked_rotations += 1
         else:
-            cap = st.front.limit_m_s if v > 0 else st.rear.limit_m_s
+            cap = self._direction(now, +1 if v > 0 else -1).limit_m_s
             if abs(v) > cap:
                 k = cap / abs(v)
                 out_v, out_w = math.copysign(cap, v), omega * k  # same curvature: slower, not steered
-        if out_v != v or out_w != omega:
-            st.limited = True
+        limited = out_v != v or out_w != omega
+        if limited:
             self.limited_commands += 1
+        self._pending = (now, limited)
         return out_v, out_w
 
     # ------------------------------------------------------------------ reporting

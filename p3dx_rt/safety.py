@@ -903,6 +903,19 @@ class SafetySupervisor:
             omega_rad_s = 0.0
         return self.limiter.apply(v_m_s, omega_rad_s, dt)
 
+    def regate(self, v_m_s: float, omega_rad_s: float) -> tuple[float, float]:
+        """The command already gated (and on the wire), against what the collision guard has learned
+        since: lowered if new readings ask for it, never raised. The limiter continues from it."""
+        if not self.motion_allowed:
+            self.limiter.reset()
+            return 0.0, 0.0
+        if self.collision is None:
+            return v_m_s, omega_rad_s
+        v, w = self.collision.limit(self.clock(), v_m_s, omega_rad_s)
+        if v != v_m_s or w != omega_rad_s:
+            self.limiter.v, self.limiter.omega = v, w
+        return v, w
+
     def owner_status(self) -> dict[str, Any] | None:
         lease, m = self.lease, self.motion
         if lease is None or m is None or lease.owner is None:

@@ -205,6 +205,7 @@ class CommandAPI(ServiceCore):
                 "compute_timeouts": self.compute_timeouts,
                 "compute_errors": self.compute_errors,
                 "inline_steps": self.inline_steps,
+                "guard_corrections": self.guard_corrections,
                 "worker_steps": self.worker_steps,
             },
             "connection": {

@@ -181,6 +181,8 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self._started_at = clock()
         self._ready_notified = False
         self.compute_timeouts = 0
+        self.guard_corrections = 0  # commands lowered after the write by the same SIP's sonar readings
+        self._wire: tuple[float, float] = (0.0, 0.0)  # the last gated command written (m/s, rad/s)
         self.inline_steps = 0  # controller steps run inline on the loop (the normal path)
         self.worker_steps = 0  # ... and on the worker thread (after an overrun, or without a guard)
         self.compute_errors = 0
@@ -297,9 +299,9 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
             battery_v=float(st.battery_v),
             estop_pressed=bool(st.estop_pressed),
         )
-        sonar = getattr(st, "sonar", ())
-        self.collision.observe(
-            st.t, st.x, st.y, st.theta, st.v, sonar, sonar_on=bool(sonar) or bool(getattr(st, "flags", 0) & 0b11110)
+        # the pose ages the guard's readings now; this SIP's readings join after the command is written
+        self.collision.observe_pose(
+            st.t, st.x, st.y, st.theta, st.v, sonar_on=bool(st.sonar) or bool(getattr(st, "flags", 0) & 0b11110)
         )
         if sup.state is S.STOPPING and not sup.shutting_down:
             sup.check(st.t)
@@ -318,12 +320,30 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self._after_sip(st)
 
     def _after_sip(self, st: Any) -> None:
+        """What a SIP teaches that the command just written did not need to wait for."""
+        if st.sonar:
+            self.collision.observe_readings(st.sonar)
+            self._recheck_command()
         if self._listeners["odom"]:
             self._publish("odom", state_dict(st))
         self._schedule_check()
 
+    def _recheck_command(self) -> None:
+        """Lower the command on the wire at once if the readings that just arrived ask for it.
+
+        The tick gated it against the readings up to the previous SIP (aged by odometry to this
+        one); a nearer echo in this SIP corrects it within the same SIP cycle, not the next tick.
+        """
+        v, w = self._wire
+        if (v or w) and self.safety.state is S.RUNNING:
+            v2, w2 = self.safety.regate(v, w)
+            if v2 != v or w2 != w:
+                self.guard_corrections += 1
+                self._write_velocity(v2, w2)
+
     # ================================================================= wire
     def _write_velocity(self, v: float, w: float) -> None:
+        self._wire = (v, w)
         cmd = _quantise(v, w)
         client = self.client
         if client is None or not self.safety.linked:

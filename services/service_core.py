@@ -51,6 +51,8 @@ class ServiceCore:
         compute_timeouts: int
         compute_errors: int
         inline_steps: int
+        guard_corrections: int
+        _wire: tuple[float, float]
         worker_steps: int
         exit_clean: bool | None
         failure: str | None

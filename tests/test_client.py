@@ -478,7 +478,8 @@ async def test_an_absurd_first_sip_is_refused_and_a_lone_one_does_not_fault(robo
         robot.faults.sips_paused = True
         await asyncio.sleep(0.25)
     deliver = client.transport._deliver  # type: ignore[union-attr]  # noqa: SLF001
-    client._ref = None  # noqa: SLF001 - as if this were the first SIP
+    assert client._plaus is not None  # noqa: SLF001
+    client._plaus.forget()  # noqa: SLF001 - as if this were the first SIP
     client.latest = None
     for i in range(40):  # every other SIP absurd: refused, never a fault
         clock.t += 0.1

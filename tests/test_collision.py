@@ -339,6 +339,34 @@ def test_never_speeds_up_reverses_or_steers(v, w, rs) -> None:
         assert ow == 0  # blocked translation does not turn into a spin
 
 
+def test_skipping_the_carve_beyond_the_horizon_never_changes_a_command() -> None:
+    """Echoes too far to lower a cap before they go stale are not carved: the same caps as when every
+    echo is carved, for walls at any angle and place, fresh and after driving toward them."""
+    checked = 0
+    for distance in (0.3, 0.7, 1.1, 1.5, 1.9, 2.5, 4.0):
+        for angle in range(5, 180, 15):
+            for offset in (-0.6, 0.0, 0.6):
+                segs = wall(distance, angle, offset, length=6.0)
+                if _overlaps_body(segs):
+                    continue
+                fast, full = guard(), guard()
+                full._carve_horizon = math.inf  # noqa: SLF001 - the reference: carve every echo
+                for g in (fast, full):
+                    g.observe(1.0, 0.0, 0.0, 0.0, 0.0, readings(segs))
+                for travel, dt in ((0.0, 0.0), (0.44, 0.59)):
+                    for g in (fast, full):
+                        g.observe_pose(1.0 + dt, travel, 0.0, 0.0, 0.75)
+                    a, b = fast.evaluate(1.0 + dt), full.evaluate(1.0 + dt)
+                    assert (a.front.limit_m_s, a.rear.limit_m_s) == (b.front.limit_m_s, b.rear.limit_m_s), (
+                        distance,
+                        angle,
+                        offset,
+                        travel,
+                    )
+                    checked += 1
+    assert checked > 400
+
+
 def test_bad_readings_are_ignored_and_counted() -> None:
     g = guard()
     g.observe(1.0, 0, 0, 0, 0, [(99, 0.1), (-1, 0.1), (3, math.nan), (4, -0.5), ("x", 1.0), (5,), None])  # type: ignore[list-item]
@@ -456,6 +484,23 @@ def test_gate_applies_the_guard_before_the_limiter() -> None:
     assert v2 == pytest.approx(v + 0.1)
     sup.stop()
     assert sup.gate(0.5, 0.0, 0.1) == (0.0, 0.0)
+
+
+def test_regate_lowers_the_command_on_the_wire_for_new_readings_and_never_raises_it() -> None:
+    g = guard()
+    sup, clock = running(g)
+    g.observe(clock.t, 0, 0, 0, 0, readings([]))
+    v, w = sup.gate(0.5, 0.2, 0.1)
+    assert (v, w) == (0.5, 0.2)
+    assert sup.regate(v, w) == (v, w)  # nothing new: the command stands
+    g.observe_readings(readings(wall(0.6, 90)))  # this SIP's readings: a wall 0.6 m ahead
+    v2, w2 = sup.regate(v, w)
+    assert 0 < v2 < v and w2 / v2 == pytest.approx(w / v)  # slower on the same curve
+    assert (sup.limiter.v, sup.limiter.omega) == (v2, w2)  # the next tick ramps from what is on the wire
+    g.observe_readings(readings([]))  # the wall gone again: regate never speeds up
+    assert sup.regate(v2, w2) == (v2, w2)
+    sup.stop()
+    assert sup.regate(v2, w2) == (0.0, 0.0)
 
 
 def test_bumper_latch_names_the_segments_and_needs_a_re_arm() -> None:

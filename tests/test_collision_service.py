@@ -260,6 +260,8 @@ async def test_a_box_appearing_in_front_stops_the_robot(tmp_path: Path) -> None:
         await drive
         assert r.min_clearance >= 0.8 * CLEARANCE and not r.bumped
         assert clearance(r.robot.true_pose, box) < CLEARANCE + 0.2
+        # each SIP's readings arrive after its command is written; nearer echoes corrected it at once
+        assert r.svc.guard_corrections >= 1
     finally:
         await r.close()
 
