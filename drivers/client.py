@@ -29,6 +29,7 @@ import collections
 import contextlib
 import dataclasses
 import enum
+import functools
 import logging
 import math
 import time
@@ -114,6 +115,12 @@ class ClientStats:
     rx_floods: int = 0
     pose_rebases: int = 0
     baud_switch: str = "not tried"
+
+
+@functools.lru_cache(maxsize=1024)
+def _vel_rvel(v: int, w: int) -> bytes:
+    """VEL + RVEL in one write (set points change slowly: most ticks repeat a recent pair)."""
+    return C.vel(v) + C.rvel(w)
 
 
 def _clamp16(v: float) -> int:
@@ -763,7 +770,7 @@ class ArcosClient:
         if m is None:
             return
         if m[0] == "vel":
-            self._write(C.vel(m[1]) + C.rvel(m[2]))
+            self._write(_vel_rvel(m[1], m[2]))
         else:
             self._write(C.encode_two_bytes(C.Cmd.VEL2, m[1], m[2]))
         self._last_motion_tx = self._last_tx

@@ -59,6 +59,8 @@ _ROTATE_IN_PLACE_M_S = 1e-3
 _MIN_VALID_RANGE_M = 0.02
 #: Arc samples when neighbouring cones carve free space out of a reading's arc.
 _ARC_SAMPLES = 13
+#: Entries of the per-(sonar, range) cache of free distances before it starts over.
+_MEMO_SIZE = 4096
 #: A point counts as seen empty by a neighbour only this much inside its range (m).
 _CARVE_TOL_M = 0.02
 
@@ -285,6 +287,7 @@ class CollisionGuard:
         # so carving it (which only ever raises a free distance) cannot change a command
         v = max_speed_m_s
         d_stop = v * self.t_react + v * v / (2.0 * cfg.decel_m_s2)
+        self._memo: dict[tuple[int, float], tuple[float, float, float]] = {}
         self._carve_horizon = cfg.clearance_m + max(cfg.slow_zone_m, d_stop) + v * cfg.max_age_s + 0.05
         # per-sonar latest reading: time, odometry pose at that SIP, derived free distances
         self._t = [-_INF] * n
@@ -366,14 +369,24 @@ class CollisionGuard:
             self._range[i] = r
             sx, sy, h = g.ring[i]
             self._wx[i], self._wy[i], self._wh[i] = x + sx * c - sy * s, y + sx * s + sy * c, theta + h
-            self._gap[i] = _rotate_gap(g.ring[i], r, b, rs) if r >= _MIN_VALID_RANGE_M else -_INF
             fresh[i] = None
         # each sonar once, however many times a (hostile) SIP repeats it; after storing the whole
         # SIP, so that its neighbours count for each other
+        memo = self._memo
         for i in fresh:
             r = self._range[i]
-            fwd = _free_distance(g.fwd[i], r, b, W, F)
-            rev = _free_distance(g.rev[i], r, b, W, R)
+            # what one echo means in the body frame depends only on (sonar, range): ranges come from
+            # the wire in whole units, so a steady scene repeats them
+            got = memo.get((i, r))
+            if got is None:
+                if len(memo) >= _MEMO_SIZE:
+                    memo.clear()
+                got = memo[(i, r)] = (
+                    _free_distance(g.fwd[i], r, b, W, F),
+                    _free_distance(g.rev[i], r, b, W, R),
+                    _rotate_gap(g.ring[i], r, b, rs) if r >= _MIN_VALID_RANGE_M else -_INF,
+                )
+            fwd, rev, self._gap[i] = got
             if (fwd < horizon or rev < horizon) and r >= _MIN_VALID_RANGE_M:
                 fwd, rev = self._carve(i, fwd, rev)
             self._fwd[i], self._rev[i] = fwd, rev

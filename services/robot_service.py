@@ -30,6 +30,7 @@ from typing import Any
 from p3dx_rt.collision import CollisionGuard
 from p3dx_rt.config import ServiceConfig
 from p3dx_rt.loopstats import LoopStats
+from p3dx_rt.mapping import quantise_velocity
 from p3dx_rt.safety import (
     CommandRejected,
     SafetySupervisor,
@@ -344,7 +345,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
     # ================================================================= wire
     def _write_velocity(self, v: float, w: float) -> None:
         self._wire = (v, w)
-        cmd = _quantise(v, w)
+        cmd = quantise_velocity(v, w)
         client = self.client
         if client is None or not self.safety.linked:
             return
@@ -391,9 +392,3 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         if self._mapper is not None:
             self._mapper.reset()
         self.safety.limiter.reset()
-
-
-def _quantise(v: float, w: float) -> Any:
-    from p3dx_rt.mapping import quantise_velocity
-
-    return quantise_velocity(v, w)

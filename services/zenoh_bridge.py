@@ -32,6 +32,7 @@ the client side and the key names).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -78,6 +79,16 @@ COMMANDS = (
     "odometry_reset",
 )
 _SIMPLE = {"arm", "disarm", "stop", "reset", "odometry_reset"}
+#: the robot's own flags in the status reply (from the latest SIP)
+_ROBOT_FIELDS = (
+    "battery_v",
+    "motors_enabled",
+    "stall_left",
+    "stall_right",
+    "bumpers_front",
+    "bumpers_rear",
+    "estop_pressed",
+)
 #: carry or return a lease: refused as puts (a put would show the lease to every subscriber)
 QUERY_ONLY = {"trajectory", "start", "teleop", "heartbeat", "release"}
 _MODELS: dict[str, type[S._Payload]] = {
@@ -176,7 +187,7 @@ class ZenohBridge:
         self._owner_buckets: OrderedDict[tuple[str, str], TokenBucket] = OrderedDict()
         self._event_bucket = TokenBucket(20.0, 50.0, clock=clock)
         self._estop_pending = False
-        self._robot: dict[str, Any] = {}
+        self._streams: dict[str, Callable[[], None]] = {}  # telemetry / odom listeners while subscribed
         self._closed = False
         self._pending: set[asyncio.Future[None]] = set()
         self._started = False
@@ -248,15 +259,17 @@ class ZenohBridge:
             s.liveliness().declare_token(f"{p}/alive"),
         ]
         svc = self.service
-        for kind, cb in (
-            ("telemetry", self._on_telemetry),
-            ("odom", self._on_odom),
-            ("state", self._on_state),
-            ("event", self._on_event),
-        ):
+        for kind, cb in (("state", self._on_state), ("event", self._on_event)):
             unsub = svc.add_listener(kind, cb)
             if callable(unsub):
                 self._unlisten.append(unsub)
+        # telemetry and odom cost the loop every tick / SIP: listen only while someone subscribes
+        for kind, name in (("telemetry", "telemetry"), ("odom", "odom")):
+            pub = self._pubs[name]
+            self._entities.append(
+                pub.declare_matching_listener(lambda status, k=kind: self._z_on_matching(k, bool(status.matching)))
+            )
+            self._set_streaming(kind, bool(pub.matching_status.matching))
         state = _state_name(getattr(svc, "state", None))
         self._last_state = state
         if state is not None:
@@ -274,6 +287,24 @@ class ZenohBridge:
         log.info("zenoh interface up under %s/", p)
         return self
 
+    def _z_on_matching(self, kind: str, matching: bool) -> None:
+        """Zenoh thread: a first subscriber appeared for `kind`, or the last one went."""
+        with contextlib.suppress(RuntimeError):  # the loop is closing
+            self.loop.call_soon_threadsafe(self._set_streaming, kind, matching)
+
+    def _set_streaming(self, kind: str, on: bool) -> None:
+        """Loop: attach or detach the service listener that feeds the `kind` publisher."""
+        if self._closed:
+            return
+        unsub = self._streams.pop(kind, None)
+        if unsub is not None:
+            unsub()
+        if on:
+            unsub = self.service.add_listener(kind, self._on_telemetry if kind == "telemetry" else self._on_odom)
+            if callable(unsub):
+                self._streams[kind] = unsub
+        self.counters[f"{kind}_subscribed"] = int(on)
+
     def close(self) -> None:
         """Undeclare (token first, so watchers see the robot go), stop the threads, close the
         session if we opened it. Blocking: from the loop prefer `await aclose()`."""
@@ -282,12 +313,13 @@ class ZenohBridge:
         self._closed = True
         if self._open_task is not None:
             self._open_task.cancel()
-        for unsub in self._unlisten:
+        for unsub in [*self._unlisten, *self._streams.values()]:
             try:
                 unsub()
             except Exception:  # noqa: BLE001
                 pass
         self._unlisten.clear()
+        self._streams.clear()
         if self._started:
             self._out.stop()
             self._worker.stop()
@@ -696,10 +728,11 @@ class ZenohBridge:
         self._out.submit("replies", lambda: self._reply_model(query, f"{self.prefix}/status", S.Status, data))
 
     def _robot_report(self) -> dict[str, Any]:
-        rob = {k: v for k, v in self._robot.items() if k != "t"}
-        t = _num(self._robot.get("t"))
-        if t is not None:
-            rob["age_s"] = max(0.0, self.clock() - t)
+        st = getattr(self.service, "latest", None)
+        if st is None:
+            return {}
+        rob = {k: getattr(st, k, None) for k in _ROBOT_FIELDS}
+        rob["age_s"] = max(0.0, self.clock() - st.t)
         return rob
 
     # ------------------------------------------------------------------ replies
@@ -778,19 +811,6 @@ class ZenohBridge:
         self._publish("telemetry", S.Telemetry, telemetry_payload(self.robot_id, d))
 
     def _on_odom(self, d: dict[str, Any]) -> None:
-        self._robot = {
-            k: d.get(k)
-            for k in (
-                "battery_v",
-                "motors_enabled",
-                "stall_left",
-                "stall_right",
-                "bumpers_front",
-                "bumpers_rear",
-                "estop_pressed",
-                "t",
-            )
-        }
         self._publish("odom", S.Odom, odom_payload(self.robot_id, d))
 
     def _on_state(self, d: dict[str, Any]) -> None:
