@@ -411,20 +411,22 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
 
         wrap(cl.ArcosClient, "_on_bytes", "SIP intake, all (framing .. command write)")
         wrap(rs.RobotService, "_on_sip", "  _on_sip (safety, collision, the tick)")
-        wrap(co.CollisionGuard, "observe", "    collision guard observe")
+        wrap(co.CollisionGuard, "observe_readings", "  collision guard: the SIP's sonar readings (after the write)")
         wrap(tk.TickLoop, "_tick_on_sip", "    the tick (step, gate, write, stats)")
         wrap(tp._Trajectory, "prefetch", "      reference prefetch")
         wrap(tk.TickLoop, "_emit_telemetry", "telemetry build + bridge publish")
-        wrap(rs.RobotService, "_after_sip", "odom build + publish, safety timer")
+        wrap(rs.RobotService, "_after_sip", "after the write: readings, guard re-check, odom, safety timer")
         wrap(cl.ArcosClient, "check_timers", "driver keep-alive timer")
         robot, where = start_robot("tcp")
         try:
             cfg = load_config(port="tcp://" + where[4:], robot_id="hot", loop={"period_s": 0.1})
             svc = rs.RobotService(cfg, notifier=SdNotifier({}))
             task = asyncio.create_task(svc.run())
-            bridge = zb.attach_zenoh(svc, zc.service_config([f"tcp/127.0.0.1:{free_port()}"]), "hot")
+            ep = f"tcp/127.0.0.1:{free_port()}"
+            bridge = zb.attach_zenoh(svc, zc.service_config([ep]), "hot")
             while svc.state.value != "IDLE":
                 await asyncio.sleep(0.02)
+            sub = Subscriber(ep)  # one telemetry subscriber, as in the latency runs
             svc.arm()
             svc.start_trajectory(CIRCLE)
             await asyncio.sleep(1.0)
@@ -435,6 +437,7 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
             total, wall = tt() - t0, time.monotonic() - w0
             svc.request_shutdown()
             await asyncio.wait_for(task, 5)
+            sub.close()
             await bridge.aclose()
         finally:
             stop(robot)

@@ -494,31 +494,32 @@ class CollisionGuard:
                 who = unknown[0]
         return DirectionState(lim, free, reason, who, tuple(unknown))
 
-    def _fresh(self, now: float, i: int) -> bool:
-        return now - self._t[i] <= self.config.max_age_s and abs(_wrap(self._th - self._pth[i])) <= self._max_turn
-
-    def _rotation(self, now: float) -> tuple[float, int | None]:
-        """The smallest gap between a fresh echo and the circle the corners sweep, and its sonar."""
-        gap, gap_sonar = _INF, None
+    def _rotation_gap(self, now: float) -> float:
+        """The smallest gap between a fresh echo and the circle the corners sweep (m)."""
+        gap = _INF
         if self.sonar_on and self._sip_t is not None:
-            x, y = self._x, self._y
+            x, y, th, max_age, max_turn = self._x, self._y, self._th, self.config.max_age_s, self._max_turn
             for i in range(self.geo.n):
-                if not self._fresh(now, i):
+                if now - self._t[i] > max_age or abs(_wrap(th - self._pth[i])) > max_turn:
                     continue
-                gi = self._gap[i] - math.hypot(x - self._px[i], y - self._py[i])
-                if gi < gap:
-                    gap, gap_sonar = gi, i
-        return gap, gap_sonar
+                gap = min(gap, self._gap[i] - math.hypot(x - self._px[i], y - self._py[i]))
+        return gap
 
     def evaluate(self, now: float) -> GuardState:
         """The caps at `now` (also stored as `state`)."""
         front = self._direction(now, +1)
         rear = self._direction(now, -1)
-        gap, gap_sonar = self._rotation(now)
+        gap, gap_sonar = _INF, None
         near, near_sonar = _INF, None
         if self.sonar_on and self._sip_t is not None:
+            x, y, th, max_age, max_turn = self._x, self._y, self._th, self.config.max_age_s, self._max_turn
             for i in range(self.geo.n):
-                if self._fresh(now, i) and self._range[i] < near:
+                if now - self._t[i] > max_age or abs(_wrap(th - self._pth[i])) > max_turn:
+                    continue
+                gi = self._gap[i] - math.hypot(x - self._px[i], y - self._py[i])
+                if gi < gap:
+                    gap, gap_sonar = gi, i
+                if self._range[i] < near:
                     near, near_sonar = self._range[i], i
         xy = None
         if near_sonar is not None:
@@ -548,7 +549,7 @@ class CollisionGuard:
             return 0.0, 0.0
         out_v, out_w = v, omega
         if abs(v) < _ROTATE_IN_PLACE_M_S:
-            if omega != 0.0 and self._rotation(now)[0] < self.config.rotate_clearance_m:
+            if omega != 0.0 and self._rotation_gap(now) < self.config.rotate_clearance_m:
                 out_w = 0.0
                 self.blocked_rotations += 1
         else:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 __all__ = ["TickStats", "Rolling", "LoopStats", "Verdict"]
@@ -30,7 +30,11 @@ class TickStats:
     skipped_before: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # every field is a number, a string or None: no recursive copy (`asdict`) needed, once a tick
+        return {name: getattr(self, name) for name in _TICK_FIELDS}
+
+
+_TICK_FIELDS = tuple(f.name for f in fields(TickStats))
 
 
 @dataclass(frozen=True, slots=True)

@@ -789,13 +789,17 @@ class ZenohBridge:
     def _counters(self) -> dict[str, int]:
         return {**self.counters, **self._out.counters(), "inbox_pending": self._inbox.pending()}
 
-    def _publish(self, name: str, model: type[S._Outbound], data: dict[str, Any]) -> None:
+    def _publish(
+        self, name: str, model: type[S._Outbound], data: dict[str, Any] | Callable[[], dict[str, Any]]
+    ) -> None:
+        """Validate, serialise and put on the outbound lane; `data` may be a builder run there too."""
         pub = self._pubs.get(name)
         if pub is None or self._closed:
             return
 
         def send() -> None:
-            pub.put(model.model_validate(S.sanitize(data)).to_json())
+            fields = data() if callable(data) else data
+            pub.put(model.model_validate(S.sanitize(fields)).to_json())
             self.counters["published"] += 1
 
         self._out.submit("telemetry" if name in ("telemetry", "odom") else "reliable", send)
@@ -807,11 +811,12 @@ class ZenohBridge:
             {"robot_id": self.robot_id, "t": self.clock(), "kind": kind, "message": message[:2000], "data": data},
         )
 
+    # the service's dicts are built fresh for each tick / SIP and never changed: the lane may read them
     def _on_telemetry(self, d: dict[str, Any]) -> None:
-        self._publish("telemetry", S.Telemetry, telemetry_payload(self.robot_id, d))
+        self._publish("telemetry", S.Telemetry, lambda: telemetry_payload(self.robot_id, d))
 
     def _on_odom(self, d: dict[str, Any]) -> None:
-        self._publish("odom", S.Odom, odom_payload(self.robot_id, d))
+        self._publish("odom", S.Odom, lambda: odom_payload(self.robot_id, d))
 
     def _on_state(self, d: dict[str, Any]) -> None:
         new = _state_name(d.get("to") or d.get("state"))
