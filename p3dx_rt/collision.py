@@ -2,9 +2,10 @@
 
 A guard, not a planner: it only lowers the magnitude of a command (keeping its curvature), never
 changes its direction and never steers around anything. Pure: time, pose and readings are passed
-in; no I/O. The service feeds every SIP's new sonar readings to `CollisionGuard.observe` and passes
-every velocity through `CollisionGuard.limit` (inside `SafetySupervisor.gate`, before the
-acceleration limiter).
+in; no I/O. The service feeds every SIP's pose to `CollisionGuard.observe_pose` before its tick and
+the SIP's new sonar readings to `observe_readings` once the tick's command is written (then
+re-checks that command: `SafetySupervisor.regate`); every velocity passes through
+`CollisionGuard.limit` (inside `SafetySupervisor.gate`, before the acceleration limiter).
 
 The rule, per direction of travel (forward uses the front of the body, backward the rear):
 
