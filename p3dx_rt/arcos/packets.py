@@ -80,6 +80,14 @@ _TAIL_FIELDS = (
     ("flags3", "I"),
 )
 _TAIL_STRUCTS = {k: struct.Struct("<" + k) for k in "BbHhIi"}
+#: (bytes, one struct for the block + the first k tail fields, their names), longest first: a SIP's
+#: whole tail is one unpack
+_TAIL_PREFIXES = tuple(
+    (st.size, st, names)
+    for k in range(len(_TAIL_FIELDS), -1, -1)
+    for names in [tuple(n for n, _ in _TAIL_BLOCK) + tuple(n for n, _ in _TAIL_FIELDS[:k])]
+    for st in [struct.Struct("<" + "".join(t for _, t in _TAIL_BLOCK) + "".join(t for _, t in _TAIL_FIELDS[:k]))]
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -293,16 +301,13 @@ def decode_sip(frame_: Frame) -> Sip:
     sonar = tuple(_SONAR.iter_unpack(data[pos:end_sonar])) if count else ()
     pos = end_sonar
     tail: dict[str, int] = {}
-    if n - pos >= 5:
-        for (name, _), v in zip(_TAIL_BLOCK, data[pos : pos + 5], strict=True):
-            tail[name] = v
-        pos += 5
-        for name, kind in _TAIL_FIELDS:
-            s = _TAIL_STRUCTS[kind]
-            if n - pos < s.size:
+    rest = n - pos
+    if rest >= 5:
+        for size, st, names in _TAIL_PREFIXES:
+            if size <= rest:
+                tail = dict(zip(names, st.unpack_from(data, pos), strict=True))
+                pos += size
                 break
-            tail[name] = s.unpack_from(data, pos)[0]
-            pos += s.size
     return Sip(
         frame_.type,
         xpos,

@@ -175,6 +175,7 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
     v_right = units.vel_to_m_s(sip.r_vel)
     battery = sip.battery_x10 if sip.battery_x10 is not None else sip.battery
     omega = sip_omega(sip, units)
+    k_range = units.range_conv * 1e-3  # as `range_to_m`, once per SIP rather than per reading
     return RobotState(
         t=t,
         seq=seq,
@@ -195,6 +196,6 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         bumpers_rear=sip.bumpers_rear,
         estop_pressed=sip.estop_pressed,
         flags=sip.flags,
-        sonar=tuple((number, units.range_to_m(rng)) for number, rng in sip.sonar),
+        sonar=tuple([(number, rng * k_range) for number, rng in sip.sonar]),
         fault_flags=sip.fault_flags,
     )
