@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import random
-from functools import lru_cache
+from functools import lru_cache, partial
 from itertools import pairwise
 from typing import Literal, NamedTuple
 
@@ -37,6 +37,7 @@ __all__ = [
     "TorquePlant",
     "ServoConfig",
     "ServoPlant",
+    "integrate_zoh",
     "integrate_zoh_rk4",
     "integrate_zoh_fast",
 ]
@@ -52,6 +53,14 @@ class WheelPair(NamedTuple):
 # ------------------------------------------------------------------------------------------------
 # Torque plant integrators
 # ------------------------------------------------------------------------------------------------
+
+
+def _checked_state(state: State) -> State:
+    """``state`` as six floats; anything else, or a non-finite number, is a ValueError."""
+    st = tuple(float(v) for v in state)
+    if len(st) != 6 or not all(math.isfinite(v) for v in st):
+        raise ValueError(f"state must be 6 finite numbers (x, y, theta, vx, vy, omega), got {state!r}")
+    return (st[0], st[1], st[2], st[3], st[4], st[5])
 
 
 def _piece_mass(schedule: MassSchedule, t0: float, T: float) -> float | None:
@@ -74,7 +83,23 @@ def _pieces(schedule: MassSchedule, t0: float, T: float) -> list[tuple[float, fl
     return [(a, b - a) for a, b in pairwise(edges)]
 
 
-def integrate_zoh_rk4(
+class _Hold(NamedTuple):
+    """What stays fixed over one zero-order-hold sample: the torques, the robot and its payload."""
+
+    tau_r: float
+    tau_l: float
+    params: RobotParams
+    schedule: MassSchedule
+    h: float
+
+
+def _gains(params: RobotParams) -> tuple[float, float]:
+    """(k_a, k_p) with alpha(m) = k_a / m and pi(m) = k_p / m: model (1)'s gains per unit 1/mass."""
+    k_a = params.axle_distance_m * params.mass_kg / (2.0 * params.inertia_kgm2 * params.wheel_radius_m)
+    return k_a, 1.0 / params.wheel_radius_m
+
+
+def integrate_zoh(
     state: State,
     tau_r: float,
     tau_l: float,
@@ -83,29 +108,30 @@ def integrate_zoh_rk4(
     params: RobotParams,
     schedule: MassSchedule,
     h: float = 1e-3,
+    *,
+    method: Literal["fast", "rk4"] = "fast",
 ) -> State:
-    """Reference: RK4 with step ~h over [t0, t0+T], torques held, mass evaluated at each stage.
+    """Model (1) over [t0, t0+T] with (tau_r, tau_l) held and the mass following ``schedule``.
 
     The sample is first split at mass-schedule breakpoints (a step change is then exact).
+    ``"rk4"``: the reference, RK4 with step ~h, mass evaluated at each stage. ``"fast"``: the
+    semi-analytic integration (see module docstring); ``h`` is then the width of one Simpson panel
+    (nodes every h/2, 2*ceil(T/h)+1 of them); theta, omega and v are exact at every node for a
+    constant mass, so only the x/y quadrature approximates.
     """
-    pieces = _pieces(schedule, t0, T)
-    if len(pieces) > 1:
-        for ta, Ta in pieces:
-            state = _rk4_piece(state, tau_r, tau_l, ta, Ta, params, schedule, h)
-        return state
-    return _rk4_piece(state, tau_r, tau_l, t0, T, params, schedule, h)
+    piece = _fast_piece if method == "fast" else _rk4_piece
+    hold = _Hold(tau_r, tau_l, params, schedule, h)
+    for ta, Ta in _pieces(schedule, t0, T):
+        state = piece(state, ta, Ta, hold)
+    return state
 
 
-def _rk4_piece(
-    state: State,
-    tau_r: float,
-    tau_l: float,
-    t0: float,
-    T: float,
-    params: RobotParams,
-    schedule: MassSchedule,
-    h: float,
-) -> State:
+integrate_zoh_rk4 = partial(integrate_zoh, method="rk4")
+integrate_zoh_fast = partial(integrate_zoh, method="fast")
+
+
+def _rk4_piece(state: State, t0: float, T: float, hold: _Hold) -> State:
+    tau_r, tau_l, params, schedule, h = hold
     n = max(1, int(round(T / h)))
     hs = T / n
     m = _piece_mass(schedule, t0, T)
@@ -135,47 +161,14 @@ def _simpson_grid(n_intervals: int) -> tuple[np.ndarray, np.ndarray]:
     return s, w
 
 
-def integrate_zoh_fast(
-    state: State,
-    tau_r: float,
-    tau_l: float,
-    t0: float,
-    T: float,
-    params: RobotParams,
-    schedule: MassSchedule,
-    h: float = 1e-3,
-) -> State:
-    """Semi-analytic ZOH integration of model (1) over [t0, t0+T] (see module docstring).
-
-    ``h`` is the width of one Simpson panel (nodes every h/2, 2*ceil(T/h)+1 of them); theta, omega
-    and v are exact at every node for a constant mass, so only the x/y quadrature approximates.
-    """
-    pieces = _pieces(schedule, t0, T)
-    if len(pieces) > 1:
-        for ta, Ta in pieces:
-            state = _fast_piece(state, tau_r, tau_l, ta, Ta, params, schedule, h)
-        return state
-    return _fast_piece(state, tau_r, tau_l, t0, T, params, schedule, h)
-
-
-def _fast_piece(
-    state: State,
-    tau_r: float,
-    tau_l: float,
-    t0: float,
-    T: float,
-    params: RobotParams,
-    schedule: MassSchedule,
-    h: float,
-) -> State:
+def _fast_piece(state: State, t0: float, T: float, hold: _Hold) -> State:
+    tau_r, tau_l, params, schedule, h = hold
     x0, y0, th0, vx0, vy0, om0 = state
     c0, s0 = math.cos(th0), math.sin(th0)
     v0 = vx0 * c0 + vy0 * s0
     w = vx0 * s0 - vy0 * c0
     u_a, u_p = tau_r - tau_l, tau_r + tau_l
-    # alpha(m) = k_a / m and pi(m) = k_p / m
-    k_a = params.axle_distance_m * params.mass_kg / (2.0 * params.inertia_kgm2 * params.wheel_radius_m)
-    k_p = 1.0 / params.wheel_radius_m
+    k_a, k_p = _gains(params)
     n = 2 * max(1, int(math.ceil(T / h - 1e-9)))
     s, wts = _simpson_grid(n)
     tau = s * T
@@ -240,14 +233,10 @@ class TorquePlant:
         self.method = method
         self.h = float(h)
         self.clamp_torque = clamp_torque
-        self._integrate = integrate_zoh_fast if method == "fast" else integrate_zoh_rk4
         self.reset(state, t0)
 
     def reset(self, state: State, t0: float = 0.0) -> None:
-        st = tuple(float(v) for v in state)
-        if len(st) != 6 or not all(math.isfinite(v) for v in st):
-            raise ValueError(f"state must be 6 finite numbers (x, y, theta, vx, vy, omega), got {state!r}")
-        self._x: State = st
+        self._x: State = _checked_state(state)
         self._t = float(t0)
         self._tau = WheelPair(0.0, 0.0)
 
@@ -261,7 +250,7 @@ class TorquePlant:
             lim = self.params.max_wheel_torque_nm
             tau_r = min(lim, max(-lim, tau_r))
             tau_l = min(lim, max(-lim, tau_l))
-        self._x = self._integrate(self._x, tau_r, tau_l, self._t, T, self.params, self.mass, self.h)
+        self._x = integrate_zoh(self._x, tau_r, tau_l, self._t, T, self.params, self.mass, self.h, method=self.method)
         self._t += T
         self._tau = WheelPair(left=tau_l, right=tau_r)
         return self.state
@@ -402,8 +391,7 @@ class ServoPlant:
         self.config = config if config is not None else ServoConfig()
         p, c = self.params, self.config
         self._half_d = 0.5 * p.axle_distance_m
-        self._k_a = p.axle_distance_m * p.mass_kg / (2.0 * p.inertia_kgm2 * p.wheel_radius_m)
-        self._k_p = 1.0 / p.wheel_radius_m
+        self._k_a, self._k_p = _gains(p)
         # implicit-P denominators with nominal gains: sum mode b = 2 pi_n, difference mode b = D alpha_n
         self._c_sum = 1.0 + c.kp_nm_per_m_s * c.servo_dt_s * 2.0 * p.pi
         self._c_diff = 1.0 + c.kp_nm_per_m_s * c.servo_dt_s * p.axle_distance_m * p.alpha
@@ -435,10 +423,7 @@ class ServoPlant:
     # ---- set-up --------------------------------------------------------------------------------
     def reset(self, state: State = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), t0: float = 0.0) -> None:
         """Place the robot; any lateral velocity in ``state`` is removed (the wheels forbid it)."""
-        st = tuple(float(v) for v in state)
-        if len(st) != 6 or not all(math.isfinite(v) for v in st):
-            raise ValueError(f"state must be 6 finite numbers (x, y, theta, vx, vy, omega), got {state!r}")
-        st = project_nonholonomic(st)
+        st = project_nonholonomic(_checked_state(state))
         self._t = float(t0)
         self._x, self._y, self._th = st[0], st[1], st[2]
         self._v = longitudinal_speed(st)

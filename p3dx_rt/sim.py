@@ -33,6 +33,7 @@ from p3dx_rt.model import (
     State,
     euler_step,
     lateral_speed,
+    longitudinal_speed,
     project_nonholonomic,
     wrap_angle,
 )
@@ -318,9 +319,6 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
         mcfg = cfg.mapping_config()
         mapper = VelocityMapper(mcfg, T=T, alpha_n=p.alpha, pi_n=p.pi)
         quantise = mcfg.quantise
-        h_servo = servo.servo_dt_s
-        n_servo = max(1, int(round(T / h_servo)))
-        h_servo = T / n_servo
     cols: dict[str, list[float]] = {k: [] for k in _SERIES}
     ap = {k: v.append for k, v in cols.items()}
     max_e = cfg.max_error_m
@@ -372,13 +370,7 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
         else:
             v_cmd, w_cmd = v_step, w_step
             plant.set_velocity(v_cmd, w_cmd)
-            applied = 0.0
-            for _ in range(n_servo):
-                plant.advance(h_servo)
-                a = plant.applied_torques
-                m = abs(a[0]) if abs(a[0]) > abs(a[1]) else abs(a[1])
-                if m > applied:
-                    applied = m
+            applied = _servo_sample(plant, T)
         _record(ap, t, x, r0, out, sched, p, v_cmd, w_cmd, applied)
         if progress is not None and k % every == 0:
             progress(k / n)
@@ -427,16 +419,9 @@ def _brake(plant: Any, cfg: SimConfig, torque: bool, t: float = 0.0) -> float:
     T = cfg.controller.T
     if not torque:
         plant.set_velocity(0.0, 0.0)
-        applied = 0.0
-        servo = cfg.servo
-        n_servo = max(1, int(round(T / servo.servo_dt_s)))
-        for _ in range(n_servo):
-            plant.advance(T / n_servo)
-            a = plant.applied_torques
-            applied = max(applied, abs(a[0]), abs(a[1]))
-        return applied
+        return _servo_sample(plant, T)
     x = plant.state
-    v = x[3] * math.cos(x[2]) + x[4] * math.sin(x[2])
+    v = longitudinal_speed(x)
     lim = cfg.limits
     dv = -math.copysign(min(abs(v), lim.max_accel_m_s2 * T), v)
     dw = -math.copysign(min(abs(x[5]), lim.max_turn_accel_rad_s2 * T), x[5])
@@ -447,6 +432,17 @@ def _brake(plant: Any, cfg: SimConfig, torque: bool, t: float = 0.0) -> float:
     tr, tl = 0.5 * (u_P + u_A), 0.5 * (u_P - u_A)
     plant.step(tr, tl, T)
     return max(abs(tr), abs(tl))
+
+
+def _servo_sample(plant: ServoPlant, T: float) -> float:
+    """Advance the ARCOS plant one controller sample in servo-sized pieces; the peak applied wheel torque."""
+    n_servo = max(1, int(round(T / plant.config.servo_dt_s)))
+    applied = 0.0
+    for _ in range(n_servo):
+        plant.advance(T / n_servo)
+        a = plant.applied_torques
+        applied = max(applied, abs(a[0]), abs(a[1]))
+    return applied
 
 
 def _record(
