@@ -13,85 +13,32 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
+from support import wait_for
+from support.zenoh_service import client_argv, first_zero_after, zenoh_service
 
 from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.router import free_port
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import attach_zenoh
 
 S = ServiceState
 LEASE_S = 1.0
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
 
 
-async def wait_for(pred, timeout: float = 5.0, step: float = 0.005) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > end:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(step)
-
-
 @pytest.fixture
 async def service():
-    name = f"dm{free_port()}"
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=5)))
-    fr.register(name, server)
-    config = load_config(port=f"fake://{name}", robot_id=name, loop={"period_s": 0.1}, timeouts={"lease_s": LEASE_S})
-    svc = RobotService(config, notifier=SdNotifier({}))
-    task = asyncio.create_task(svc.run())
-    await wait_for(lambda: svc.state is S.IDLE, timeout=8)
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    bridge = attach_zenoh(svc, zc.service_config([ep]), name)
-    yield svc, server.robot, ep, name
-    await bridge.aclose()
-    svc.request_shutdown()
-    await asyncio.wait_for(task, timeout=5)
-    fr.unregister(name)
-    await server.aclose()
-
-
-def first_zero_after(robot: fr.FakeRobot, t: float) -> float | None:
-    """Time of the first VEL 0 the fake robot received after t (robot clock = time.monotonic)."""
-    for ts, c in list(robot.received_commands):
-        if ts >= t and c.cmd == Cmd.VEL and c.int_arg == 0:
-            return ts
-    return None
+    async with zenoh_service("dm", lease_s=LEASE_S) as z:
+        yield z.svc, z.robot, z.ep, z.name
 
 
 async def start_client(ep: str, robot_id: str, owner: str) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "p3dx_rt.services.cli",
-            "client",
-            "--robot",
-            robot_id,
-            "--connect",
-            ep,
-            "--owner",
-            owner,
-            "circle",
-            "--radius",
-            "1.0",
-            "--omega",
-            "0.25",
-            "--quiet",
-        ],
+    return subprocess.Popen(
+        client_argv(ep, robot_id, "--owner", owner, "circle", "--radius", "1.0", "--omega", "0.25", "--quiet"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
-    return proc
 
 
 @pytest.mark.parametrize("sig,limit", [(signal.SIGKILL, 0.5), (signal.SIGSTOP, LEASE_S + 0.1)])
@@ -131,23 +78,7 @@ async def test_killed_or_frozen_client_stops_the_robot(service, sig, limit):
 async def test_client_exit_after_duration_stops_and_releases(service):
     svc, robot, ep, name = service
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "p3dx_rt.services.cli",
-            "client",
-            "--robot",
-            name,
-            "--connect",
-            ep,
-            "line",
-            "--speed",
-            "0.2",
-            "--length",
-            "5",
-            "--duration",
-            "1.5",
-        ],
+        client_argv(ep, name, "line", "--speed", "0.2", "--length", "5", "--duration", "1.5"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -17,54 +17,25 @@ import time
 
 import pytest
 import zenoh
+from support import free_port, wait_for
+from support.zenoh_service import CLI, client_argv, first_zero_after, remotes, zenoh_service
 
-from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.remote import RemoteRobot
 from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.router import RouterProcess, free_port
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import attach_zenoh
+from p3dx_rt.services.router import RouterProcess
 
 S = ServiceState
-CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 LEASE_S = 0.6
 pytestmark = pytest.mark.timeout(90)
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 0.5, "radius": 0.5, "omega": 0.3, "phase": -1.5707963}
 
 
-async def wait_for(pred, timeout: float = 5.0, step: float = 0.005) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > end:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(step)
-
-
 @pytest.fixture
 async def svc_ep():
-    name = f"zs{free_port()}"
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=5)))
-    fr.register(name, server)
-    config = load_config(port=f"fake://{name}", robot_id=name, loop={"period_s": 0.1}, timeouts={"lease_s": LEASE_S})
-    svc = RobotService(config, notifier=SdNotifier({}))
-    task = asyncio.create_task(svc.run())
-    await wait_for(lambda: svc.state is S.IDLE, timeout=8)
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    bridge = attach_zenoh(svc, zc.service_config([ep]), name)
-    yield svc, server.robot, ep, name, bridge
-    await bridge.aclose()
-    svc.request_shutdown()
-    await asyncio.wait_for(task, timeout=5)
-    fr.unregister(name)
-    await server.aclose()
-
-
-def remote(ep: str, name: str, owner: str) -> RemoteRobot:
-    return RemoteRobot(zenoh.open(zc.client_config([ep])), name, owner=owner, owns_session=True)
+    async with zenoh_service("zs", lease_s=LEASE_S) as z:
+        yield z.svc, z.robot, z.ep, z.name, z.bridge
 
 
 async def started(svc: RobotService, r: RemoteRobot, spec: dict = CIRCLE) -> None:
@@ -75,19 +46,11 @@ async def started(svc: RobotService, r: RemoteRobot, spec: dict = CIRCLE) -> Non
     assert r.lease and len(r.lease) == 32 and svc.state is S.RUNNING
 
 
-def zero_after(robot: fr.FakeRobot, t: float) -> float | None:
-    for ts, c in list(robot.received_commands):
-        if ts >= t and c.cmd == Cmd.VEL and c.int_arg == 0:
-            return ts
-    return None
-
-
 async def test_a_spoofing_session_cannot_keep_a_frozen_owner_alive(svc_ep):
     """Case 1: the spoofer holds the owner's token name and heartbeats naming the owner (with
     guessed leases, by query and by put); the real owner goes silent: the lease still expires."""
     svc, robot, ep, name, _ = svc_ep
-    owner, spoof = remote(ep, name, "alice"), remote(ep, name, "alice")
-    try:
+    with remotes(ep, name, "alice", "alice") as (owner, spoof):
         await started(svc, owner)
         # the spoofer copies every token it can see (the owner's exact key included)
         keys = [
@@ -114,41 +77,33 @@ async def test_a_spoofing_session_cannot_keep_a_frozen_owner_alive(svc_ep):
             await asyncio.sleep(0.15)
         assert svc.state is S.RUNNING
         t_freeze = time.monotonic()  # the owner freezes (no more heartbeats; its token stays)
-        await wait_for(lambda: zero_after(robot, t_freeze) is not None, timeout=LEASE_S + 1.0)
-        dt = zero_after(robot, t_freeze) - t_freeze
+        await wait_for(lambda: first_zero_after(robot, t_freeze) is not None, timeout=LEASE_S + 1.0)
+        dt = first_zero_after(robot, t_freeze) - t_freeze
         halt.set()
         th.join(2)
         assert dt <= LEASE_S + 0.3, dt
         assert "lease" in (svc.safety.stop_latch or ""), svc.safety.stop_latch
         for t in toks:
             t.undeclare()
-    finally:
-        owner.close()
-        spoof.close()
 
 
 async def test_the_owners_token_loss_stops_even_while_a_spoofer_holds_the_bare_name(svc_ep):
     svc, robot, ep, name, _ = svc_ep
-    owner, spoof = remote(ep, name, "bob"), remote(ep, name, "bob")
-    try:
+    with remotes(ep, name, "bob", "bob") as (owner, spoof):
         await started(svc, owner)
         tok = spoof.session.liveliness().declare_token(f"p3dx/{name}/clients/bob")
         await asyncio.sleep(0.2)
         t0 = time.monotonic()
         await asyncio.to_thread(owner.withdraw_token)
-        await wait_for(lambda: zero_after(robot, t0) is not None, timeout=1.0)
-        assert zero_after(robot, t0) - t0 < 0.3
+        await wait_for(lambda: first_zero_after(robot, t0) is not None, timeout=1.0)
+        assert first_zero_after(robot, t0) - t0 < 0.3
         assert "owner" in (svc.safety.stop_latch or "")
         tok.undeclare()
-    finally:
-        owner.close()
-        spoof.close()
 
 
 async def test_a_second_claim_on_a_live_owner_name_is_refused_and_names_it(svc_ep):
     svc, robot, ep, name, bridge = svc_ep
-    first, second = remote(ep, name, "carol"), remote(ep, name, "carol")
-    try:
+    with remotes(ep, name, "carol", "carol") as (first, second):
         first.declare_token()
         second.declare_token()
         await asyncio.sleep(0.3)
@@ -160,8 +115,7 @@ async def test_a_second_claim_on_a_live_owner_name_is_refused_and_names_it(svc_e
         await asyncio.sleep(0.3)
         await started(svc, first)
         # while carol drives, teleop from anyone without her lease is refused and names her
-        other = remote(ep, name, "dave")
-        try:
+        with remotes(ep, name, "dave") as (other,):
             other.declare_token()
             await asyncio.sleep(0.2)
             rep = await asyncio.to_thread(other.teleop, 0.5, 0.0)
@@ -169,23 +123,15 @@ async def test_a_second_claim_on_a_live_owner_name_is_refused_and_names_it(svc_e
             st = await asyncio.to_thread(other.status)
             assert st["service"]["owner"]["name"] == "carol"
             assert first.lease not in json.dumps(st)
-        finally:
-            other.close()
-    finally:
-        first.close()
-        second.close()
 
 
 async def test_a_lease_sent_in_a_put_is_revoked(svc_ep):
     svc, robot, ep, name, bridge = svc_ep
-    r = remote(ep, name, "erin")
-    try:
+    with remotes(ep, name, "erin") as (r,):
         await started(svc, r)
         r.session.put(r.keys.cmd("heartbeat"), json.dumps({"schema_version": 1, "owner": "erin", "lease": r.lease}))
         await wait_for(lambda: svc.state is not S.RUNNING, timeout=1.0)
         assert bridge.counters["leases_exposed"] == 1
-    finally:
-        r.close()
 
 
 async def test_floods_of_large_valid_commands_stay_bounded_and_estop_gets_through(svc_ep):
@@ -267,7 +213,7 @@ def test_two_services_with_one_robot_id_the_second_exits_naming_the_first(tmp_pa
             assert "already served" in second.stderr and f"pid {first.pid}" in second.stderr, second.stderr
             assert first.poll() is None  # the first keeps running
             out = subprocess.run(
-                [*CLI, "client", "--connect", router.endpoint, "fleet"], capture_output=True, text=True, timeout=30
+                client_argv(router.endpoint, None, "fleet"), capture_output=True, text=True, timeout=30
             )
             assert out.returncode == 0 and "twin" in out.stdout and "CONFLICT" not in out.stdout, out
         finally:
@@ -321,7 +267,7 @@ async def test_client_sees_its_service_killed_and_exits_3_within_2_s(tmp_path):
         end = time.monotonic() + 20
         while True:
             st = subprocess.run(
-                [*CLI, "client", "--robot", "victim", "--connect", ep, "--timeout", "0.5", "status"],
+                client_argv(ep, "victim", "--timeout", "0.5", "status"),
                 capture_output=True,
                 text=True,
                 timeout=30,
@@ -331,7 +277,7 @@ async def test_client_sees_its_service_killed_and_exits_3_within_2_s(tmp_path):
             assert time.monotonic() < end, st.stderr
             await asyncio.sleep(0.3)
         cli = subprocess.Popen(
-            [*CLI, "client", "--robot", "victim", "--connect", ep, "circle", "--radius", "0.5", "--quiet"],
+            client_argv(ep, "victim", "circle", "--radius", "0.5", "--quiet"),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
