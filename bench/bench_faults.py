@@ -28,7 +28,7 @@ import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path
@@ -46,6 +46,7 @@ from p3dx_rt.drivers.fault_proxy import FaultLink, FaultSpec, PtyFaultProxy  # n
 from p3dx_rt.drivers.proxy import register_link, unregister_link  # noqa: E402
 from p3dx_rt.drivers.transports import proxy_factory  # noqa: E402
 from p3dx_rt.safety import ServiceState  # noqa: E402
+from p3dx_rt.services.router import free_port  # noqa: E402
 
 S = ServiceState
 MOTION_CMDS = (Cmd.VEL, Cmd.RVEL, Cmd.VEL2)
@@ -974,6 +975,31 @@ async def _read_until(proc: asyncio.subprocess.Process, word: str, timeout: floa
     return False
 
 
+@contextlib.asynccontextmanager
+async def _running_child(
+    row: Row, i: int, seed: int
+) -> AsyncIterator[tuple[FakeRobot, asyncio.subprocess.Process] | None]:
+    """A fake robot on a pty and a service child (driving a circle) on it, killed on the way out;
+    None, with a crash counted on `row`, if run `i`'s child never reaches RUNNING."""
+    robot = FakeRobot(FakeRobotConfig(seed=seed))
+    async with FakeRobotServer(robot) as server:
+        path = await server.serve_pty()
+        proc = await _start_child(f"serial://{path}")
+        try:
+            if await _read_until(proc, "RUNNING", 20):
+                yield robot, proc
+            else:
+                row.crashes += 1
+                row.notes.append(
+                    f"run {i}: child never reached RUNNING: {(await proc.stderr.read())[-500:]!r}"
+                    if proc.stderr
+                    else ""
+                )
+                yield None
+        finally:
+            await _kill(proc)
+
+
 async def _kill(proc: asyncio.subprocess.Process) -> None:
     if proc.returncode is None:
         with contextlib.suppress(ProcessLookupError):
@@ -985,39 +1011,28 @@ async def row_service_sigkill(runs: int = 10, *, seed: int = 6) -> Row:
     """SIGKILL the service while the robot tracks: the fake's ARCOS watchdog halts it at 2 s."""
     row = Row("service SIGKILL (ARCOS watchdog)", goal_detect_s=2.15, goal_recover_s=None)
     for i in range(runs):
-        robot = FakeRobot(FakeRobotConfig(seed=seed + i))
-        async with FakeRobotServer(robot) as server:
-            path = await server.serve_pty()
-            proc = await _start_child(f"serial://{path}")
-            try:
-                if not await _read_until(proc, "RUNNING", 20):
-                    row.crashes += 1
-                    row.notes.append(
-                        f"run {i}: child never reached RUNNING: {(await proc.stderr.read())[-500:]!r}"
-                        if proc.stderr
-                        else ""
-                    )
-                    continue
-                ok = await wait_until(lambda robot=robot: abs(robot.speeds[0]) > 0.1, 5)
-                await asyncio.sleep(0.5)
-                row.runs += 1
-                t_kill = time.monotonic()
-                proc.send_signal(signal.SIGKILL)
-                await proc.wait()
-                last_rx = max(t for t, _ in robot.received_commands)
-                moving_at_kill = abs(robot.speeds[0]) > 0.1
-                t_halt = await wait_until(lambda robot=robot: robot.watchdog_trips > 0, 4.0)
-                t_still = await wait_until(lambda robot=robot: robot.standing_still, 6.0)
-                row.check("robot was moving when killed", bool(ok) and moving_at_kill)
-                row.check("watchdog fired", t_halt is not None)
-                if t_halt is not None:
-                    row.detect.append(t_halt - last_rx)
-                row.check("robot stands still afterwards", t_still is not None)
-                if t_still is not None:
-                    row.recover.append(t_still - t_kill)
-                row.extra.setdefault("kill_to_halt_s", []).append(None if t_halt is None else round(t_halt - t_kill, 3))
-            finally:
-                await _kill(proc)
+        async with _running_child(row, i, seed + i) as child:
+            if child is None:
+                continue
+            robot, proc = child
+            ok = await wait_until(lambda robot=robot: abs(robot.speeds[0]) > 0.1, 5)
+            await asyncio.sleep(0.5)
+            row.runs += 1
+            t_kill = time.monotonic()
+            proc.send_signal(signal.SIGKILL)
+            await proc.wait()
+            last_rx = max(t for t, _ in robot.received_commands)
+            moving_at_kill = abs(robot.speeds[0]) > 0.1
+            t_halt = await wait_until(lambda robot=robot: robot.watchdog_trips > 0, 4.0)
+            t_still = await wait_until(lambda robot=robot: robot.standing_still, 6.0)
+            row.check("robot was moving when killed", bool(ok) and moving_at_kill)
+            row.check("watchdog fired", t_halt is not None)
+            if t_halt is not None:
+                row.detect.append(t_halt - last_rx)
+            row.check("robot stands still afterwards", t_still is not None)
+            if t_still is not None:
+                row.recover.append(t_still - t_kill)
+            row.extra.setdefault("kill_to_halt_s", []).append(None if t_halt is None else round(t_halt - t_kill, 3))
     row.notes.append(
         "detect_s = watchdog trip - last byte the robot received (goal 2 s + one 10 ms control step "
         "+ 0.14 s margin for the fake's timer); recover_s = kill -> robot standing still"
@@ -1029,49 +1044,37 @@ async def row_service_sigterm(runs: int = 10, *, seed: int = 7) -> Row:
     """SIGTERM while tracking: VEL 0, RVEL 0, ENABLE 0, CLOSE on the wire, exit 0 within 1 s."""
     row = Row("service SIGTERM (orderly stop)", goal_detect_s=None, goal_recover_s=1.0)
     for i in range(runs):
-        robot = FakeRobot(FakeRobotConfig(seed=seed + i))
-        async with FakeRobotServer(robot) as server:
-            path = await server.serve_pty()
-            proc = await _start_child(f"serial://{path}")
-            try:
-                if not await _read_until(proc, "RUNNING", 20):
-                    row.crashes += 1
-                    continue
-                await wait_until(lambda robot=robot: abs(robot.speeds[0]) > 0.1, 5)
-                await asyncio.sleep(0.3)
-                row.runs += 1
-                n0 = len(robot.received_commands)
-                t0 = time.monotonic()
-                proc.send_signal(signal.SIGTERM)
-                rc = await asyncio.wait_for(proc.wait(), timeout=5)
-                elapsed = time.monotonic() - t0
-                row.recover.append(elapsed)
-                await asyncio.sleep(0.05)
-                after = [
-                    (c.cmd, c.int_arg)
-                    for _, c in list(robot.received_commands)[n0:]
-                    if c.cmd in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE, Cmd.CLOSE, Cmd.VEL2)
-                ]
-                want = [(Cmd.VEL, 0), (Cmd.RVEL, 0), (Cmd.ENABLE, 0), (Cmd.CLOSE,)]
-                got = [a[: len(w)] for a, w in zip(after[-4:], want, strict=False)]
-                row.check("exit status 0", rc == 0)
-                row.check("VEL 0, RVEL 0, ENABLE 0, CLOSE are the last motion commands", got == want)
-                row.check("robot session closed", not robot.streaming and not robot.motors_enabled)
-                if got != want:
-                    row.notes.append(f"run {i}: tail {after[-6:]}")
-            finally:
-                await _kill(proc)
+        async with _running_child(row, i, seed + i) as child:
+            if child is None:
+                continue
+            robot, proc = child
+            await wait_until(lambda robot=robot: abs(robot.speeds[0]) > 0.1, 5)
+            await asyncio.sleep(0.3)
+            row.runs += 1
+            n0 = len(robot.received_commands)
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            rc = await asyncio.wait_for(proc.wait(), timeout=5)
+            elapsed = time.monotonic() - t0
+            row.recover.append(elapsed)
+            await asyncio.sleep(0.05)
+            after = [
+                (c.cmd, c.int_arg)
+                for _, c in list(robot.received_commands)[n0:]
+                if c.cmd in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE, Cmd.CLOSE, Cmd.VEL2)
+            ]
+            want = [(Cmd.VEL, 0), (Cmd.RVEL, 0), (Cmd.ENABLE, 0), (Cmd.CLOSE,)]
+            got = [a[: len(w)] for a, w in zip(after[-4:], want, strict=False)]
+            row.check("exit status 0", rc == 0)
+            row.check("VEL 0, RVEL 0, ENABLE 0, CLOSE are the last motion commands", got == want)
+            row.check("robot session closed", not robot.streaming and not robot.motors_enabled)
+            if got != want:
+                row.notes.append(f"run {i}: tail {after[-6:]}")
     return row
 
 
 # ---------------------------------------------------------------------------------------------
 # the commanding client dies: dead-man through the real Zenoh bridge and the real client CLI
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class ZenohFront:

@@ -26,13 +26,10 @@ import bisect
 import json
 import math
 import os
-import select
 import signal
-import socket
 import subprocess
 import sys
 import time
-import tty
 from pathlib import Path
 from typing import Any
 
@@ -41,192 +38,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.common import figure, pct, write_results  # noqa: E402
+from bench.procs import proc_cpu_s, proc_rss_mb, start_robot, stop, thread_cpu_s  # noqa: E402
+from bench.relay import floor_main, relay_main  # noqa: E402
+from p3dx_rt.services.router import free_port  # noqa: E402
 
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25, "phase": -math.pi / 2}
 SIP_CYCLE = 0.1
-SIP_TYPES = (0x32, 0x33)
-VEL_HDR = b"\xfa\xfb\x06\x0b"  # VEL with an int argument
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def proc_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def thread_cpu_s(pid: int) -> dict[str, float]:
-    """CPU seconds per thread name (the loop is the process's main thread; Zenoh's threads are named)."""
-    out: dict[str, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            text = (task / "stat").read_text()
-        except OSError:
-            continue
-        name = text.split("(", 1)[1].rsplit(")", 1)[0]
-        name = "main (loop)" if task.name == str(pid) else name.rstrip("0123456789-_")
-        f = text.rsplit(")", 1)[1].split()
-        out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / tick
-    return out
-
-
-def proc_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return math.nan
-
-
-# ----------------------------------------------------------------------------------- relay (child)
-def _open_robot(where: str) -> int:
-    if where.startswith("tcp:"):
-        host, port = where[4:].rsplit(":", 1)
-        s = socket.create_connection((host, int(port)))
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return os.dup(s.detach())
-    fd = os.open(where, os.O_RDWR | os.O_NOCTTY)
-    tty.setraw(fd)
-    return fd
-
-
-def relay_main(robot: str, front: str) -> int:
-    """Forward bytes both ways; stamp SIPs toward the driver and VELs from it. Prints the driver's
-    address first (a pty path or tcp:host:port), the stamps as JSON at SIGTERM."""
-    rfd = _open_robot(robot)
-    lsock = None
-    if front == "pty":
-        dfd, slave = os.openpty()
-        tty.setraw(dfd)
-        tty.setraw(slave)
-        print(os.ttyname(slave), flush=True)
-    else:
-        lsock = socket.socket()
-        lsock.bind(("127.0.0.1", 0))
-        lsock.listen(1)
-        print(f"tcp:127.0.0.1:{lsock.getsockname()[1]}", flush=True)
-        conn, _ = lsock.accept()
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        dfd = os.dup(conn.detach())
-    sips: list[float] = []
-    vels: list[float] = []
-    stop = False
-
-    def on_term(*_: Any) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, on_term)
-    tail = b""
-    while not stop:
-        try:
-            r, _, _ = select.select([rfd, dfd], [], [], 0.2)
-        except InterruptedError:
-            continue
-        for fd in r:
-            try:
-                data = os.read(fd, 4096)
-            except OSError:
-                data = b""
-            if not data:
-                if fd == dfd and lsock is not None:
-                    stop = True  # the driver hung up
-                continue
-            if fd == rfd:
-                try:
-                    os.write(dfd, data)
-                except OSError:
-                    continue
-                now = time.monotonic()
-                buf = tail + data
-                i = buf.find(b"\xfa\xfb")
-                while 0 <= i and i + 3 < len(buf):
-                    if buf[i + 3] in SIP_TYPES:
-                        sips.append(now)
-                    i = buf.find(b"\xfa\xfb", i + 2)
-                tail = buf[-3:]
-            else:
-                now = time.monotonic()
-                os.write(rfd, data)
-                if VEL_HDR in data:
-                    vels.append(now)
-    print("RELAY " + json.dumps({"sips": sips, "vels": vels}), flush=True)
-    return 0
-
-
-# ----------------------------------------------------------------------------------- floor (child)
-def _frames(buf: bytearray) -> list[int]:
-    """Pop complete ARCOS frames off `buf`; return their packet types."""
-    types = []
-    while True:
-        i = buf.find(b"\xfa\xfb")
-        if i < 0:
-            del buf[:-1]
-            return types
-        if i:
-            del buf[:i]
-        if len(buf) < 3:
-            return types
-        n = buf[2]
-        if len(buf) < 3 + n:
-            return types
-        if n >= 1:
-            types.append(buf[3])
-        del buf[: 3 + n]
-
-
-def floor_main(addr: str, every: int, duration: float) -> int:
-    """The floor: blocking reads, handshake, one VEL + RVEL write per answered SIP."""
-    from p3dx_rt.arcos import commands as C
-
-    if addr.startswith("tcp:"):
-        host, port = addr[4:].rsplit(":", 1)
-        s = socket.create_connection((host, int(port)))
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        fd = os.dup(s.detach())
-    else:
-        fd = os.open(addr, os.O_RDWR | os.O_NOCTTY)
-        tty.setraw(fd)
-    buf = bytearray()
-
-    def expect(want: int, timeout: float = 2.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            r, _, _ = select.select([fd], [], [], 0.1)
-            if r:
-                buf.extend(os.read(fd, 4096))
-                if want in _frames(buf):
-                    return True
-        return False
-
-    for n in range(3):
-        os.write(fd, C.sync(n))
-        if not expect(n):
-            print(f"floor: no SYNC{n} reply", file=sys.stderr)
-            return 1
-    os.write(fd, C.open_())
-    os.write(fd, C.enable(1))
-    print("RUNNING", flush=True)
-    end = time.monotonic() + duration
-    k = 0
-    cmd = C.vel(300) + C.rvel(17)
-    while time.monotonic() < end:
-        data = os.read(fd, 4096)
-        if not data:
-            break
-        buf.extend(data)
-        for t in _frames(buf):
-            if t in SIP_TYPES:
-                if k % every == 0:
-                    os.write(fd, cmd)
-                k += 1
-    os.write(fd, C.vel(0) + C.rvel(0))
-    os.write(fd, C.close())
-    return 0
 
 
 # --------------------------------------------------------------------------------- service (child)
@@ -268,27 +85,6 @@ def service_main(port: str, period: float, duration: float, ep: str) -> int:
 
 
 # ----------------------------------------------------------------------------------------- parent
-def start_robot(link: str) -> tuple[subprocess.Popen[bytes], str]:
-    args = [sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--seed", "1"]
-    args += ["--pty"] if link == "pty" else ["--listen", "tcp://127.0.0.1:0"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    assert proc.stdout is not None
-    line = proc.stdout.readline().decode().strip()
-    if link == "pty":
-        return proc, line
-    return proc, "tcp:" + line.split("://", 1)[1]
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 class Subscriber:
     """One Zenoh subscriber to the service's telemetry (the 'telemetry on, one subscriber' case)."""
 

@@ -34,6 +34,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.common import figure, pct, write_results  # noqa: E402
+from bench.procs import proc_cpu_s, proc_rss_mb, set_fifo, set_fifo_possible, start_robot, stop  # noqa: E402
+from bench.relay import relay_main  # noqa: E402
 
 PERIOD = 0.1
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25, "phase": -math.pi / 2}
@@ -90,34 +92,8 @@ def start_hogs(n: int) -> list[subprocess.Popen[bytes]]:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
-def stop_procs(procs: list[subprocess.Popen[bytes]]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=3)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait()
-
-
-def start_fake_robot_pty() -> tuple[subprocess.Popen[bytes], str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--pty", "--seed", "1"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-    )
-    assert proc.stdout is not None
-    path = proc.stdout.readline().decode().strip()
-    if not path.startswith("/dev/"):
-        stop_procs([proc])
-        raise RuntimeError(f"fake robot did not print a pty path: {path!r}")
-    return proc, path
-
-
 def lateness_comparison(block_s: float, blocks: int, hogs: int) -> dict[str, Any]:
-    robot, path = start_fake_robot_pty()
+    robot, path = start_robot("pty")
     hog_procs = start_hogs(hogs) if hogs else []
     bare: list[float] = []
     svc: list[float] = []
@@ -130,8 +106,8 @@ def lateness_comparison(block_s: float, blocks: int, hogs: int) -> dict[str, Any
             svc += res["lateness"]
             misses += res["misses"]
     finally:
-        stop_procs(hog_procs)
-        stop_procs([robot])
+        stop(*hog_procs, timeout=3)
+        stop(robot, timeout=3)
     return {"bare": summary_ms(bare), "service": summary_ms(svc), "misses": misses}
 
 
@@ -199,101 +175,13 @@ def child_main(
     return 0
 
 
-def proc_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    ticks = os.sysconf("SC_CLK_TCK")
-    return (int(fields[11]) + int(fields[12])) / ticks
-
-
-def proc_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return math.nan
-
-
-def set_fifo(priority: int = 20) -> bool:
-    """SCHED_FIFO for this process (what the unit's optional CPUSchedulingPolicy=fifo gives)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-def set_fifo_possible() -> bool:
-    """Whether this machine lets us use SCHED_FIFO (tried in a throw-away child)."""
-    r = subprocess.run(
-        [sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
-        capture_output=True,
-    )
-    return r.returncode == 0
-
-
-def relay_main(robot_tty: str, rt: bool = False) -> int:
-    """A byte relay between the fake robot's pty and a new pty for the service, in its own process.
-
-    It does nothing but forward and timestamp, so the stamps are taken right at the service's
-    pty: SIP bytes in (written toward the service) and VEL bytes out (read from the service).
-    """
-    import select
-
-    from p3dx_rt.drivers import ptyio
-
-    if rt:
-        set_fifo(30)  # the measuring instrument outranks what it measures
-    ser = ptyio.open_tty_raw(robot_tty)
-    pair = ptyio.open_pty(blocking=True)
-    master = pair.master
-    print(pair.path, flush=True)
-    sips: list[float] = []
-    vels: list[float] = []
-    stop = False
-
-    def on_term(*_: Any) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, on_term)
-    while not stop:
-        try:
-            r, _, _ = select.select([ser, master], [], [], 0.2)
-        except InterruptedError:
-            continue
-        for fd in r:
-            try:
-                data = os.read(fd, 4096)
-            except OSError:
-                continue
-            if fd == ser:
-                try:
-                    os.write(master, data)
-                except OSError:
-                    continue
-                now = time.monotonic()
-                i = data.find(b"\xfa\xfb")
-                while i >= 0:
-                    if i + 3 < len(data) and data[i + 3] in (0x32, 0x33):
-                        sips.append(now)
-                    i = data.find(b"\xfa\xfb", i + 2)
-            else:
-                now = time.monotonic()
-                os.write(ser, data)
-                i = data.find(b"\xfa\xfb\x06\x0b")
-                while i >= 0:
-                    vels.append(now)
-                    i = data.find(b"\xfa\xfb\x06\x0b", i + 4)
-    print("RELAY " + json.dumps({"sips": sips, "vels": vels}), flush=True)
-    return 0
-
-
 async def latency_run(
     phase_lock: bool, duration: float, thread: bool = True, rt: bool = False, inline: bool = True
 ) -> dict[str, Any]:
     """Fake robot -> relay (stamps) -> service child; match each VEL to the SIP just before it."""
     import bisect
 
-    robot, robot_tty = start_fake_robot_pty()
+    robot, robot_tty = start_robot("pty")
     relay = subprocess.Popen(
         [sys.executable, str(Path(__file__).resolve()), "--relay", robot_tty, "--rt", "1" if rt else "0"],
         stdout=subprocess.PIPE,
@@ -335,7 +223,7 @@ async def latency_run(
     finally:
         os.kill(relay.pid, signal.SIGTERM)
         rout, _ = relay.communicate(timeout=10)
-        stop_procs([robot])
+        stop(robot, timeout=3)
     stamps = json.loads(rout.split(b"RELAY ", 1)[1])
     result = json.loads(out.split(b"RESULT ", 1)[1])
     sips = stamps["sips"]
@@ -368,7 +256,7 @@ def main() -> int:
     ap.add_argument("--inline", default="1", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.relay:
-        return relay_main(args.relay, args.rt == "1")
+        return relay_main(args.relay, "pty", args.rt == "1")
     if args.child:
         return child_main(
             args.child, args.phase_lock == "1", args.duration, args.thread == "1", args.rt == "1", args.inline == "1"

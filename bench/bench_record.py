@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -28,15 +27,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.common import figure, write_results  # noqa: E402
+from bench.procs import proc_cpu_s  # noqa: E402
 from p3dx_rt import schemas as S  # noqa: E402
 
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def telemetry(k: int) -> bytes:
@@ -132,9 +126,9 @@ def bench_recorder(period_s: float, seconds: float, tmp: Path) -> dict[str, floa
     try:
         proc.stdout.readline()
         time.sleep(2.0)  # imports and session set-up are not the steady state
-        c0, s0, sz0, t0 = cpu_s(proc.pid), robot.sent, path.stat().st_size, time.monotonic()
+        c0, s0, sz0, t0 = proc_cpu_s(proc.pid), robot.sent, path.stat().st_size, time.monotonic()
         time.sleep(seconds)
-        c1, s1, sz1, t1 = cpu_s(proc.pid), robot.sent, path.stat().st_size, time.monotonic()
+        c1, s1, sz1, t1 = proc_cpu_s(proc.pid), robot.sent, path.stat().st_size, time.monotonic()
         proc.terminate()
         proc.communicate(timeout=10)
     finally:
@@ -256,9 +250,9 @@ def bench_view(period_s: float, seconds: float) -> dict[str, float]:
 
         def measure() -> None:
             time.sleep(2.0)
-            c0, t0 = cpu_s(proc.pid), time.monotonic()
+            c0, t0 = proc_cpu_s(proc.pid), time.monotonic()
             time.sleep(seconds)
-            result["cpu_pct"] = 100 * (cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
+            result["cpu_pct"] = 100 * (proc_cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
 
         th = threading.Thread(target=measure)
         th.start()

@@ -18,9 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
-import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,8 +30,9 @@ if str(ROOT) not in sys.path:
 
 import zenoh  # noqa: E402
 
-from bench.bench_zenoh import first_after, wait_for  # noqa: E402
 from bench.common import figure, pct, write_results  # noqa: E402
+from bench.procs import proc_cpu_s, stop  # noqa: E402
+from bench.rig import latency_after, ms, peer_json5, pty_robot, start_service, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.config import load_config  # noqa: E402
 from p3dx_rt.drivers import fake_robot as fr  # noqa: E402
@@ -44,7 +42,6 @@ from p3dx_rt.services.ros2.messages import Builder  # noqa: E402
 from p3dx_rt.services.ros2.topics import resolve  # noqa: E402
 from p3dx_rt.services.router import free_port  # noqa: E402
 
-CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 SIP = {
     "t": 0.0,
     "seq": 1,
@@ -61,57 +58,12 @@ SIP = {
 }
 
 
-def ms(x: float) -> float:
-    return round(x * 1000.0, 3)
-
-
-def peer_json5(path: Path, endpoint: str) -> Path:
-    path.write_text(
-        json.dumps(
-            {
-                "mode": "peer",
-                "listen": {"endpoints": [endpoint]},
-                "timestamping": {"enabled": True},
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            }
-        )
-    )
-    return path
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-async def service(tmp: Path, ros2: bool) -> tuple[subprocess.Popen, fr.FakeRobotServer, str]:
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=11)))
-    pty = await server.serve_pty()
+async def service(tmp: Path, ros2: bool) -> tuple[subprocess.Popen[bytes], fr.FakeRobotServer, str]:
+    server, pty = await pty_robot(seed=11)
     ep = f"tcp/127.0.0.1:{free_port()}"
-    toml = tmp / "svc.toml"
-    toml.write_text("[loop]\nperiod_s = 0.1\n")
-    args = [
-        *CLI,
-        "run",
-        "--port",
-        pty,
-        "--robot-id",
-        "bench",
-        "--config",
-        str(toml),
-        "--zenoh-config",
-        str(peer_json5(tmp / f"svc{int(ros2)}.json5", ep)),
-    ]
-    proc = subprocess.Popen(args + (["--ros2"] if ros2 else []), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return proc, server, ep
-
-
-def stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    zconf = peer_json5(tmp / f"svc{int(ros2)}.json5", ep, timestamping=True)
+    extra = ["--zenoh-config", str(zconf)] + (["--ros2"] if ros2 else [])
+    return start_service(pty, "bench", write_toml(tmp / "svc.toml", 0.1), *extra), server, ep
 
 
 class Ros:
@@ -166,12 +118,12 @@ async def bench_cmd_vel(n: int, tmp: Path, express: bool = True) -> list[float]:
             await asyncio.sleep(0.05)
             t_put = time.monotonic()
             ros.send(v)
-            if await wait_for(lambda t_put=t_put: first_after(robot, t_put, Cmd.VEL) is not None, 1.0):
-                out.append(first_after(robot, t_put, Cmd.VEL) - t_put)
+            if (dt := await latency_after(robot, t_put, Cmd.VEL, timeout=1.0)) is not None:
+                out.append(dt)
     finally:
         if ros is not None:
             ros.s.close()
-        stop(proc)
+        stop(proc, timeout=10)
         await server.aclose()
     return out
 
@@ -182,11 +134,11 @@ async def bench_cpu(seconds: float, tmp: Path) -> dict[str, float]:
         proc, server, ep = await service(tmp, ros2)
         try:
             await asyncio.sleep(4.0)  # connected, IDLE, SIPs flowing, imports done
-            c0, t0 = cpu_s(proc.pid), time.monotonic()
+            c0, t0 = proc_cpu_s(proc.pid), time.monotonic()
             await asyncio.sleep(seconds)
-            frac = (cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
+            frac = (proc_cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
         finally:
-            stop(proc)
+            stop(proc, timeout=10)
             await server.aclose()
         key = "with" if ros2 else "without"
         res[key] = min(res.get(key, 1.0), frac)  # min of two: the least disturbed run

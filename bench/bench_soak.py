@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-CLK_TCK = os.sysconf("SC_CLK_TCK")
+from bench.procs import proc_cpu_s  # noqa: E402
+
 #: the service process runs at the systemd unit's priority (deploy/p3dx-rt.service: Nice=-5); --nice 0 turns it off
 NICE = -5
 PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -97,10 +98,7 @@ def _proc_sample(pid: int) -> tuple[float, float]:
     """(RSS MB, CPU seconds) of a process."""
     with open(f"/proc/{pid}/statm") as f:
         rss_pages = int(f.read().split()[1])
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    cpu = (int(fields[11]) + int(fields[12])) / CLK_TCK
-    return rss_pages * PAGE / 1e6, cpu
+    return rss_pages * PAGE / 1e6, proc_cpu_s(pid)
 
 
 def _slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
@@ -117,8 +115,8 @@ def _slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
 async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict[str, Any]:
     import zenoh
 
-    from bench.bench_faults import free_port
     from p3dx_rt.services import zenoh_config as zc
+    from p3dx_rt.services.router import free_port
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

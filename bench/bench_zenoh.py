@@ -40,17 +40,14 @@ if str(ROOT) not in sys.path:
 import zenoh  # noqa: E402
 
 from bench.common import figure, pct, write_results  # noqa: E402
+from bench.procs import proc_rss_mb, stop  # noqa: E402
+from bench.rig import CLI, latency_after, ms, peer_json5, pty_robot, start_service, wait_for, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.drivers import fake_robot as fr  # noqa: E402
 from p3dx_rt.services import zenoh_config as zc  # noqa: E402
 from p3dx_rt.services.router import RouterProcess, free_port  # noqa: E402
 
-CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.2, "phase": -math.pi / 2}
-
-
-def ms(x: float) -> float:
-    return round(x * 1000.0, 3)
 
 
 def cmd(**kw: Any) -> bytes:
@@ -118,22 +115,6 @@ class Link:
         self.s.close()
 
 
-async def wait_for(pred, timeout: float, step: float = 0.0005) -> bool:
-    end = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > end:
-            return False
-        await asyncio.sleep(step)
-    return True
-
-
-def first_after(robot: fr.FakeRobot, t: float, code: int, arg: Any = None) -> float | None:
-    for ts, c in list(robot.received_commands):
-        if ts >= t and c.cmd == code and (arg is None or c.int_arg == arg):
-            return ts
-    return None
-
-
 async def until_state(link: Link, states: set[str], timeout: float = 8.0) -> str | None:
     end = time.monotonic() + timeout
     st = None
@@ -174,48 +155,15 @@ async def rearm(link: Link) -> bool:
     return False
 
 
-def write_toml(path: Path, period: float) -> Path:
-    path.write_text(f"[loop]\nperiod_s = {period}\n")
-    return path
-
-
-def peer_json5(path: Path, endpoint: str) -> Path:
-    path.write_text(
-        json.dumps(
-            {
-                "mode": "peer",
-                "listen": {"endpoints": [endpoint]},
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            }
-        )
-    )
-    return path
-
-
 # ---------------------------------------------------------------------------- (a) + setpoint
 
 
 async def bench_subprocess_service(n_estop: int, n_set: int, tmp: Path) -> dict[str, list[float]]:
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=11)))
-    pty = await server.serve_pty()
+    server, pty = await pty_robot(seed=11)
     robot = server.robot
     ep = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [
-            *CLI,
-            "run",
-            "--port",
-            pty,
-            "--robot-id",
-            "bench",
-            "--config",
-            str(write_toml(tmp / "svc.toml", 0.3)),
-            "--zenoh-config",
-            str(peer_json5(tmp / "svc.json5", ep)),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    toml = write_toml(tmp / "svc.toml", 0.3)
+    proc = start_service(pty, "bench", toml, "--zenoh-config", str(peer_json5(tmp / "svc.json5", ep)))
     out: dict[str, list[float]] = {"estop": [], "setpoint": []}
     link = None
     try:
@@ -226,8 +174,8 @@ async def bench_subprocess_service(n_estop: int, n_set: int, tmp: Path) -> dict[
             await asyncio.sleep(0.02 + 0.05 * (i % 5) / 5)
             t_put = time.monotonic()
             link.pub_estop.put(b"")
-            if await wait_for(lambda t_put=t_put: first_after(robot, t_put, Cmd.E_STOP) is not None, 2.0):
-                out["estop"].append(first_after(robot, t_put, Cmd.E_STOP) - t_put)
+            if (dt := await latency_after(robot, t_put, Cmd.E_STOP)) is not None:
+                out["estop"].append(dt)
         # setpoint latency: teleop stream, alternating 100 / 120 mm/s
         await rearm(link)
         ok, res = await link.aq("cmd/teleop", cmd(owner="bench", v_m_s=0.1, omega_rad_s=0.0))
@@ -237,17 +185,13 @@ async def bench_subprocess_service(n_estop: int, n_set: int, tmp: Path) -> dict[
             await asyncio.sleep(0.05)
             t_put = time.monotonic()
             await link.aq("cmd/teleop", cmd(owner="bench", v_m_s=v, omega_rad_s=0.0, seq=i + 1))
-            if await wait_for(lambda t_put=t_put: first_after(robot, t_put, Cmd.VEL) is not None, 1.0):
-                out["setpoint"].append(first_after(robot, t_put, Cmd.VEL) - t_put)
+            if (dt := await latency_after(robot, t_put, Cmd.VEL, timeout=1.0)) is not None:
+                out["setpoint"].append(dt)
         await link.aq("cmd/stop", cmd())
     finally:
         if link is not None:
             link.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc, timeout=10)
         await server.aclose()
     return out
 
@@ -307,8 +251,7 @@ async def bench_estop_mid_tick(n: int) -> dict[str, Any]:
     """E-stop put while the (slow) controller step is computing, service in its own process."""
     import socket as _s
 
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=12)))
-    pty = await server.serve_pty()
+    server, pty = await pty_robot(seed=12)
     robot = server.robot
     udp = _s.socket(_s.AF_INET, _s.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
@@ -366,19 +309,14 @@ async def bench_estop_mid_tick(n: int) -> dict[str, Any]:
             if "put" not in marks:
                 continue
             t_put = marks["put"]
-            if await wait_for(lambda t_put=t_put: first_after(robot, t_put, Cmd.E_STOP) is not None, 2.0):
-                t_rx = first_after(robot, t_put, Cmd.E_STOP)
-                lat.append(t_rx - t_put)
-                if marks.get("end", math.inf) >= t_rx:  # the step was still computing
+            if (dt := await latency_after(robot, t_put, Cmd.E_STOP)) is not None:
+                lat.append(dt)
+                if marks.get("end", math.inf) >= t_put + dt:  # the step was still computing
                     during += 1
     finally:
         if link is not None:
             link.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc, timeout=10)
         udp.close()
         await server.aclose()
     return {"lat": lat, "during": during}
@@ -426,8 +364,8 @@ async def bench_deadman(n: int, spoof: str | None = None) -> dict[str, list[floa
                 await asyncio.sleep(0.6)
                 t_sig = time.monotonic()
                 os.kill(proc.pid, sig)
-                if await wait_for(lambda t_sig=t_sig: first_after(robot, t_sig, Cmd.VEL, 0) is not None, 3.0):
-                    out[sig.name].append(first_after(robot, t_sig, Cmd.VEL, 0) - t_sig)
+                if (dt := await latency_after(robot, t_sig, Cmd.VEL, 0, timeout=3.0)) is not None:
+                    out[sig.name].append(dt)
             finally:
                 halt.set()
                 if spoofer is not None:
@@ -474,43 +412,20 @@ while True:
 """
 
 
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 async def bench_flood_estop(seconds: float, rate: float, tmp: Path) -> dict[str, Any]:
     """E-stop put -> E_STOP on the pty of a `p3dx-rt run` process while flooders (separate
     processes) send `rate`/s large valid trajectory commands (half puts, half queries)."""
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=17)))
-    pty = await server.serve_pty()
+    server, pty = await pty_robot(seed=17)
     robot = server.robot
     ep = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [
-            *CLI,
-            "run",
-            "--port",
-            pty,
-            "--robot-id",
-            "flood",
-            "--config",
-            str(write_toml(tmp / "flood.toml", 0.1)),
-            "--zenoh-listen",
-            ep,
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_service(pty, "flood", write_toml(tmp / "flood.toml", 0.1), "--zenoh-listen", ep)
     out: dict[str, Any] = {"lat": [], "lost": 0, "payload_bytes": None, "achieved_rate": []}
     floods: list[subprocess.Popen[str]] = []
     link = None
     try:
         link = await connect_idle(ep, "flood")
         await rearm(link)
-        rss0 = _rss_mb(proc.pid)
+        rss0 = proc_rss_mb(proc.pid)
         floods = [
             subprocess.Popen(
                 [sys.executable, "-c", FLOODER, ep, "flood", str(rate / 2), str(ROOT)],
@@ -531,11 +446,11 @@ async def bench_flood_estop(seconds: float, rate: float, tmp: Path) -> dict[str,
             await asyncio.sleep(0.05)
             t_put = time.monotonic()
             link.pub_estop.put(b"")
-            if await wait_for(lambda t_put=t_put: first_after(robot, t_put, Cmd.E_STOP) is not None, 2.0):
-                out["lat"].append(first_after(robot, t_put, Cmd.E_STOP) - t_put)
+            if (dt := await latency_after(robot, t_put, Cmd.E_STOP)) is not None:
+                out["lat"].append(dt)
             else:
                 out["lost"] += 1
-            rss_max = max(rss_max, _rss_mb(proc.pid))
+            rss_max = max(rss_max, proc_rss_mb(proc.pid))
         for f in floods:
             f.terminate()
         for f in floods:
@@ -543,7 +458,7 @@ async def bench_flood_estop(seconds: float, rate: float, tmp: Path) -> dict[str,
             rates = [float(x) for x in f.stdout.read().split()]
             out["achieved_rate"].append(rates[-1] if rates else None)
         await asyncio.sleep(1.0)
-        out["rss_start_mb"], out["rss_max_mb"], out["rss_end_mb"] = rss0, rss_max, _rss_mb(proc.pid)
+        out["rss_start_mb"], out["rss_max_mb"], out["rss_end_mb"] = rss0, rss_max, proc_rss_mb(proc.pid)
         ok, st = await link.aq("status")
         out["bridge"] = st.get("bridge") if ok else None
         out["service_alive"] = proc.poll() is None and ok
@@ -555,11 +470,7 @@ async def bench_flood_estop(seconds: float, rate: float, tmp: Path) -> dict[str,
             f.stdout and f.stdout.close()
         if link is not None:
             link.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc, timeout=10)
         await server.aclose()
     return out
 
@@ -689,14 +600,7 @@ def fleet_step(n: int, run_s: float, tmp: Path) -> dict[str, Any]:
             for t in tokens:
                 t.undeclare()
             s.close()
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            for p in procs:
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+            stop(*procs, timeout=15)
 
 
 # ---------------------------------------------------------------------------- main
