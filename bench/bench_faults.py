@@ -1392,26 +1392,13 @@ def main(argv: list[str] | None = None) -> int:
             ]
         figs = list(kept_figs)
         for r in rows:
-            if r.detect_s is not None:
-                figs.append(
-                    figure(
-                        f"{r.name}: worst detection",
-                        "faults",
-                        round(r.detect_s, 3),
-                        "s",
-                        None if r.goal_detect_s is None else f"<= {r.goal_detect_s:g}",
-                    )
-                )
-            if r.recover_s is not None:
-                figs.append(
-                    figure(
-                        f"{r.name}: worst recovery",
-                        "faults",
-                        round(r.recover_s, 3),
-                        "s",
-                        None if r.goal_recover_s is None else f"<= {r.goal_recover_s:g}",
-                    )
-                )
+            for what, worst, goal in (
+                ("detection", r.detect_s, r.goal_detect_s),
+                ("recovery", r.recover_s, r.goal_recover_s),
+            ):
+                if worst is not None:
+                    g = None if goal is None else f"<= {goal:g}"
+                    figs.append(figure(f"{r.name}: worst {what}", "faults", round(worst, 3), "s", g))
         table = kept + [r.as_fault() for r in rows]
         order = {
             name: i

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.common import figure, pct, write_results  # noqa: E402
+from bench.common import figure, pct, print_figures, write_results  # noqa: E402
 from bench.procs import proc_cpu_s, proc_rss_mb, set_fifo, set_fifo_possible, start_robot, stop  # noqa: E402
 from bench.relay import relay_main  # noqa: E402
 
@@ -339,12 +339,7 @@ def main() -> int:
             },
         },
     )
-    w = max(len(f["name"]) for f in figs)
-    for f in figs:
-        mark = "" if f["pass"] is None else ("  PASS" if f["pass"] else "  FAIL")
-        goal = f" (goal {f['goal']})" if f["goal"] else ""
-        print(f"{f['name']:<{w}}  {f['value']:>10} {f['unit']}{goal}{mark}")
-    print(f"wrote {path}")
+    print_figures(figs, path)
     return 0
 
 

@@ -39,7 +39,7 @@ if str(ROOT) not in sys.path:
 
 import zenoh  # noqa: E402
 
-from bench.common import figure, pct, write_results  # noqa: E402
+from bench.common import figure, pct, print_figures, write_results  # noqa: E402
 from bench.procs import proc_rss_mb, stop  # noqa: E402
 from bench.rig import CLI, latency_after, ms, peer_json5, pty_robot, start_service, wait_for, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
@@ -720,11 +720,7 @@ def main() -> int:
                     )
                 )
     path = write_results("zenoh", figs, extra)
-    w = max(len(f["name"]) for f in figs)
-    for f in figs:
-        ok = {True: "pass", False: "FAIL", None: ""}[f["pass"]]
-        print(f"{f['name']:<{w}}  {f['value']!s:>10} {f['unit']:<8} {f['goal'] or '':<8} {ok}")
-    print(f"wrote {path}")
+    print_figures(figs, path)
     return 0
 
 

@@ -80,3 +80,14 @@ def write_results(topic: str, figures: list[dict[str, Any]], extra: dict[str, An
     path = RESULTS_DIR / f"{topic}.json"
     path.write_text(json.dumps(doc, indent=2) + "\n")
     return path
+
+
+def print_figures(figs: list[dict[str, Any]], path: Path | None = None) -> None:
+    """The figures as a table on stdout (value, unit, goal, PASS/FAIL), then where they were written."""
+    w = max((len(f["name"]) for f in figs), default=0)
+    for f in figs:
+        mark = "" if f["pass"] is None else ("  PASS" if f["pass"] else "  FAIL")
+        goal = f" (goal {f['goal']})" if f["goal"] else ""
+        print(f"{f['name']:<{w}}  {f['value']!s:>10} {f['unit']}{goal}{mark}")
+    if path is not None:
+        print(f"wrote {path}")

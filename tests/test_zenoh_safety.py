@@ -324,9 +324,12 @@ async def test_a_subscriber_that_blocks_does_not_stall_telemetry_and_state_still
     healthy = zenoh.open(zc.client_config([ep]))
     tel: list[float] = []
     states: list[tuple[float, str]] = []
+    # the slow callbacks block 1 s each until the test ends, then return at once: a backlog of
+    # blocked callbacks would otherwise hold the interpreter's exit for minutes
+    done = threading.Event()
     subs = [
-        slow.declare_subscriber(f"p3dx/{name}/events", lambda s: time.sleep(1.0)),
-        slow.declare_subscriber(f"p3dx/{name}/state", lambda s: time.sleep(1.0)),
+        slow.declare_subscriber(f"p3dx/{name}/events", lambda s: done.wait(1.0)),
+        slow.declare_subscriber(f"p3dx/{name}/state", lambda s: done.wait(1.0)),
         healthy.declare_subscriber(f"p3dx/{name}/telemetry", lambda s: tel.append(time.monotonic())),
         healthy.declare_subscriber(
             f"p3dx/{name}/state", lambda s: states.append((time.monotonic(), json.loads(s.payload.to_bytes())["state"]))
@@ -358,6 +361,7 @@ async def test_a_subscriber_that_blocks_does_not_stall_telemetry_and_state_still
         c = bridge._counters()
         assert c["events_dropped"] == 0 and c["reliable_high_water"] > 100  # the burst queued, nothing lost
     finally:
+        done.set()
         for s in subs:
             s.undeclare()
         slow.close()
