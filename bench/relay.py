@@ -120,7 +120,7 @@ def relay_main(robot: str, front: str, rt: bool = False) -> int:
 
 def _frames(buf: bytearray) -> list[int]:
     """Pop complete ARCOS frames off `buf`; return their packet types."""
-    types = []
+    types: list[int] = []
     while True:
         i = buf.find(b"\xfa\xfb")
         if i < 0:

@@ -80,7 +80,7 @@ def first_after(robot: fr.FakeRobot, t: float, code: int, arg: Any = None) -> fl
     """When the fake robot received the first command `code` (with int argument `arg`) at or after t."""
     for ts, c in list(robot.received_commands):
         if ts >= t and c.cmd == code and (arg is None or c.int_arg == arg):
-            return ts
+            return float(ts)
     return None
 
 

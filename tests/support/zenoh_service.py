@@ -78,7 +78,7 @@ def first_zero_after(robot: fr.FakeRobot, t: float) -> float | None:
     """Time of the first VEL 0 the fake robot received at or after t (robot clock = time.monotonic)."""
     for ts, c in list(robot.received_commands):
         if ts >= t and c.cmd == Cmd.VEL and c.int_arg == 0:
-            return ts
+            return float(ts)
     return None
 
 
