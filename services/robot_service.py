@@ -344,7 +344,6 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
 
     # ================================================================= wire
     def _write_velocity(self, v: float, w: float) -> None:
-        self._wire = (v, w)
         cmd = quantise_velocity(v, w)
         client = self.client
         if client is None or not self.safety.linked:
@@ -356,6 +355,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
             log.warning("velocity write failed: %r", exc)
             return
         self.commands_written += 1
+        self._wire = (v, w)
         self.last_command = (cmd.v_mm_s, cmd.omega_deg_s)
         self._last_cmd_t = self.clock()
 
