@@ -152,22 +152,19 @@ async def test_slow_controller_misses_are_counted_and_escalate_to_a_safe_stop(pt
     notifier = SdNotifier({"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "400000"})
     msgs = rx.msgs
 
-    def drain() -> None:
-        pass
-
     r = await start(config, notifier=notifier, controller_factory=lambda c: (slow, slow.mapper))
     svc = r.svc
     events: list[dict] = []
     svc.add_listener("event", events.append)
     try:
-        drain()
+        # the reader thread stamps datagrams as they arrive: under load it may lag the service
+        await wait_for(lambda: any("READY=1" in m for _, m in msgs), timeout=2)
         ready = [m for _, m in msgs if "READY=1" in m]
-        assert ready and "STATUS=IDLE" in ready[0]
+        assert "STATUS=IDLE" in ready[0]
         assert svc.connects == 1
         svc.arm()
         svc.start_trajectory(CIRCLE)
         await asyncio.sleep(0.6)
-        drain()
         assert svc.state is S.RUNNING and svc.stats.escalations == 0
         misses_before = svc.stats.misses
         healthy_dogs = [t for t, m in msgs if m == ["WATCHDOG=1"]]
@@ -183,7 +180,6 @@ async def test_slow_controller_misses_are_counted_and_escalate_to_a_safe_stop(pt
         assert any(e["kind"] == "deadline_miss" for e in events)
         assert t_fault - t_slow < 0.8
         await asyncio.sleep(0.5)
-        drain()
         # zero velocity on the wire, and the watchdog starved while the loop was unhealthy
         assert vel_commands(robot)[-1][2] == 0
         assert all(arg == 0 for _, _, arg in vel_commands(robot, since=t_fault + 0.05))
@@ -198,7 +194,6 @@ async def test_slow_controller_misses_are_counted_and_escalate_to_a_safe_stop(pt
         svc.arm()
         assert svc.state is S.READY
         await asyncio.sleep(0.5)
-        drain()
         assert [t for t, m in msgs if m == ["WATCHDOG=1"] and t > time.monotonic() - 0.45]
     finally:
         await r.close()
