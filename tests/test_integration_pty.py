@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from support import wait_for
 from support.robots import drive_and_check
 
 from p3dx_rt.drivers.client import ArcosClient
@@ -63,23 +64,23 @@ async def test_pty_watchdog_real_time_halts_2s_after_client_goes_silent(pty_robo
         await client.connect()
         await client.enable_motors()
         client.set_velocity(200, 0)
-        await asyncio.sleep(1.2)
-        assert robot.speeds[0] > 0.15
+        await wait_for(lambda: robot.speeds[0] > 0.15, 1.2)
         client._timer_task.cancel()  # noqa: SLF001 - client alive but silent
         last_rx = robot.received_commands[-1][0]
-        await asyncio.sleep(2.6)
-        halts = [t for t, e in robot.events if e == "watchdog:halt"]
-        assert len(halts) == 1
+
+        def halts() -> list[float]:
+            return [t for t, e in robot.events if e == "watchdog:halt"]
+
+        await wait_for(halts, 4.0)
+        assert len(halts()) == 1
         # never early; the upper bound only allows for loop scheduling on a shared machine
-        assert 2.0 <= halts[0] - last_rx <= 2.5
+        assert 2.0 <= halts()[0] - last_rx <= 2.5
         assert robot.watchdog_tripped
-        await asyncio.sleep(1.0)
-        assert robot.speeds[0] < 0.02  # halted
+        await wait_for(lambda: robot.speeds[0] < 0.02, 1.6)  # halted (by 3.6 s after silence, as before)
+        assert robot.watchdog_tripped and len(halts()) == 1
         client.transport.write(b"\xfa\xfb\x03\x00\x00\x00")  # type: ignore[union-attr]  # PULSE: packets are back
-        await asyncio.sleep(0.3)
-        assert not robot.watchdog_tripped  # resumes the commanded VEL 200, as ARCOS does
-        await asyncio.sleep(1.0)
-        assert robot.speeds[0] > 0.1
+        await wait_for(lambda: not robot.watchdog_tripped, 0.3)  # resumes the commanded VEL 200, as ARCOS does
+        await wait_for(lambda: robot.speeds[0] > 0.1, 1.0)
         client.transport.close()  # type: ignore[union-attr]
 
 

@@ -128,7 +128,8 @@ async def rig():
     ep = f"tcp/127.0.0.1:{free_port()}"
     bridge = attach_zenoh(svc, zc.service_config([ep]), name)
     client = Client(ep, name)
-    await asyncio.sleep(0.3)
+    # declarations have propagated both ways once the client's subscribers receive the bridge's puts
+    await wait_for(lambda: client.got("telemetry") and client.got("odom"), timeout=5)
     yield Rig(svc, server.robot, bridge, client, task, ep)
     client.close()
     await bridge.aclose()
