@@ -142,7 +142,8 @@ async def make_rig(ep: str, session: zenoh.Session, stack: list, **ros2: Any) ->
     node = Ros2Node(svc, session, config.ros2).start()
     peer = RosPeer(ep, node)
     stack.append((name, server, svc, task, node, peer))
-    await asyncio.sleep(0.3)
+    # the client's cmd_vel puts reach the node once its publisher sees the node's subscriber
+    await wait_for(lambda: peer.cmd_pub.matching_status.matching, timeout=5)
     return Rig(svc, server.robot, node, peer)
 
 
@@ -242,7 +243,8 @@ async def test_invalid_cmd_vel_dropped_and_counted(rig: Rig) -> None:
     key = rig.peer.key("cmd_vel", "geometry_msgs/msg/Twist")
     for payload in (rig.peer.twist(math.nan, 0.0), rig.peer.twist(100.0, 0.0), b"\x00\x01\x00\x00junk", b""):
         rig.peer.session.put(key, payload)
-    await asyncio.sleep(0.3)
+    await wait_for(lambda: rig.node.counters["cmd_vel_invalid"] >= 4, timeout=2.0)
+    await asyncio.sleep(0.05)  # nothing more is counted
     assert rig.node.counters["cmd_vel_invalid"] == 4
     assert rig.svc.state is S.READY
 
@@ -260,7 +262,7 @@ async def test_estop_and_reset_services(rig: Rig) -> None:
     p = rig.peer
     resp, att = await p.call("estop", seq=3)
     assert resp.success and rig.svc.state is S.ESTOP and att.sequence_number == 3
-    await asyncio.sleep(0.4)  # at rest
+    await wait_for(rig.svc.safety.at_rest, timeout=2.0)
     resp, _ = await p.call("reset_estop")
     assert resp.success, resp.message
     assert rig.svc.state is S.IDLE
