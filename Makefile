@@ -31,8 +31,11 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
+# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): run serially it keeps
+# ~30 % of 2 cores busy, so 4 xdist workers on 2 cores cut its wall time ~3x. TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 4
 test: check
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
