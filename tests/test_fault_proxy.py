@@ -5,11 +5,13 @@ TCP / pty proxy (process mode included) between a real ArcosClient and the fake 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import sys
 import time
 
 import pytest
+from support import wait_for
 
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.framing import StreamParser
@@ -207,7 +209,15 @@ async def test_tcp_proxy_with_corruption_counts_bad_frames() -> None:
     client = ArcosClient(front, sip_timeout_cycles=10)
     try:
         await client.connect()
-        await asyncio.sleep(1.2)
+
+        def seen() -> bool:
+            st = client.stats()
+            damaged = st["parser"]["bad_checksums"] + st["parser"]["junk_bytes"] > 0
+            rx = proxy.link.rx.stats
+            return st["sips"] >= 5 and damaged and rx.corrupted_chunks > 0 and rx.split_pieces > 0
+
+        with contextlib.suppress(AssertionError):  # within the 1.2 s as before; the asserts say what is missing
+            await wait_for(seen, timeout=1.2)
         st = client.stats()
         assert st["sips"] >= 5
         assert st["parser"]["bad_checksums"] + st["parser"]["junk_bytes"] > 0
