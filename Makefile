@@ -31,9 +31,10 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): run serially it keeps
-# ~30 % of 2 cores busy, so 4 xdist workers on 2 cores cut its wall time ~3x. TEST_WORKERS=0: serial.
-TEST_WORKERS ?= 4
+# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes), so xdist workers cut its
+# wall time: 2 workers ~2x on 2 cores. 4 are faster still (~3x) but starve the in-process 10 Hz
+# loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 2
 test: check
 	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
 
