@@ -31,8 +31,12 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
+# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes), so xdist workers cut its
+# wall time: 2 workers ~2x on 2 cores. 4 are faster still (~3x) but starve the in-process 10 Hz
+# loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 2
 test: check
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
