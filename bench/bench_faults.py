@@ -871,7 +871,9 @@ async def row_controller_stall(runs: int = 10, *, stall_s: float = 1.0, seed: in
             ]
             row.check("zero velocity on the wire within one tick of the stall", bool(zero) and zero[0] <= svc.T + 0.06)
             row.check("deadline misses counted", svc.stats.misses - misses0 >= svc.config.loop.escalate_after_misses)
-            wd = [t for t in rig.notify.times_of("WATCHDOG=1") if t >= t_stall - 0.2]
+            # from the last pet before the stall (under load pets can be more than 0.2 s apart)
+            pets = rig.notify.times_of("WATCHDOG=1")
+            wd = pets[max(0, bisect.bisect_right(pets, t_stall) - 1) :]
             gaps = [b - a for a, b in pairwise(wd)]
             starve = max(gaps) if gaps else 0.0
             # the misses take escalate_after ticks; none of them may feed the watchdog
