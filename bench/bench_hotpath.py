@@ -108,7 +108,9 @@ class Subscriber:
         self.s.close()
 
 
-def one_run(driver: str, link: str, period: float, seconds: float) -> dict[str, Any]:
+def one_run(driver: str, link: str, period: float, seconds: float, baseline: Path | None = None) -> dict[str, Any]:
+    """One driver behind the relay. ``driver`` "baseline": the service from the checkout ``baseline``
+    (its own .venv and bench script), measured exactly as "service" is."""
     robot, where = start_robot(link)
     relay = subprocess.Popen(
         [sys.executable, __file__, "--relay", where, link], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
@@ -123,14 +125,18 @@ def one_run(driver: str, link: str, period: float, seconds: float) -> dict[str, 
     else:
         port = f"serial://{front}" if link == "pty" else "tcp://" + front[4:]
         args = ["--service", port, str(period), str(seconds + 2.5), ep]
-    child = subprocess.Popen([sys.executable, __file__, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    exe: list[str] = [sys.executable, __file__]
+    if driver == "baseline":
+        assert baseline is not None
+        exe = [str(baseline / ".venv" / "bin" / "python"), str(baseline / "bench" / "bench_hotpath.py")]
+    child = subprocess.Popen([*exe, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     out = b""
     try:
         assert child.stdout is not None
         line = child.stdout.readline()
         if not line.startswith(b"RUNNING"):
             raise RuntimeError(f"{driver} over {link}: {line!r}")
-        if driver == "service":
+        if driver != "floor":
             sub = Subscriber(ep)
         time.sleep(1.5)  # settle (phase lock converges)
         cpu0, th0, t0 = proc_cpu_s(child.pid), thread_cpu_s(child.pid), time.monotonic()
@@ -252,6 +258,14 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--estop", type=int, default=0, metavar="N", help="also N e-stops (READY and mid-step)")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="TREE",
+        help="also run the service of another checkout (with its own .venv) in the same interleaved run",
+    )
+    ap.add_argument("--out", default="hotpath", help="results name (bench/results/NAME.json)")
+    ap.add_argument("--cases", default="tcp:0.1,tcp:0.3,pty:0.1,pty:0.3", help="link:T pairs to run")
     ap.add_argument("--relay", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--floor", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--service", nargs=4, help=argparse.SUPPRESS)
@@ -263,13 +277,14 @@ def main() -> int:
     if a.service:
         return service_main(a.service[0], float(a.service[1]), float(a.service[2]), a.service[3])
     rounds, seconds = (1, 6.0) if a.quick else (a.rounds, a.seconds)
-    cases = [(link, T) for link in ("tcp", "pty") for T in (0.1, 0.3)]
+    cases = [(c.split(":")[0], float(c.split(":")[1])) for c in a.cases.split(",")]
+    drivers = ("floor", "service", "baseline") if a.baseline else ("floor", "service")
     raw: dict[str, dict[str, Any]] = {}
     for r in range(rounds):
         for link, T in cases:
-            for driver in ("floor", "service"):
+            for driver in drivers:
                 key = f"{driver} {link} T={T:g}"
-                res = one_run(driver, link, T, seconds)
+                res = one_run(driver, link, T, seconds, a.baseline)
                 acc = raw.setdefault(key, {"lat_s": [], "cpu_pct": [], "rss_mb": [], "runs": []})
                 acc["lat_s"] += res.pop("lat_s")
                 acc["cpu_pct"].append(res["cpu_pct"])
@@ -304,6 +319,16 @@ def main() -> int:
             figure(f"RSS service ({tag})", "hotpath", round(max(sv["rss_mb"]), 1), "MB"),
             figure(f"samples service ({tag})", "hotpath", len(sv["lat_s"]), "count"),
         ]
+        if a.baseline:
+            bl = raw[f"baseline {link} T={T:g}"]
+            b50, b99 = pct(bl["lat_s"], 0.5) * 1e3, pct(bl["lat_s"], 0.99) * 1e3
+            figs += [
+                figure(f"SIP->command p50, baseline ({tag})", "hotpath", round(b50, 3), "ms"),
+                figure(f"SIP->command p99, baseline ({tag})", "hotpath", round(b99, 3), "ms"),
+                figure(
+                    f"CPU baseline ({tag})", "hotpath", round(sum(bl["cpu_pct"]) / len(bl["cpu_pct"]), 2), "% of a core"
+                ),
+            ]
         table.append(
             {
                 "link": link,
@@ -351,7 +376,7 @@ def main() -> int:
     load = os.getloadavg()
     note = (
         f"{rounds} round(s) x {seconds:g} s per driver and case, interleaved; load average at the end "
-        f"{load[0]:.2f}; machine shared with other sessions' test runs"
+        f"{load[0]:.2f}" + (f"; baseline: the service of {a.baseline}" if a.baseline else "")
     )
     for v in raw.values():
         v["lat_ms_summary"] = {
@@ -361,7 +386,7 @@ def main() -> int:
         }
         del v["lat_s"]
     path = write_results(
-        "hotpath", figs, {"note": note, "table": table, "raw": raw, "estop": estop, "cpu_parts": parts_pct}
+        a.out, figs, {"note": note, "table": table, "raw": raw, "estop": estop, "cpu_parts": parts_pct}
     )
     w = max(len(f["name"]) for f in figs)
     for f in figs:
