@@ -306,6 +306,7 @@ class CollisionGuard:
         self._wh = [0.0] * n
         # latest odometry (last SIP)
         self._sip_t: float | None = None
+        self._pose_ok = False  # the last SIP's pose was usable (its readings may be placed at it)
         self._x = self._y = self._th = 0.0
         self._v = 0.0
         self.sonar_on = True
@@ -338,8 +339,9 @@ class CollisionGuard:
         Cheap, so that the service can run it before the tick and leave `observe_readings` (the
         expensive part) until the command is on the wire. False if the SIP is unusable.
         """
-        if not all(map(math.isfinite, (t, x, y, theta, v))):
-            return False  # a broken SIP teaches nothing; the old readings age out
+        self._pose_ok = all(map(math.isfinite, (t, x, y, theta, v)))
+        if not self._pose_ok:
+            return False  # a broken SIP teaches nothing (nor do its readings); the old ones age out
         self._sip_t, self._x, self._y, self._th, self._v = t, x, y, theta, v
         self.sonar_on = bool(sonar_on)
         return self.sonar_on
@@ -347,7 +349,7 @@ class CollisionGuard:
     def observe_readings(self, readings: Iterable[tuple[int, float]]) -> None:
         """The second half of `observe`: the SIP's new readings, placed at the pose `observe_pose` got."""
         t = self._sip_t
-        if t is None or not self.sonar_on:
+        if t is None or not self.sonar_on or not self._pose_ok:
             return
         x, y, theta = self._x, self._y, self._th
         g = self.geo

@@ -373,6 +373,10 @@ def test_bad_readings_are_ignored_and_counted() -> None:
     assert g.ignored_readings == 7 and g.readings == 0
     g.observe(1.0, math.nan, 0, 0, 0, [(3, 0.1)])  # broken pose: nothing learnt
     assert g.readings == 0
+    g.observe(1.0, 0, 0, 0, 0, [])
+    g.observe_pose(1.1, 0, math.inf, 0, 0)  # the service's two halves: a broken pose, then its readings
+    g.observe_readings([(3, 0.1)])
+    assert g.readings == 0
     assert g.limit(1.0, math.inf, 0.0) == (0.0, 0.0)
 
 
