@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.common import figure, pct, write_results  # noqa: E402
+from bench.common import figure, pct, print_figures, until_idle, write_results  # noqa: E402
 from bench.procs import proc_cpu_s, proc_rss_mb, start_robot, stop, thread_cpu_s  # noqa: E402
 from bench.relay import floor_main, relay_main  # noqa: E402
 from p3dx_rt.services.router import free_port  # noqa: E402
@@ -61,10 +61,7 @@ def service_main(port: str, period: float, duration: float, ep: str) -> int:
         task = asyncio.create_task(svc.run())
         bridge = attach_zenoh(svc, zc.service_config([ep]), "hot") if not os.environ.get("HOTPATH_NO_BRIDGE") else None
         try:
-            while svc.state.value != "IDLE":
-                if task.done():
-                    raise RuntimeError("service ended")
-                await asyncio.sleep(0.02)
+            await until_idle(svc, task)
             svc.arm()
             svc.start_trajectory(CIRCLE)
             print("RUNNING", flush=True)
@@ -226,8 +223,7 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
             task = asyncio.create_task(svc.run())
             ep = f"tcp/127.0.0.1:{free_port()}"
             bridge = zb.attach_zenoh(svc, zc.service_config([ep]), "hot")
-            while svc.state.value != "IDLE":
-                await asyncio.sleep(0.02)
+            await until_idle(svc, task)
             sub = Subscriber(ep)  # one telemetry subscriber, as in the latency runs
             svc.arm()
             svc.start_trajectory(CIRCLE)
@@ -388,12 +384,7 @@ def main() -> int:
     path = write_results(
         a.out, figs, {"note": note, "table": table, "raw": raw, "estop": estop, "cpu_parts": parts_pct}
     )
-    w = max(len(f["name"]) for f in figs)
-    for f in figs:
-        mark = "" if f["pass"] is None else ("  PASS" if f["pass"] else "  FAIL")
-        goal = f" (goal {f['goal']})" if f["goal"] else ""
-        print(f"{f['name']:<{w}}  {f['value']:>10} {f['unit']}{goal}{mark}")
-    print(f"wrote {path}")
+    print_figures(figs, path)
     return 0
 
 

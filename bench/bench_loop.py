@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.common import figure, pct, print_figures, write_results  # noqa: E402
+from bench.common import figure, pct, print_figures, until_idle, write_results  # noqa: E402
 from bench.procs import proc_cpu_s, proc_rss_mb, set_fifo, set_fifo_possible, start_robot, stop  # noqa: E402
 from bench.relay import relay_main  # noqa: E402
 
@@ -71,11 +71,7 @@ async def service_block(port: str, duration: float, *, phase_lock: bool = True) 
     cfg = load_config(port=port, loop={"period_s": PERIOD, "phase_lock": phase_lock, "stats_window": 100_000})
     svc = RobotService(cfg, notifier=SdNotifier({}))
     task = asyncio.create_task(svc.run())
-    t_end = time.monotonic() + 10
-    while svc.state.value != "IDLE":
-        if time.monotonic() > t_end or task.done():
-            raise RuntimeError(f"service did not connect: {svc.state}")
-        await asyncio.sleep(0.02)
+    await until_idle(svc, task)
     svc.arm()
     svc.start_trajectory(CIRCLE)
     n0 = svc.stats.ticks
@@ -138,10 +134,7 @@ def child_main(
         )
         svc = RobotService(cfg, notifier=SdNotifier({}))
         task = asyncio.create_task(svc.run())
-        while svc.state.value != "IDLE":
-            if task.done():
-                raise RuntimeError("service ended")
-            await asyncio.sleep(0.02)
+        await until_idle(svc, task)
         svc.arm()
         svc.start_trajectory(CIRCLE)
         errs: list[float] = []

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import datetime as _dt
 import json
 import math
 import os
 import platform
+import time
 from pathlib import Path
 from typing import Any
 
@@ -91,3 +93,12 @@ def print_figures(figs: list[dict[str, Any]], path: Path | None = None) -> None:
         print(f"{f['name']:<{w}}  {f['value']!s:>10} {f['unit']}{goal}{mark}")
     if path is not None:
         print(f"wrote {path}")
+
+
+async def until_idle(svc: Any, task: asyncio.Task[Any], timeout: float = 10.0) -> None:
+    """Wait for an in-process `RobotService` to connect (IDLE); RuntimeError if it ends or times out."""
+    t_end = time.monotonic() + timeout
+    while svc.state.value != "IDLE":
+        if task.done() or time.monotonic() > t_end:
+            raise RuntimeError(f"service did not connect: {svc.state}")
+        await asyncio.sleep(0.02)

@@ -337,7 +337,8 @@ class CollisionGuard:
         """The first half of `observe`: the SIP's time, pose and speed, which age every reading.
 
         Cheap, so that the service can run it before the tick and leave `observe_readings` (the
-        expensive part) until the command is on the wire. False if the SIP is unusable.
+        expensive part) until the command is on the wire. True when readings may follow (a usable
+        pose and the sonar on).
         """
         self._pose_ok = all(map(math.isfinite, (t, x, y, theta, v)))
         if not self._pose_ok:

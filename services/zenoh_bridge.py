@@ -264,8 +264,8 @@ class ZenohBridge:
             if callable(unsub):
                 self._unlisten.append(unsub)
         # telemetry and odom cost the loop every tick / SIP: listen only while someone subscribes
-        for kind, name in (("telemetry", "telemetry"), ("odom", "odom")):
-            pub = self._pubs[name]
+        for kind in ("telemetry", "odom"):
+            pub = self._pubs[kind]
             self._entities.append(
                 pub.declare_matching_listener(lambda status, k=kind: self._z_on_matching(k, bool(status.matching)))
             )
