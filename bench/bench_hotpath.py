@@ -56,6 +56,8 @@ def service_main(port: str, period: float, duration: float, ep: str) -> int:
         from p3dx_rt.services.zenoh_bridge import attach_zenoh
 
         tune_process()
+        stamps = _stamp_link() if os.environ.get("HOTPATH_STAMPS") else None
+        parts = _time_parts() if os.environ.get("HOTPATH_PARTS") else None
         cfg = load_config(port=port, robot_id="hot", loop={"period_s": period, "stats_window": 100_000})
         svc = RobotService(cfg, notifier=SdNotifier({}))
         task = asyncio.create_task(svc.run())
@@ -71,14 +73,99 @@ def service_main(port: str, period: float, duration: float, ep: str) -> int:
                 "RESULT " + json.dumps({"loop": {k: st["loop"][k] for k in ("ticks", "misses", "compute_timeouts")}}),
                 flush=True,
             )
+            if stamps is not None:
+                print("STAMPS " + json.dumps(stamps), flush=True)
+            if parts is not None:
+                print("PARTS " + json.dumps({k: pct(v, 0.5) * 1e6 for k, v in parts.items() if v}), flush=True)
         finally:
             svc.request_shutdown()
             await asyncio.wait_for(task, 5)
             if bridge is not None:
                 await bridge.aclose()
 
-    asyncio.run(go())
+    from p3dx_rt.services.loop_tools import run_loop
+
+    # the event loop `p3dx-rt run` would pick (loop.event_loop = auto); HOTPATH_EVENT_LOOP for an A/B
+    run_loop(go(), os.environ.get("HOTPATH_EVENT_LOOP", "auto"))
     return 0
+
+
+def _stamp_link() -> dict[str, list[float]]:
+    """Stamp, in the service, each read delivered by the link and each write handed to it (before
+    and after the syscall): `segments` splits the relay's latency with them."""
+    from p3dx_rt.drivers import link as L
+
+    mono = time.monotonic
+    stamps: dict[str, list[float]] = {"rx": [], "w0": [], "w1": []}
+    rx, w0, w1 = stamps["rx"].append, stamps["w0"].append, stamps["w1"].append
+    received, write = L.LinkProtocol.data_received, L.AsyncioTransport._write
+
+    def data_received(self: Any, data: bytes) -> None:
+        rx(mono())
+        received(self, data)
+
+    def _write(self: Any, data: bytes) -> None:
+        w0(mono())
+        write(self, data)
+        w1(mono())
+
+    L.LinkProtocol.data_received = data_received  # type: ignore[method-assign]
+    L.AsyncioTransport._write = _write  # type: ignore[method-assign]
+    return stamps
+
+
+#: the hot path's functions in call order (module, qualified name), for `_time_parts`
+HOT_PARTS = (
+    ("p3dx_rt.drivers.link", "LinkProtocol.data_received"),
+    ("p3dx_rt.drivers.client", "ArcosClient._on_bytes"),
+    ("p3dx_rt.arcos.framing", "StreamParser.feed"),
+    ("p3dx_rt.drivers.client", "ArcosClient._dispatch"),
+    ("p3dx_rt.drivers.client", "decode_sip"),
+    ("p3dx_rt.arcos.plausibility", "SipPlausibility.check"),
+    ("p3dx_rt.drivers.client", "sip_to_state"),
+    ("p3dx_rt.services.robot_service", "RobotService._on_sip"),
+    ("p3dx_rt.safety", "SafetySupervisor.on_robot_state"),
+    ("p3dx_rt.collision", "CollisionGuard.observe_pose"),
+    ("p3dx_rt.services.ticking", "TickLoop._tick_on_sip"),
+    ("p3dx_rt.services.ticking", "TickLoop._begin"),
+    ("p3dx_rt.services.ticking", "TickLoop._tick_prepare"),
+    ("p3dx_rt.services.ticking", "TickLoop._compute_inline"),
+    ("p3dx_rt.services.loop_tools", "StepGuard.run"),
+    ("p3dx_rt.services.ticking", "control_step"),
+    ("p3dx_rt.services.ticking", "TickLoop._tick_complete"),
+    ("p3dx_rt.safety", "SafetySupervisor.gate"),
+    ("p3dx_rt.services.robot_service", "RobotService._write_velocity"),
+    ("p3dx_rt.drivers.client", "ArcosClient.set_velocity"),
+    ("p3dx_rt.drivers.link", "AsyncioTransport._write"),
+    ("p3dx_rt.services.robot_service", "RobotService._after_sip"),
+    ("p3dx_rt.services.ticking", "TickLoop._emit_telemetry"),
+)
+
+
+def _time_parts() -> dict[str, list[float]]:
+    """Wrap each of `HOT_PARTS` to record its inclusive wall time per call (perf_counter). Each
+    wrapper adds a little: read these as where the time goes, the stamps as what it adds up to."""
+    import importlib
+
+    pc = time.perf_counter
+    out: dict[str, list[float]] = {}
+    for modname, path in HOT_PARTS:
+        *owners, attr = path.split(".")
+        obj: Any = importlib.import_module(modname)
+        for o in owners:
+            obj = getattr(obj, o)
+        f = getattr(obj, attr)
+        rec = out.setdefault(path, []).append
+
+        def timed(*a: Any, _f: Any = f, _rec: Any = rec, **k: Any) -> Any:
+            t = pc()
+            try:
+                return _f(*a, **k)
+            finally:
+                _rec(pc() - t)
+
+        setattr(obj, attr, timed)
+    return out
 
 
 # ----------------------------------------------------------------------------------------- parent
@@ -105,9 +192,18 @@ class Subscriber:
         self.s.close()
 
 
-def one_run(driver: str, link: str, period: float, seconds: float, baseline: Path | None = None) -> dict[str, Any]:
+def one_run(
+    driver: str,
+    link: str,
+    period: float,
+    seconds: float,
+    baseline: Path | None = None,
+    stamps: bool = False,
+    parts: bool = False,
+) -> dict[str, Any]:
     """One driver behind the relay. ``driver`` "baseline": the service from the checkout ``baseline``
-    (its own .venv and bench script), measured exactly as "service" is."""
+    (its own .venv and bench script), measured exactly as "service" is. `stamps`: the driver's own
+    stamps too (see `segments`); `parts`: the service's per-function times (`_time_parts`)."""
     robot, where = start_robot(link)
     relay = subprocess.Popen(
         [sys.executable, __file__, "--relay", where, link], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
@@ -126,7 +222,10 @@ def one_run(driver: str, link: str, period: float, seconds: float, baseline: Pat
     if driver == "baseline":
         assert baseline is not None
         exe = [str(baseline / ".venv" / "bin" / "python"), str(baseline / "bench" / "bench_hotpath.py")]
-    child = subprocess.Popen([*exe, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    env = {**os.environ, "HOTPATH_STAMPS": "1"} if stamps else None
+    if parts:
+        env = {**os.environ, "HOTPATH_PARTS": "1"}
+    child = subprocess.Popen([*exe, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
     out = b""
     try:
         assert child.stdout is not None
@@ -168,10 +267,73 @@ def one_run(driver: str, link: str, period: float, seconds: float, baseline: Pat
         "sips": sum(1 for s in sips if t0 <= s <= t1),
     }
     if b"RESULT " in out:
-        res["service"] = json.loads(out.split(b"RESULT ", 1)[1])
+        res["service"] = json.loads(out.split(b"RESULT ", 1)[1].split(b"\n", 1)[0])
+    if b"PARTS " in out:
+        res["parts_p50_us"] = json.loads(out.split(b"PARTS ", 1)[1].split(b"\n", 1)[0])
+    if b"STAMPS " in out:
+        res["segments"] = segments(json.loads(out.split(b"STAMPS ", 1)[1].split(b"\n", 1)[0]), sips, vels, t0, t1)
     if sub is not None:
         res["telemetry_received"] = sub.n
     return res
+
+
+def segments(
+    own: dict[str, list[float]], sips: list[float], vels: list[float], t0: float, t1: float
+) -> dict[str, list[float]]:
+    """Split each SIP -> command latency at the driver's own stamps (one clock: CLOCK_MONOTONIC):
+    wake (relay wrote the SIP -> the driver's read returned), in-process (read -> write call), the
+    write syscall, and out (write returned -> relay read the VEL; negative when the relay's read
+    finishes before the writer's syscall returns). SIPs that took more than one read are left out."""
+    rx, w0, w1 = own["rx"], own["w0"], own["w1"]
+    seg: dict[str, list[float]] = {"wake": [], "in-process": [], "write syscall": [], "out": []}
+    for s in sips:
+        if not t0 <= s <= t1:
+            continue
+        i = bisect.bisect_left(rx, s)
+        if i >= len(rx) or rx[i] - s > 0.05:
+            continue
+        j = bisect.bisect_left(w0, rx[i])
+        if j >= len(w0) or w0[j] - rx[i] > 0.05 or (i + 1 < len(rx) and rx[i + 1] < w0[j]):
+            continue
+        k = bisect.bisect_left(vels, w0[j])
+        if k >= len(vels) or vels[k] - w0[j] > 0.05:
+            continue
+        seg["wake"].append(rx[i] - s)
+        seg["in-process"].append(w0[j] - rx[i])
+        seg["write syscall"].append(w1[j] - w0[j])
+        seg["out"].append(vels[k] - w1[j])
+    return seg
+
+
+def cold_cost(n: int = 60) -> dict[str, float]:
+    """What idling costs the next piece of Python on this machine: framing + decoding one SIP in a
+    tight loop, right after a 100 ms sleep (the service's life between SIPs), and after 0.1 ms."""
+    from p3dx_rt.arcos.framing import StreamParser
+    from p3dx_rt.arcos.packets import Sip, decode_sip, encode_sip
+
+    data = encode_sip(
+        Sip(xpos=1200, ypos=-300, thpos=1024, l_vel=300, r_vel=310, battery=125, sonar=((0, 900), (1, 850)))
+    )
+    parser = StreamParser()
+    pc = time.perf_counter
+
+    def one() -> float:
+        t = pc()
+        for fr in parser.feed(data, 0.0):
+            decode_sip(fr)
+        return pc() - t
+
+    for _ in range(2000):
+        one()
+    warm = sorted(one() for _ in range(2000))[1000]
+    out = {"warm_us": warm * 1e6}
+    for gap in (0.1, 0.0001):
+        xs = []
+        for _ in range(n):
+            time.sleep(gap)
+            xs.append(one())
+        out[f"after_sleep_{gap * 1e3:g}ms_us"] = sorted(xs)[n // 2] * 1e6
+    return out
 
 
 # ------------------------------------------------------------------------------ CPU per part
@@ -365,6 +527,30 @@ def main() -> int:
             figure("estop samples landing mid-step", "hotpath", b["during"], f"of {len(b['lat'])}"),
         ]
         estop = {"ready_ms": [x * 1e3 for x in e], "mid_step_ms": [x * 1e3 for x in b["lat"]]}
+    # where the time goes: each driver's own stamps split its latency (a separate, shorter run, so the
+    # stamping itself stays out of the table above); and what idling costs Python on this machine
+    seg_out: dict[str, Any] = {}
+    for link in dict.fromkeys(link for link, _ in cases):
+        for driver in ("floor", "service"):
+            sg = one_run(driver, link, 0.1, 6.0 if a.quick else 12.0, stamps=True).get("segments", {})
+            seg_out[f"{driver} {link}"] = {
+                k: {"p50_us": pct(v, 0.5) * 1e6, "p99_us": pct(v, 0.99) * 1e6} for k, v in sg.items() if v
+            }
+            for k, v in sg.items():
+                if v:
+                    figs.append(
+                        figure(f"{driver} {link} T=0.1 s: {k} p50", "hotpath", round(pct(v, 0.5) * 1e6, 1), "us")
+                    )
+    cold = cold_cost()
+    figs += [
+        figure("framing + decode of one SIP, warm (tight loop)", "hotpath", round(cold["warm_us"], 1), "us"),
+        figure(
+            "framing + decode of one SIP, after a 100 ms sleep", "hotpath", round(cold["after_sleep_100ms_us"], 1), "us"
+        ),
+        figure(
+            "framing + decode of one SIP, after a 0.1 ms sleep", "hotpath", round(cold["after_sleep_0.1ms_us"], 1), "us"
+        ),
+    ]
     parts_pct = cpu_parts(8.0 if a.quick else 20.0)
     for k, v in parts_pct.items():
         if isinstance(v, float):
@@ -382,7 +568,17 @@ def main() -> int:
         }
         del v["lat_s"]
     path = write_results(
-        a.out, figs, {"note": note, "table": table, "raw": raw, "estop": estop, "cpu_parts": parts_pct}
+        a.out,
+        figs,
+        {
+            "note": note,
+            "table": table,
+            "raw": raw,
+            "estop": estop,
+            "cpu_parts": parts_pct,
+            "segments": seg_out,
+            "cold_cost_us": cold,
+        },
     )
     print_figures(figs, path)
     return 0

@@ -166,16 +166,27 @@ def floor_main(addr: str, every: int, duration: float) -> int:
     end = time.monotonic() + duration
     k = 0
     cmd = C.vel(300) + C.rvel(17)
-    while time.monotonic() < end:
+    # HOTPATH_STAMPS: its own read / write stamps, as the service's (bench_hotpath.segments)
+    stamps: dict[str, list[float]] | None = {"rx": [], "w0": [], "w1": []} if os.environ.get("HOTPATH_STAMPS") else None
+    mono = time.monotonic
+    while mono() < end:
         data = os.read(fd, 4096)
         if not data:
             break
+        if stamps is not None:
+            stamps["rx"].append(mono())
         buf.extend(data)
         for t in _frames(buf):
             if t in SIP_TYPES:
                 if k % every == 0:
+                    if stamps is not None:
+                        stamps["w0"].append(mono())
                     os.write(fd, cmd)
+                    if stamps is not None:
+                        stamps["w1"].append(mono())
                 k += 1
     os.write(fd, C.vel(0) + C.rvel(0))
     os.write(fd, C.close())
+    if stamps is not None:
+        print("STAMPS " + json.dumps(stamps), flush=True)
     return 0

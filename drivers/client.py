@@ -12,8 +12,10 @@ State machine::
                                                                          lost / reset packet --> LOST
 
 Time: ``clock`` (default `time.monotonic`) stamps states and drives the keep-alive and link-loss
-timers through `check_timers(now)`, which a background task calls every ``timer_period_s``; tests
-call it directly with an injected clock instead of sleeping. Handshake steps wait on the loop with
+timers through `check_timers(now)`. A background task calls it when `next_timer_at` says something
+falls due (a keep-alive, a SIP overdue), at most ``timer_period_s`` apart, instead of polling: while
+the service commands motion every tick it wakes about twice a second, not twenty times. Tests call
+`check_timers` directly with an injected clock instead of sleeping. Handshake steps wait on the loop with
 the configured timeouts.
 
 Size: one state machine over one transport - the handshake, CONFIG, the SIP intake and pose
@@ -195,7 +197,8 @@ class ArcosClient:
         self.baud_check_s = baud_check_s
         self.disable_wait_s = disable_wait_s
         self.confirm_timeout_s = confirm_timeout_s
-        self.timer_period_s = timer_period_s if timer_period_s is not None else min(0.05, keepalive_s / 10)
+        self.keepalive_margin_s = min(0.05, keepalive_s / 10)
+        self.timer_period_s = timer_period_s if timer_period_s is not None else keepalive_s
         self._factory = transport_factory
         self.plausibility = plausibility
         self.baud_recovery = baud_recovery
@@ -723,7 +726,7 @@ class ArcosClient:
                 f"{self.sip_cycle_s * 1000:g} ms)"
             )
             return
-        margin = self.timer_period_s
+        margin = self.keepalive_margin_s
         if self._motion is not None and now - self._last_motion_tx >= self.keepalive_s - margin:
             self._send_motion()
             self.stats_.motion_refreshes += 1
@@ -731,10 +734,17 @@ class ArcosClient:
             self._write(C.pulse())
             self.stats_.pulses_sent += 1
 
+    def next_timer_at(self) -> float:
+        """The earliest instant (on ``clock``) at which `check_timers` would act: the SIP timeout
+        or the next keep-alive (the motion refresh, or a PULSE on an otherwise silent link)."""
+        last = self._last_motion_tx if self._motion is not None else self._last_tx
+        return min(self._last_sip_t + self.sip_timeout_s, last + self.keepalive_s - self.keepalive_margin_s)
+
     async def _timer_loop(self) -> None:
         try:
             while self.state is ClientState.CONNECTED:
-                await asyncio.sleep(self.timer_period_s)
+                delay = self.next_timer_at() - self.clock() + 0.0005
+                await asyncio.sleep(min(self.timer_period_s, max(0.005, delay)))
                 self.check_timers()
         except asyncio.CancelledError:
             pass

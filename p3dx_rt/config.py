@@ -53,6 +53,11 @@ class LoopConfig(_Section):
     phase_lock: bool = Field(True, description="run ticks on SIP arrival inside a window around each deadline")
     sip_window_s: float = Field(0.05, gt=0, le=0.2, description="phase-lock window half-width, s")
     precise_timer: bool = Field(True, description="wake ticks through a timerfd (asyncio rounds to 1 ms)")
+    event_loop: Literal["auto", "uvloop", "asyncio"] = Field(
+        "auto",
+        description="the service's event loop: uvloop (libuv, in C: wakes on a SIP in about half the time), "
+        "asyncio's own, or auto = uvloop where it is installed",
+    )
     controller_thread: bool = Field(
         True, description="run the controller step on a worker thread, bounded by the error budget"
     )

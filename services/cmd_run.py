@@ -163,7 +163,6 @@ def ros2_overrides(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    import asyncio
     import logging
     import sys
 
@@ -206,7 +205,13 @@ def run(args: argparse.Namespace) -> int:
 
     for warning in unknown_env():
         logging.getLogger("p3dx_rt.run").warning("%s", warning)
-    return asyncio.run(_main(config, zenoh=not args.no_zenoh))
+    from p3dx_rt.services.loop_tools import run_loop
+
+    try:
+        return run_loop(_main(config, zenoh=not args.no_zenoh), config.loop.event_loop)
+    except ValueError as e:
+        print(f"p3dx-rt run: {e}", file=sys.stderr)
+        return EXIT_CONFIG
 
 
 def _positive_mb(text: str) -> float:

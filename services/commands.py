@@ -201,6 +201,7 @@ class CommandAPI(ServiceCore):
             "loop": {
                 "period_s": self.T,
                 "phase_lock": self.config.loop.phase_lock,
+                "event_loop": _loop_kind(self._loop),
                 **self.stats.summary(),
                 "compute_timeouts": self.compute_timeouts,
                 "compute_errors": self.compute_errors,
@@ -235,3 +236,10 @@ class CommandAPI(ServiceCore):
             "listener_errors": self.listener_errors,
             "config": self.config.summary(),
         }
+
+
+def _loop_kind(loop: Any) -> str | None:
+    """Which event loop the service runs on ("uvloop" / "asyncio"), as status tells the operator."""
+    if loop is None:
+        return None
+    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"

@@ -4,7 +4,8 @@ The normal control step runs inline on the loop thread, right inside the SIP cal
 `StepGuard`: a SIGALRM wall-clock budget that aborts a step which overruns, and an interrupt that
 an e-stop from another thread (Zenoh) sends to abort a step in progress so that the E_STOP bytes do
 not wait for it. After an overrun the service runs its steps on the `Worker` thread for a while
-(where a hung step costs a miss per tick, never the loop).
+(where a hung step costs a miss per tick, never the loop). `run_loop` runs the service on the
+configured event loop.
 """
 
 from __future__ import annotations
@@ -16,12 +17,43 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
-__all__ = ["Worker", "PreciseTimer", "StepGuard", "StepAborted"]
+__all__ = ["Worker", "PreciseTimer", "StepGuard", "StepAborted", "loop_factory", "run_loop"]
 
 R = TypeVar("R")
+
+
+def loop_factory(kind: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The event loop constructor for ``loop.event_loop`` (None: asyncio's default).
+
+    uvloop's loop is libuv in C: from epoll's return to the protocol's ``data_received`` it takes
+    about half of what asyncio's selector loop takes (bench_hotpath's wake segment), on every SIP.
+    Everything the service uses works on both: ``add_reader`` (the timerfd), signal handlers,
+    ``call_soon_threadsafe`` from Zenoh's threads, and Python signal handlers between bytecodes
+    (the step guard)."""
+    if kind == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if kind == "uvloop":
+            raise ValueError("loop.event_loop = uvloop, but uvloop is not installed (pip install uvloop)") from None
+        return None
+    factory: Callable[[], asyncio.AbstractEventLoop] = uvloop.new_event_loop
+    return factory
+
+
+def run_loop(main: Coroutine[Any, Any, R], kind: str = "auto") -> R:
+    """Run ``main`` to completion on a new event loop of ``kind`` (see `loop_factory`)."""
+    try:
+        factory = loop_factory(kind)
+    except ValueError:
+        main.close()
+        raise
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main)
 
 
 class Worker:

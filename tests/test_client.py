@@ -342,6 +342,51 @@ async def test_keepalive_pulses_when_idle_and_refreshes_motion(robot: FakeRobot)
         await client.disconnect()
 
 
+def test_next_timer_at_is_the_earliest_of_sip_timeout_and_keepalive() -> None:
+    client = ArcosClient("fake://bot", keepalive_s=0.5, sip_timeout_cycles=3)
+    client._last_sip_t, client._last_tx = 10.0, 10.2  # noqa: SLF001
+    assert client.next_timer_at() == pytest.approx(10.3)  # 3 SIP cycles of 100 ms
+    client._last_sip_t = 10.45  # noqa: SLF001
+    assert client.next_timer_at() == pytest.approx(10.2 + 0.5 - 0.05)  # a PULSE on a silent link
+    client._motion, client._last_motion_tx = ("vel", 100, 0), 10.1  # noqa: SLF001
+    assert client.next_timer_at() == pytest.approx(10.1 + 0.45)  # the motion refresh, from its own send
+
+
+async def test_timer_task_wakes_when_something_is_due_not_twenty_times_a_second(robot: FakeRobot) -> None:
+    """Commanding every 100 ms, the keep-alive never falls due; the timer then wakes about every
+    0.4 s (the next possible refresh), and still refreshes motion and detects a silent robot."""
+    client = ArcosClient("fake://bot")
+    checks = 0
+    real = client.check_timers
+
+    def counting(now: float | None = None) -> None:
+        nonlocal checks
+        checks += 1
+        real(now)
+
+    client.check_timers = counting  # type: ignore[method-assign]
+    async with asyncio.timeout(10):
+        await client.connect()
+        await client.enable_motors()
+        c0 = checks
+        for _ in range(15):
+            client.set_velocity(100, 0)
+            await asyncio.sleep(0.1)
+        assert checks - c0 <= 6  # 1.5 s; it was 30 with the 20 Hz poll
+        assert client.stats_.motion_refreshes == 0
+        # the host goes quiet: the refresh still goes out before the keep-alive period ends
+        refreshes = client.stats_.motion_refreshes
+        await asyncio.sleep(0.6)
+        assert client.stats_.motion_refreshes == refreshes + 1
+        assert client.stats_.max_tx_gap_s < client.keepalive_s
+        # the robot goes quiet: the link is declared lost on time, not a poll period late
+        robot.faults.sips_paused = True
+        t0 = client._last_sip_t  # noqa: SLF001
+        await client.link_lost.wait()
+        assert client.clock() - t0 < client.sip_timeout_s + 0.03
+    await client.disconnect()
+
+
 async def test_reset_packet_and_transport_loss_drop_the_link(robot: FakeRobot) -> None:
     client = ArcosClient("fake://bot")
     async with asyncio.timeout(5):

@@ -131,6 +131,7 @@ async def _running(url: str, ctl: Gated) -> Any:
 
 async def test_ticks_run_inline_on_the_sip_without_the_worker(tcp_robot) -> None:
     robot, url = tcp_robot
+    kind = "uvloop" if type(asyncio.get_running_loop()).__module__.startswith("uvloop") else "asyncio"
     ctl = Gated(service_config(url))
     r = await _running(url, ctl)
     svc = r.svc
@@ -139,6 +140,7 @@ async def test_ticks_run_inline_on_the_sip_without_the_worker(tcp_robot) -> None
         loop = svc.status()["loop"]
         assert svc.inline_steps >= 4 and svc.worker_steps == 0 and svc.compute_timeouts == 0
         assert loop["inline_steps"] == svc.inline_steps and loop["worker_steps"] == 0
+        assert loop["event_loop"] == kind  # status tells which loop runs the service
         assert svc.stats.ticks - svc.stats.window_timeouts >= 4  # SIP-triggered ticks
         assert robot.speeds[0] > 0.05  # it really drives
     finally:
@@ -234,6 +236,30 @@ async def test_inline_overrun_falls_back_to_the_worker_then_returns(tcp_robot) -
 
 
 # ------------------------------------------------------------------------- one control step
+def test_the_hot_path_holds_on_uvloop_too() -> None:
+    """`p3dx-rt run` picks uvloop where it is installed (loop.event_loop = auto): the inline step,
+    the guard's signals, the e-stop interrupt and the worker fallback must not depend on the loop.
+    The tests above run on pytest's asyncio loop; here the same tests run on uvloop."""
+    pytest.importorskip("uvloop")
+    from p3dx_rt.services.loop_tools import run_loop
+
+    async def each() -> None:
+        for test in (
+            test_ticks_run_inline_on_the_sip_without_the_worker,
+            test_a_hung_inline_step_costs_misses_and_a_safe_stop_not_the_loop,
+            test_estop_from_another_thread_aborts_a_slow_inline_step,
+            test_inline_overrun_falls_back_to_the_worker_then_returns,
+        ):
+            server = FakeRobotServer(FakeRobot(FakeRobotConfig(seed=3)))
+            host, port = await server.serve_tcp("127.0.0.1", 0)
+            try:
+                await test((server.robot, f"tcp://{host}:{port}"))
+            finally:
+                await server.aclose()
+
+    run_loop(each(), "uvloop")
+
+
 def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -> None:
     """sample -> controller -> mapper -> quantise is one function (`p3dx_rt.control_step`)."""
     import p3dx_rt.control_step as cs
@@ -253,3 +279,25 @@ def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -
     res = sim.simulate(sim.SimConfig(trajectory=Circle(profile="none"), plant="arcos", duration_s=6.0))
     assert len(calls) >= 15 and all(calls)  # every sample, quantised as the wire is
     assert not res.diverged
+
+
+def test_event_loop_choice_and_a_missing_uvloop(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from p3dx_rt.config import ConfigError, load_config
+    from p3dx_rt.services.loop_tools import loop_factory, run_loop
+
+    assert loop_factory("asyncio") is None
+    assert load_config(port="tcp://127.0.0.1:1").loop.event_loop == "auto"
+    with pytest.raises(ConfigError, match="event_loop"):
+        load_config(port="tcp://127.0.0.1:1", loop={"event_loop": "uv-loop"})  # a typo is refused
+    monkeypatch.setitem(sys.modules, "uvloop", None)  # as if not installed
+    assert loop_factory("auto") is None  # auto falls back to asyncio's own
+    ran: list[bool] = []
+
+    async def main() -> None:
+        ran.append(True)
+
+    with pytest.raises(ValueError, match="uvloop is not installed"):
+        run_loop(main(), "uvloop")  # asked for by name: a clear error, nothing run
+    assert not ran
