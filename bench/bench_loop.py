@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/bench_loop.py [--quick]
 
-1. Wake lateness (timer wake - requested wake) of the service's tick, side by side with a bare
+1. Wake lateness (timer wake - requested wake) of the service's tick on its timer (`phase_lock`
+   off: phase-locked, a SIP runs the tick and nothing wakes), side by side with a bare
    `asyncio.sleep`-until loop at the same period, in alternating blocks of the same run (so that
    background load hits both alike); idle and with both cores loaded by CPU-hog processes.
    The service runs in this process, RUNNING a circle, against a fake robot in its own process (pty).
@@ -98,7 +99,7 @@ def lateness_comparison(block_s: float, blocks: int, hogs: int) -> dict[str, Any
         time.sleep(0.5)
         for _ in range(blocks):
             bare += asyncio.run(bare_loop(block_s))
-            res = asyncio.run(service_block(f"serial://{path}", block_s))
+            res = asyncio.run(service_block(f"serial://{path}", block_s, phase_lock=False))
             svc += res["lateness"]
             misses += res["misses"]
     finally:

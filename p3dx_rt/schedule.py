@@ -100,15 +100,21 @@ class TickScheduler:
         sip_t: float | None = None,
         last_sip_t: float | None = None,
         sip_period: float | None = None,
+        woke_for: float | None = None,
     ) -> TickTiming:
         """Record the wake; `sip_t` is the arrival time of the SIP that triggered the tick (phase-lock).
+
+        `woke_for`: the instant the wake was for, when not `wake_at()` (a phase-locked tick waits
+        for its SIP from the previous tick on, and only a window that ends without one wakes it:
+        at `window_end()`); the wake lateness is measured from it.
 
         Without a triggering SIP, `last_sip_t` and `sip_period` let the grid *acquire* lock: the
         deadline is pulled toward the predicted next SIP, so SIPs that fall between windows at
         first end up inside them (only when T is a whole number of SIP periods).
         """
         started = woke if started is None else started
-        deadline, wake_at = self.deadline, self.wake_at()
+        deadline = self.deadline
+        wake_at = self.wake_at() if woke_for is None else woke_for
         if not self.phase_lock:
             trigger = "timer"
         elif sip_t is not None and self.sip_in_window(sip_t):

@@ -42,7 +42,7 @@ from p3dx_rt.services.link_supervisor import LinkSupervisor, _describe
 from p3dx_rt.services.loop_tools import PreciseTimer, StepGuard, Worker
 from p3dx_rt.services.robot_link import RobotLink
 from p3dx_rt.services.telemetry import LISTENER_KINDS, TelemetryPublisher, state_dict
-from p3dx_rt.services.ticking import _TICKED, TickLoop
+from p3dx_rt.services.ticking import TickLoop
 from p3dx_rt.services.trajectory_prep import (
     PreparedTrajectory,
     _Trajectory,
@@ -171,7 +171,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self._guard: StepGuard | None = None
         self._fallback_left = 0
         self._quarantine_left = 0
-        self._tick_woke: float | None = None
+        self._window_end_handle: asyncio.TimerHandle | None = None
         self._shutdown = asyncio.Event()
         self._link_changed = asyncio.Event()
         self._sip_waiter: asyncio.Future[Any] | None = None
@@ -307,11 +307,14 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         if sup.state is S.STOPPING and not sup.shutting_down:
             sup.check(st.t)
         waiter = self._sip_waiter
-        if waiter is not None and not waiter.done():
+        sched = self.scheduler
+        # a SIP before the window opens is only the latest state; the wait goes on
+        if waiter is not None and not waiter.done() and sched is not None and st.t >= sched.wake_at():
             if self._fresh(st) and self._inline_ok():
-                # the hot path: the tick runs here, the command is written before we return
+                # the hot path: the tick runs here, the command is written before we return; the
+                # tick task sleeps on, now until the end of the next window
                 self._tick_on_sip(st)
-                waiter.set_result(_TICKED)
+                self._rearm_window_end()
             else:
                 waiter.set_result(st)
                 # the waiting tick resumes first; odom publishing (JSON, Zenoh) queues behind it

@@ -68,7 +68,7 @@ class ServiceCore:
         _guard: StepGuard | None
         _fallback_left: int
         _quarantine_left: int
-        _tick_woke: float | None
+        _window_end_handle: asyncio.TimerHandle | None
         _shutdown: asyncio.Event
         _link_changed: asyncio.Event
         _sip_waiter: asyncio.Future[Any] | None

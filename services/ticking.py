@@ -56,16 +56,34 @@ class TickLoop(ServiceCore):
 
     # ================================================================= the tick
     async def _tick_task(self) -> None:
-        """Sleep to each deadline; phase-locked, wait in the window for the SIP that runs the tick.
+        """Sleep to each deadline; phase-locked, wait for the SIP that runs the tick.
 
-        On the normal path the tick runs inside `_on_sip` (no extra loop iteration between the
-        SIP's bytes and the command's bytes); this task only resumes afterwards, to sleep again.
+        Phase-locked and linked, nothing wakes at a window's opening: the wait for the next SIP
+        starts right after a tick, a SIP inside the window runs the tick within `_on_sip` (no loop
+        iteration between the SIP's bytes and the command's) and moves the wait on to the next
+        window, so this task sleeps through tick after tick. It resumes only when a window ends
+        without a SIP (the window-timeout tick), when a SIP hands it the tick (worker fallback), or
+        when the link goes down.
         """
         sched = self.scheduler
         assert sched is not None
         loop = asyncio.get_running_loop()
         timer = self._timer
         while True:
+            if self._phase_locked():
+                st = self.latest
+                if not self._fresh(st):
+                    st = await self._wait_sip(loop)
+                    if self.clock() < sched.wake_at():
+                        continue  # the link went down before the window opened: sleep to it first
+                woke = self.clock()
+                if st is not None and self._fresh(st):
+                    # a SIP handed the tick over (worker fallback): lateness from the SIP's arrival
+                    await self._run_tick(woke, st.t, st.t)
+                else:
+                    # a window-timeout tick woke for the window's end, not its opening
+                    await self._run_tick(woke, None, sched.window_end())
+                continue
             wake_at = sched.wake_at()
             delay = wake_at - self.clock()
             if delay > 0:
@@ -73,26 +91,19 @@ class TickLoop(ServiceCore):
                     await timer.sleep_until(wake_at)
                 else:
                     await asyncio.sleep(delay)
-            woke = self.clock()
-            sip_t: float | None = None
-            if sched.phase_lock and self.client is not None and self.safety.linked:
-                st = self.latest
-                if not self._fresh(st):
-                    self._tick_woke = woke
-                    got = await self._wait_sip(loop, sched.window_end())
-                    self._tick_woke = None
-                    if got is _TICKED:
-                        continue
-                    st = got
-                if st is not None and self._fresh(st):
-                    sip_t = st.t
-            await self._run_tick(woke, sip_t)
+            if self._phase_locked():
+                continue  # linked while we slept: this window's SIP runs the tick
+            await self._run_tick(self.clock(), None)
+
+    def _phase_locked(self) -> bool:
+        sched = self.scheduler
+        return sched is not None and sched.phase_lock and self.client is not None and self.safety.linked
 
     def _fresh(self, st: Any) -> bool:
         sched = self.scheduler
         return st is not None and sched is not None and st.seq != self._last_used_seq and sched.sip_in_window(st.t)
 
-    def _begin(self, woke: float, sip_t: float | None) -> tuple[TickTiming, float]:
+    def _begin(self, woke: float, sip_t: float | None, woke_for: float | None = None) -> tuple[TickTiming, float]:
         sched = self.scheduler
         assert sched is not None
         started = self.clock()
@@ -110,14 +121,15 @@ class TickLoop(ServiceCore):
             sip_t=sip_t,
             last_sip_t=None if last is None else last.t,
             sip_period=None if client is None else client.sip_cycle_s,
+            woke_for=woke_for,
         )
         self._miss_flag = False
         return timing, ref_t
 
-    async def _run_tick(self, woke: float, sip_t: float | None) -> None:
+    async def _run_tick(self, woke: float, sip_t: float | None, woke_for: float | None = None) -> None:
         sched = self.scheduler
         assert sched is not None
-        timing, ref_t = self._begin(woke, sip_t)
+        timing, ref_t = self._begin(woke, sip_t, woke_for)
         try:
             await self._tick(timing, ref_t)
         except asyncio.CancelledError:
@@ -131,8 +143,8 @@ class TickLoop(ServiceCore):
         """The phase-locked tick, run synchronously inside the SIP callback (the hot path)."""
         sched = self.scheduler
         assert sched is not None
-        woke = self._tick_woke if self._tick_woke is not None else st.t
-        timing, ref_t = self._begin(woke, st.t)
+        wake_at = sched.wake_at()  # nothing woke: the SIP came inside the window the wait was for
+        timing, ref_t = self._begin(wake_at, st.t, wake_at)
         try:
             ctx = self._tick_prepare(timing, ref_t)
             res = self._compute_inline(ctx) if ctx.job is not None else None
@@ -142,16 +154,30 @@ class TickLoop(ServiceCore):
             self._write_zero()
         sched.finish(self.clock())
 
-    async def _wait_sip(self, loop: asyncio.AbstractEventLoop, until: float) -> Any:
+    async def _wait_sip(self, loop: asyncio.AbstractEventLoop) -> Any:
+        """Wait for a SIP in the current window (or for its end: None); `_on_sip` moves the wait on
+        to the next window after each tick it runs itself (`_rearm_window_end`)."""
         fut = loop.create_future()
         self._sip_waiter = fut
-        timeout = until - self.clock()
-        handle = loop.call_later(max(0.0, timeout), _resolve_none, fut)
+        self._rearm_window_end()
         try:
             return await fut
         finally:
-            handle.cancel()
+            if self._window_end_handle is not None:
+                self._window_end_handle.cancel()
+                self._window_end_handle = None
             self._sip_waiter = None
+
+    def _rearm_window_end(self) -> None:
+        """The waiting tick's timeout: the end of the scheduler's current window."""
+        sched, fut, loop = self.scheduler, self._sip_waiter, self._loop
+        if self._window_end_handle is not None:
+            self._window_end_handle.cancel()
+            self._window_end_handle = None
+        if sched is None or fut is None or fut.done() or loop is None:
+            return
+        delay = max(0.0, sched.window_end() - self.clock())
+        self._window_end_handle = loop.call_later(delay, _resolve_none, fut)
 
     def _inline_ok(self) -> bool:
         """Whether this tick's step may run inline (guarded) rather than on the worker."""
@@ -377,7 +403,6 @@ class TickLoop(ServiceCore):
 
 
 _TIMED_OUT = object()
-_TICKED = object()  # a SIP waiter's result: the tick already ran inside `_on_sip`
 #: after an inline step overran, this many ticks run their step on the worker thread
 _FALLBACK_TICKS = 50
 

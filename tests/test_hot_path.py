@@ -147,6 +147,47 @@ async def test_ticks_run_inline_on_the_sip_without_the_worker(tcp_robot) -> None
         await r.close()
 
 
+async def test_phase_locked_ticks_leave_the_tick_task_asleep_and_a_silent_window_wakes_it(tcp_robot) -> None:
+    """SIP after SIP runs its tick inside `_on_sip` while the tick task sleeps on (nothing wakes at
+    a window's opening); a window without a SIP wakes it at the window's end, and that tick's
+    lateness is measured from there, not from the window's opening."""
+    robot, url = tcp_robot
+    ctl = Gated(service_config(url))
+    r = await _running(url, ctl)
+    svc = r.svc
+    waits = 0
+    real_wait = svc._wait_sip
+
+    async def counting(loop: Any) -> Any:
+        nonlocal waits
+        waits += 1
+        return await real_wait(loop)
+
+    svc._wait_sip = counting  # type: ignore[method-assign]
+    ticks: list[dict[str, Any]] = []
+    svc.add_listener("telemetry", lambda d: ticks.append(d["tick"]))
+    try:
+        await asyncio.sleep(0.25)  # the task may be mid-wait (the original) when we start counting
+        waits, n0, w0 = 0, svc.stats.ticks, svc.stats.window_timeouts
+        await asyncio.sleep(1.0)
+        sip_ticks = (svc.stats.ticks - n0) - (svc.stats.window_timeouts - w0)
+        assert sip_ticks >= 8 and waits == 0  # ~10 ticks, the task never resumed
+        assert all(t["wake_lateness"] == 0.0 for t in ticks if t["trigger"] == "sip")
+        robot.faults.sips_paused = True  # one window without a SIP (not long enough to lose the link)
+        await asyncio.sleep(0.15)
+        robot.faults.sips_paused = False
+        await wait_for(lambda: svc.stats.window_timeouts > w0, 1.0)
+        timeouts = [t for t in ticks if t["trigger"] == "window-timeout"]
+        # from the window end, not its opening (~2 W = 80 ms); uvloop's 1 ms timer may fire a little early
+        assert timeouts and all(-0.002 <= t["wake_lateness"] < 0.02 for t in timeouts)
+        assert svc.state is S.RUNNING and waits >= 1  # it woke for the silent window, then locked on again
+        n1 = svc.stats.ticks
+        await wait_for(lambda: svc.stats.ticks >= n1 + 3, 1.0)
+        assert svc.stats.window_timeouts - w0 <= 3
+    finally:
+        await r.close()
+
+
 async def test_a_hung_inline_step_costs_misses_and_a_safe_stop_not_the_loop(tcp_robot) -> None:
     robot, url = tcp_robot
     ctl = Gated(service_config(url))
@@ -246,6 +287,7 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
     async def each() -> None:
         for test in (
             test_ticks_run_inline_on_the_sip_without_the_worker,
+            test_phase_locked_ticks_leave_the_tick_task_asleep_and_a_silent_window_wakes_it,
             test_a_hung_inline_step_costs_misses_and_a_safe_stop_not_the_loop,
             test_estop_from_another_thread_aborts_a_slow_inline_step,
             test_inline_overrun_falls_back_to_the_worker_then_returns,
