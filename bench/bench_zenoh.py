@@ -614,8 +614,10 @@ def main() -> int:
     ap.add_argument("--serve-slow", nargs=3, metavar=("PTY", "EP", "UDP"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.serve_slow:
+        from p3dx_rt.services.loop_tools import run_loop
+
         pty, ep, udp_port = args.serve_slow
-        asyncio.run(serve_slow(pty, ep, int(udp_port)))
+        run_loop(serve_slow(pty, ep, int(udp_port)), "auto")  # the loop `p3dx-rt run` would pick
         return 0
     import logging
 
