@@ -205,13 +205,14 @@ def run(args: argparse.Namespace) -> int:
 
     for warning in unknown_env():
         logging.getLogger("p3dx_rt.run").warning("%s", warning)
-    from p3dx_rt.services.loop_tools import run_loop
+    from p3dx_rt.services.loop_tools import loop_factory, run_loop
 
     try:
-        return run_loop(_main(config, zenoh=not args.no_zenoh), config.loop.event_loop)
+        loop_factory(config.loop.event_loop)  # uvloop asked for by name and missing: said before anything starts
     except ValueError as e:
         print(f"p3dx-rt run: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    return run_loop(_main(config, zenoh=not args.no_zenoh), config.loop.event_loop)
 
 
 def _positive_mb(text: str) -> float:

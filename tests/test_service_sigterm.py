@@ -255,3 +255,24 @@ async def test_log_file_gets_the_log_and_a_bad_log_path_is_a_clear_error(tmp_pat
     text = log.read_text()
     assert rc == 0 and "connected to fake://" in text and "service stopped" in text
     assert "P3DX_RT_ROBOT_IDD is not a p3dx-rt setting" in text and "did you mean P3DX_RT_ROBOT_ID" in text
+
+
+def test_run_asked_for_a_missing_uvloop_says_so_and_starts_nothing(tmp_path: Path) -> None:
+    """`loop.event_loop = uvloop` where uvloop cannot be imported: a configuration error (exit 2)
+    naming it, before any link or Zenoh session is opened."""
+    import subprocess
+
+    stub = tmp_path / "stub" / "uvloop"
+    stub.mkdir(parents=True)
+    (stub / "__init__.py").write_text('raise ImportError("uvloop is not here")\n')
+    env = {k: v for k, v in os.environ.items() if not k.startswith("P3DX_RT_")}
+    env.update({"PYTHONPATH": str(tmp_path / "stub"), "P3DX_RT_LOOP__EVENT_LOOP": "uvloop"})
+    r = subprocess.run(
+        [sys.executable, "-m", "p3dx_rt.services.cli", "run", "--no-zenoh", "--port", "fake://"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    assert "uvloop is not installed" in r.stderr and "Traceback" not in r.stderr

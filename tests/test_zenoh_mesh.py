@@ -146,9 +146,18 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         m.kill_router("a")  # SIGKILL: robot mesh-a loses its router
         t_kill = time.monotonic()
         # it stops by the dead-man rules (its owner's token vanished with the route) ...
-        t_stop = wait_until(
-            lambda: next((t for t, s in states if s in ("STOPPING", "READY", "FAULT")), None), timeout=5
-        )
+        stops = ("STOPPING", "READY", "FAULT")
+
+        def stopped_at() -> float | None:
+            # seen on the state topic, or (when the transitions all happened while the robot was cut
+            # off, so their messages were lost) in its own history once it is back; same host clock
+            seen = next((t for t, s in states if s in stops), None)
+            if seen is not None:
+                return seen
+            hist = status(op, "mesh-a").get("service", {}).get("history", [])
+            return next((h["t"] for h in hist if h["to"] in stops and h["t"] >= t_kill), None)
+
+        t_stop = wait_until(stopped_at, timeout=10)
         assert t_stop - t_kill <= 1.5, t_stop - t_kill
         # ... reconnects through router b ...
         wait_until(lambda: "mesh-a" in alive_robots(op), timeout=5)
