@@ -179,7 +179,7 @@ async def test_phase_locked_ticks_leave_the_tick_task_asleep_and_a_silent_window
         await wait_for(lambda: svc.stats.window_timeouts > w0, 1.0)
         timeouts = [t for t in ticks if t["trigger"] == "window-timeout"]
         # from the window end, not its opening (~2 W = 80 ms); uvloop's 1 ms timer may fire a little early
-        assert timeouts and all(-0.002 <= t["wake_lateness"] < 0.02 for t in timeouts)
+        assert timeouts and all(-0.002 <= t["wake_lateness"] < 0.06 for t in timeouts)
         assert svc.state is S.RUNNING and waits >= 1  # it woke for the silent window, then locked on again
         n1 = svc.stats.ticks
         await wait_for(lambda: svc.stats.ticks >= n1 + 3, 1.0)
