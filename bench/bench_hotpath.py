@@ -30,6 +30,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -142,29 +143,33 @@ HOT_PARTS = (
 )
 
 
+def _wrap_timed(owner: Any, attr: str, clock: Callable[[], float], record: Callable[[float], None]) -> None:
+    """Replace ``owner.attr`` by a wrapper that hands each call's inclusive time on `clock` to
+    `record`. Each wrapper adds a little: read the parts as where the time goes, the stamps as what
+    it adds up to."""
+    f = getattr(owner, attr)
+
+    def timed(*a: Any, **k: Any) -> Any:
+        t = clock()
+        try:
+            return f(*a, **k)
+        finally:
+            record(clock() - t)
+
+    setattr(owner, attr, timed)
+
+
 def _time_parts() -> dict[str, list[float]]:
-    """Wrap each of `HOT_PARTS` to record its inclusive wall time per call (perf_counter). Each
-    wrapper adds a little: read these as where the time goes, the stamps as what it adds up to."""
+    """Each of `HOT_PARTS` timed per call (wall time, perf_counter)."""
     import importlib
 
-    pc = time.perf_counter
     out: dict[str, list[float]] = {}
     for modname, path in HOT_PARTS:
         *owners, attr = path.split(".")
         obj: Any = importlib.import_module(modname)
         for o in owners:
             obj = getattr(obj, o)
-        f = getattr(obj, attr)
-        rec = out.setdefault(path, []).append
-
-        def timed(*a: Any, _f: Any = f, _rec: Any = rec, **k: Any) -> Any:
-            t = pc()
-            try:
-                return _f(*a, **k)
-            finally:
-                _rec(pc() - t)
-
-        setattr(obj, attr, timed)
+        _wrap_timed(obj, attr, time.perf_counter, out.setdefault(path, []).append)
     return out
 
 
@@ -347,17 +352,11 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
     calls: collections.Counter[str] = collections.Counter()
 
     def wrap(owner: Any, attr: str, name: str) -> None:
-        f = getattr(owner, attr)
+        def record(dt: float) -> None:
+            acc[name] += dt
+            calls[name] += 1
 
-        def g(*a: Any, **k: Any) -> Any:
-            t0 = tt()
-            try:
-                return f(*a, **k)
-            finally:
-                acc[name] += tt() - t0
-                calls[name] += 1
-
-        setattr(owner, attr, g)
+        _wrap_timed(owner, attr, tt, record)
 
     async def go() -> dict[str, Any]:
         import p3dx_rt.collision as co
@@ -386,7 +385,8 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
             ep = f"tcp/127.0.0.1:{free_port()}"
             bridge = zb.attach_zenoh(svc, zc.service_config([ep]), "hot")
             await until_idle(svc, task)
-            sub = Subscriber(ep)  # one telemetry subscriber, as in the latency runs
+            # one telemetry subscriber, as in the latency runs; opened off the loop (zenoh.open blocks)
+            sub = await asyncio.to_thread(Subscriber, ep)
             svc.arm()
             svc.start_trajectory(CIRCLE)
             await asyncio.sleep(1.0)

@@ -163,13 +163,12 @@ class TickLoop(ServiceCore):
         try:
             return await fut
         finally:
-            if self._window_end_handle is not None:
-                self._window_end_handle.cancel()
-                self._window_end_handle = None
             self._sip_waiter = None
+            self._rearm_window_end()  # no waiter: only cancels the timeout
 
     def _rearm_window_end(self) -> None:
-        """The waiting tick's timeout: the end of the scheduler's current window."""
+        """The waiting tick's timeout: the end of the scheduler's current window (none without a
+        pending waiter)."""
         sched, fut, loop = self.scheduler, self._sip_waiter, self._loop
         if self._window_end_handle is not None:
             self._window_end_handle.cancel()
