@@ -7,27 +7,40 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_wheel_has_only_the_p3dx_rt_top_level(tmp_path: Path) -> None:
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            str(ROOT),
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-        ],
-        check=True,
-        cwd=tmp_path,
+@pytest.fixture(scope="module")
+def built_wheel(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """One wheel build for the module: the wheel and everything the build printed (not -q, so the
+    backend's warnings are in it)."""
+    out_dir = tmp_path_factory.mktemp("wheel")
+    done = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-v", "-w", str(out_dir)],
+        capture_output=True,
+        text=True,
+        cwd=out_dir,
     )
-    (wheel,) = tmp_path.glob("p3dx_rt-*.whl")
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    (wheel,) = out_dir.glob("p3dx_rt-*.whl")
+    return wheel, done.stdout + done.stderr
+
+
+def test_wheel_build_has_no_packaging_warning(built_wheel: tuple[Path, str]) -> None:
+    """setuptools warns when a directory Python can import is missing from `packages` (it would be
+    dropped from the wheel in a later setuptools); the build must be clean, the maps shipped."""
+    wheel, output = built_wheel
+    assert "absent from the `packages` configuration" not in output, output[-3000:]
+    assert "BuildBackendWarning" not in output, output[-3000:]
+    names = zipfile.ZipFile(wheel).namelist()
+    shipped = {Path(n).name for n in names if n.startswith("p3dx_rt/drivers/fake/maps/")}
+    assert shipped == {p.name for p in (ROOT / "drivers" / "fake" / "maps").glob("*.map")}, shipped
+
+
+def test_wheel_has_only_the_p3dx_rt_top_level(built_wheel: tuple[Path, str]) -> None:
+    wheel, _ = built_wheel
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/", 1)[0] for n in names if not n.split("/", 1)[0].endswith(".dist-info")}
     assert top == {"p3dx_rt"}, top
