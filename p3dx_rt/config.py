@@ -181,6 +181,11 @@ class ServiceConfig(BaseSettings):
         pattern=r"^[a-z-]+(/|://)\S+$",
         description="Zenoh listen endpoint (tcp/127.0.0.1:7447); replaces the config's",
     )
+    zenoh_connect: str | None = Field(
+        None,
+        pattern=r"^[a-z-]+(/|://)\S+$",
+        description="Zenoh endpoint to connect to, e.g. a router (tcp/192.168.1.2:7447); replaces the config's",
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     loop: LoopConfig = LoopConfig()
     limits: LimitsConfig = LimitsConfig()
@@ -388,6 +393,7 @@ port = "fake://"                  # fake:// | tcp://host:8101 | serial:///dev/p3
 controller_preset = "arcos"       # paper | tuned | arcos
 # zenoh_config = "/etc/p3dx-rt/zenoh.json5"   # unset: loopback-only default (tcp/127.0.0.1:7447)
 # zenoh_listen = "tcp/127.0.0.1:7447"         # the service's listen endpoint (replaces the file's)
+# zenoh_connect = "tcp/192.168.1.2:7447"      # a router to connect to (replaces the file's)
 log_level = "INFO"
 
 [loop]

@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("p3dx_rt.services.cmd_calibrate", "odometry calibration (UMBmark) through the driver"),
     "ros2": ("p3dx_rt.services.cmd_ros2", "ROS 2 interface: the keys and types a config would use"),
     "demo-room": ("p3dx_rt.services.cmd_demo_room", "the collision guard demo: the fake robot in a room"),
+    "router": ("p3dx_rt.services.cmd_router", "a Zenoh router for ROS 2 nodes and p3dx-rt (rmw_zenohd's part)"),
 }
 
 

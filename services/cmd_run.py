@@ -27,11 +27,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML config (default: /etc/p3dx-rt/config.toml if present)")
     parser.add_argument("--port", metavar="URL", help="fake://, tcp://host:8101, serial:///dev/x?baud=N or /dev/x")
     parser.add_argument("--robot-id", metavar="ID", help="robot id (Zenoh key space p3dx/<id>/...)")
-    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default: loopback only)")
+    parser.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh JSON5 config (default: loopback only; with --ros2 an rmw_zenoh node's session, docs/ros2.md)",
+    )
     parser.add_argument(
         "--zenoh-listen",
         metavar="ENDPOINT",
-        help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 (config key zenoh_listen)",
+        help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 (config key zenoh_listen; replaces the config's)",
+    )
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. a router at tcp/192.168.1.2:7447 (config key zenoh_connect)",
     )
     parser.add_argument("--no-zenoh", action="store_true", help="run without the Zenoh interface")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="override log_level")
@@ -93,6 +102,10 @@ async def _main(config: Any, *, zenoh: bool) -> int:
             except Exception as exc:  # noqa: BLE001 - a bad Zenoh config must not look like a crash
                 print(f"p3dx-rt run: cannot start the Zenoh interface: {exc}", file=sys.stderr)
                 return 2
+    watch = None
+    plan = getattr(handle, "session_plan", None)
+    if plan is not None and plan.ros_style:
+        watch = asyncio.create_task(_watch_router(handle, plan))
     ros2 = None
     if config.ros2.enabled:
         from p3dx_rt.services.ros2 import node as ros2_node
@@ -105,6 +118,8 @@ async def _main(config: Any, *, zenoh: bool) -> int:
         print(f"p3dx-rt run: {exc}", file=sys.stderr)
         return EXIT_FAILED
     finally:
+        if watch is not None:
+            watch.cancel()
         if ros2 is not None:
             try:
                 await asyncio.wait_for(ros2.aclose(), timeout=0.3)
@@ -122,6 +137,31 @@ async def _main(config: Any, *, zenoh: bool) -> int:
         print(f"p3dx-rt run: {fatal}", file=sys.stderr)
         return EXIT_UNCLEAN
     return EXIT_OK if service.exit_clean is not False else EXIT_UNCLEAN
+
+
+async def _watch_router(handle: Any, plan: Any, *, first_s: float = 1.0, every_s: float = 2.0) -> None:
+    """An rmw_zenoh-style session is useless to ROS nodes without a router: say so once when none
+    answers after `first_s`, and say when one does (Zenoh keeps re-trying the connect endpoint)."""
+    import asyncio
+    import logging
+
+    from p3dx_rt.services import zenoh_config as zc
+
+    log = logging.getLogger("p3dx_rt.run")
+    while getattr(handle, "session", None) is None:
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(first_s)
+    warned = False
+    while True:
+        session = getattr(handle, "session", None)
+        routers = list(session.info.routers_zid()) if session is not None else []
+        if routers:
+            log.info("zenoh router %s reached: ROS 2 nodes on it see this robot", routers[0])
+            return
+        if not warned:
+            log.warning("%s", zc.no_router_hint(plan.connect))
+            warned = True
+        await asyncio.sleep(every_s)
 
 
 def _shutdown_on(service: Any, sig: Any) -> None:
@@ -177,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
             robot_id=args.robot_id,
             zenoh_config=args.zenoh_config,
             zenoh_listen=getattr(args, "zenoh_listen", None),
+            zenoh_connect=getattr(args, "connect", None),
             log_level=args.log_level,
             ros2=ros2,
         )

@@ -23,22 +23,61 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
-def open_router(config_path: str | None = None, listen: Sequence[str] = ()):  # -> zenoh.Session
-    """Open a router session from a file (its mode must be "router") or on the given endpoints."""
+def open_router(
+    config_path: str | None = None,
+    listen: Sequence[str] = (),
+    *,
+    connect: Sequence[str] = (),
+    gossip: bool = False,
+):  # -> zenoh.Session
+    """Open a router session from a file (its mode must be "router") or on the given endpoints.
+
+    `gossip` (without a file): tell connected peers about each other and broker between them, as
+    rmw_zenohd does; ROS 2 nodes (peers) find each other only this way.
+    """
     import zenoh
 
+    return zenoh.open(router_session_config(config_path, listen, connect=connect, gossip=gossip))
+
+
+def router_session_config(
+    config_path: str | None = None,
+    listen: Sequence[str] = (),
+    *,
+    connect: Sequence[str] = (),
+    gossip: bool = False,
+):  # -> zenoh.Config
+    """The config `open_router` opens (a separate step so its errors come before any socket)."""
     from p3dx_rt.services import zenoh_config as zc
 
     if config_path:
-        cfg = zc.load_config(config_path)
-        mode = cfg.get_json("mode")
-        if mode not in ("router", '"router"'):
-            raise zc.ZenohConfigError(f'{config_path}: mode must be "router", not {mode}')
-        if listen:
-            cfg.insert_json5("listen/endpoints", __import__("json").dumps(list(listen)))
-    else:
-        cfg = zc.router_config(listen=list(listen) or [zc.DEFAULT_ENDPOINT])
-    return zenoh.open(cfg)
+        cfg = zc.load_config(config_path, listen=list(listen) or None, connect=list(connect) or None)
+        if zc._get(cfg, "mode") != "router":
+            raise zc.ZenohConfigError(f'{config_path}: mode must be "router", not {zc._get(cfg, "mode")!r}')
+        return cfg
+    extra: dict[str, object] = {}
+    if gossip:
+        extra = {
+            "scouting/gossip/enabled": True,
+            "scouting/gossip/multihop": False,
+            "routing/router/peers_failover_brokering": True,
+        }
+    cfg = zc.build_config("router", listen=list(listen) or [zc.DEFAULT_ENDPOINT], connect=connect, extra=extra)
+    return cfg
+
+
+def serve(session, endpoints: Sequence[str], stop: threading.Event | None = None) -> int:
+    """Print the ready line and keep the router up until SIGTERM/SIGINT (or `stop`)."""
+    stop = stop or threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"router ready {session.zid()} {' '.join(endpoints)}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
 
 
 def free_port() -> int:
@@ -132,17 +171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:
         print(f"router: cannot start: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     eps = args.listen or (zc.endpoints(zc.load_config(args.config)) if args.config else [zc.DEFAULT_ENDPOINT])
-    print(f"router ready {session.zid()} {' '.join(eps)}", flush=True)
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        session.close()
-    return 0
+    return serve(session, eps)
 
 
 if __name__ == "__main__":

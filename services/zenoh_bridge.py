@@ -174,6 +174,7 @@ class ZenohBridge:
             )
         }
         self.fatal: str | None = None
+        self.session_plan: Any = None  # zenoh_config.SessionPlan when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
         self._entities: list[Any] = []
         self._pubs: dict[str, Any] = {}
@@ -938,13 +939,11 @@ async def attach(service: Any, config: Any, *, retry_s: float = 2.0) -> ZenohBri
     """
     from p3dx_rt.services import zenoh_config as zc
 
-    path = getattr(config, "zenoh_config", None)
-    listen = getattr(config, "zenoh_listen", None) or None
-    if listen is not None:
-        listen = [zc.normalize_endpoint(ep) for ep in ([listen] if isinstance(listen, str) else listen)]
-    cfg = zc.load_config(path, listen=listen) if path else zc.service_config(*([listen] if listen else []))
-    for reason in zc.is_exposed(cfg):
-        log.warning("zenoh config %s: %s; make sure authentication and ACLs are configured", path, reason)
+    plan = zc.session_plan(config)  # file, rmw_zenoh-style (--ros2) or loopback default; flags on top
+    log.info("%s", plan.summary())
+    for note in plan.notes:
+        log.warning("zenoh: %s", note)
     bridge = ZenohBridge(service, None, config.robot_id)
-    bridge._open_task = asyncio.ensure_future(bridge._open_in_background(cfg, retry_s))
+    bridge.session_plan = plan
+    bridge._open_task = asyncio.ensure_future(bridge._open_in_background(plan.config, retry_s))
     return bridge

@@ -5,13 +5,19 @@ would expose a robot's command keys to whatever network the robot PC sits on. Ev
 here is explicit: listen/connect endpoints are given, multicast scouting and gossip are off.
 Two commands in two terminals (`p3dx-rt run`, `p3dx-rt client ...`) meet on
 `tcp/127.0.0.1:7447` with no configuration at all.
+
+The exception is `run --ros2` without a config file: the service then opens its session the way
+an rmw_zenoh node does (`ros_session_config`), because ROS nodes find each other only through the
+router's gossip, and a peer that does not gossip is invisible to them.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +35,11 @@ _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", 
 _HOSTPORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})$")
 
 
-def normalize_endpoint(ep: str) -> str:
+def normalize_endpoint(ep: str, *, listen: bool = False) -> str:
     """An endpoint as Zenoh wants it (`tcp/127.0.0.1:7447`). The URL spelling `tcp://host:port`
     is accepted and rewritten; anything else that is not `<protocol>/<address>` is refused with a
-    message that shows the expected form (Zenoh's own error is a Rust backtrace)."""
+    message that shows the expected form (Zenoh's own error is a Rust backtrace). Port 0 (any
+    free port) is a listen endpoint only."""
     text = ep.strip()
     m = re.match(r"^([a-z-]+)://(.*)$", text)
     if m:
@@ -44,8 +51,9 @@ def normalize_endpoint(ep: str) -> str:
     if proto in ("tcp", "udp", "tls", "quic", "ws"):
         addr = rest.split("#", 1)[0].split("?", 1)[0]
         hp = _HOSTPORT.match(addr)
-        if not hp or not 0 < int(hp.group(2)) < 65536:
-            raise ZenohConfigError(f"zenoh endpoint {ep!r}: {hint} (port 1..65535)")
+        low = 0 if listen else 1
+        if not hp or not low <= int(hp.group(2)) < 65536:
+            raise ZenohConfigError(f"zenoh endpoint {ep!r}: {hint} (port {low}..65535)")
     return text
 
 
@@ -73,7 +81,7 @@ def build_config(
         raise ZenohConfigError(f"zenoh mode must be peer, client or router, not {mode!r}")
     cfg = zenoh.Config()
     _set(cfg, "mode", mode)
-    _set(cfg, "listen/endpoints", [normalize_endpoint(e) for e in listen])
+    _set(cfg, "listen/endpoints", [normalize_endpoint(e, listen=True) for e in listen])
     _set(cfg, "connect/endpoints", [normalize_endpoint(e) for e in connect])
     _set(cfg, "scouting/multicast/enabled", False)
     _set(cfg, "scouting/gossip/enabled", False)
@@ -147,7 +155,7 @@ def load_config(
     if connect is not None:
         _set(cfg, "connect/endpoints", [normalize_endpoint(e) for e in connect])
     if listen is not None:
-        _set(cfg, "listen/endpoints", [normalize_endpoint(e) for e in listen])
+        _set(cfg, "listen/endpoints", [normalize_endpoint(e, listen=True) for e in listen])
     if files_dir is not None:
         base = Path(files_dir)
         for key in FILE_KEYS:
@@ -193,12 +201,196 @@ def from_args(path: str | Path | None, default: str = "client") -> zenoh.Config:
     return client_config()
 
 
+def mode_of(cfg: zenoh.Config) -> str:
+    """The session mode a config opens ("peer" when unset, as Zenoh does)."""
+    mode = _get(cfg, "mode")
+    return mode if mode in ("peer", "client", "router") else "peer"
+
+
 def endpoints(cfg: zenoh.Config, which: str = "listen") -> list[str]:
-    """Listen or connect endpoints of a config (for messages and tests)."""
+    """Listen or connect endpoints the session will really use (for messages and tests).
+
+    Zenoh's default is per mode ({"router": [...], "peer": [...]}): only the entry of the config's
+    own mode counts, so a client is never said to listen on the router's tcp/[::]:7447.
+    """
     value = _get(cfg, f"{which}/endpoints")
-    if isinstance(value, dict):  # per-mode form {"router": [...], "peer": [...]}
-        flat: list[str] = []
-        for v in value.values():
-            flat.extend(v)
-        return flat
+    if isinstance(value, dict):
+        value = value.get(mode_of(cfg), [])
+    if which == "listen" and mode_of(cfg) == "client":
+        return []  # a client does not listen, whatever the file says
     return list(value or [])
+
+
+# ---------------------------------------------------------------------------- rmw_zenoh sessions
+
+#: where an rmw_zenoh node looks for its router (rmw_zenohd's default port). rmw_zenoh writes
+#: tcp/localhost:7447; 127.0.0.1 is used here because localhost may resolve to ::1 first, which a
+#: router listening on 127.0.0.1 (`p3dx-rt router`'s default) does not answer.
+ROS_ROUTER_ENDPOINT = DEFAULT_ENDPOINT
+#: the environment rmw_zenoh nodes honour, honoured the same way here
+ENV_SESSION_URI = "ZENOH_SESSION_CONFIG_URI"
+ENV_OVERRIDE = "ZENOH_CONFIG_OVERRIDE"
+
+
+def ros_default_config() -> zenoh.Config:
+    """rmw_zenoh's default node session: a peer that connects to the router on this machine,
+    listens on a free loopback port (so it never collides with the router or another node),
+    learns of other nodes by the router's gossip (one hop) and scouts no multicast.
+
+    Timestamping is on (rmw_zenoh leaves it off for peers): the transient-local `tf_static`
+    publisher needs it, and it changes nothing a subscriber sees.
+    """
+    return build_config(
+        "peer",
+        listen=["tcp/127.0.0.1:0"],
+        connect=[ROS_ROUTER_ENDPOINT],
+        extra={
+            "scouting/gossip/enabled": True,
+            "scouting/gossip/multihop": False,
+            "scouting/gossip/autoconnect": {"router": [], "peer": ["router", "peer"]},
+            "timestamping/enabled": True,
+        },
+    )
+
+
+def parse_override(text: str) -> list[tuple[str, str]]:
+    """`ZENOH_CONFIG_OVERRIDE`: `key=value` pairs separated by `;`, each value JSON5, e.g.
+    `mode="client";connect/endpoints=["tcp/192.168.1.2:7447"]`. A `;` or `=` inside a quoted
+    string, brackets or braces belongs to the value. Empty pairs (a trailing `;`) are skipped."""
+    pairs: list[str] = []
+    depth, quote, start = 0, "", 0
+    for i, ch in enumerate(text):
+        if quote:
+            if ch == quote and text[i - 1] != "\\":
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == ";" and depth == 0:
+            pairs.append(text[start:i])
+            start = i + 1
+    pairs.append(text[start:])
+    out: list[tuple[str, str]] = []
+    for pair in pairs:
+        if not pair.strip():
+            continue
+        key, sep, value = pair.partition("=")
+        key = key.strip().strip("/")
+        if not sep or not key or not value.strip():
+            raise ZenohConfigError(
+                f"{ENV_OVERRIDE}: {pair.strip()!r} is not key=value; expected e.g. "
+                f'{ENV_OVERRIDE}=\'connect/endpoints=["tcp/127.0.0.1:7447"];mode="peer"\''
+            )
+        out.append((key, value.strip()))
+    return out
+
+
+def apply_override(cfg: zenoh.Config, text: str) -> list[str]:
+    """Apply `ZENOH_CONFIG_OVERRIDE` to `cfg` (every pair is checked before any is applied);
+    returns the keys it set."""
+    pairs = parse_override(text)
+    probe = zenoh.Config()
+    for key, value in pairs:  # a bad pair must change nothing: try them all on a scratch config first
+        try:
+            probe.insert_json5(key, value)
+        except Exception as exc:
+            raise ZenohConfigError(f"{ENV_OVERRIDE}: {key}={value} refused by Zenoh: {_reason(exc)}") from exc
+    for key, value in pairs:
+        cfg.insert_json5(key, value)
+    return [k for k, _ in pairs]
+
+
+def _reason(exc: BaseException) -> str:
+    return " ".join(str(exc).split(" at /")[0].split())
+
+
+@dataclass
+class SessionPlan:
+    """The session `p3dx-rt run` opens, and what to say about it."""
+
+    config: zenoh.Config
+    origin: str  # where it came from, for the start-up line
+    ros_style: bool = False  # an rmw_zenoh-style peer that expects a router at `connect`
+    notes: list[str] = field(default_factory=list)  # warnings to log at start-up
+
+    @property
+    def listen(self) -> list[str]:
+        return endpoints(self.config, "listen")
+
+    @property
+    def connect(self) -> list[str]:
+        return endpoints(self.config, "connect")
+
+    def summary(self) -> str:
+        mode = mode_of(self.config)
+        listen = ", ".join(self.listen) or "nothing"
+        connect = ", ".join(self.connect) or "nothing"
+        return f"zenoh {mode} session ({self.origin}): listens on {listen}, connects to {connect}"
+
+
+def session_plan(service_config: Any, environ: Mapping[str, str] | None = None) -> SessionPlan:
+    """The one place that decides the service's Zenoh session from its config and environment.
+
+    - `zenoh_config` (a file): used as given; `zenoh_listen` / `zenoh_connect` replace its endpoints.
+    - else with `[ros2] enabled`: as an rmw_zenoh node: `ZENOH_SESSION_CONFIG_URI` or
+      `ros_default_config()`, then `ZENOH_CONFIG_OVERRIDE`, then the two flags.
+    - else the loopback default (listen tcp/127.0.0.1:7447), with the two flags.
+    """
+    env = os.environ if environ is None else environ
+    path = getattr(service_config, "zenoh_config", None)
+    listen = _flag(getattr(service_config, "zenoh_listen", None), listen=True)
+    connect = _flag(getattr(service_config, "zenoh_connect", None))
+    ros2 = getattr(getattr(service_config, "ros2", None), "enabled", False)
+    notes: list[str] = []
+    if path:
+        cfg = load_config(path, listen=listen, connect=connect)
+        plan = SessionPlan(cfg, f"file {path}")
+        if ros2 and env.get(ENV_OVERRIDE):
+            notes.append(f"{ENV_OVERRIDE} is set but not applied: --zenoh-config {path} is used as written")
+    elif ros2:
+        uri = env.get(ENV_SESSION_URI, "").strip()
+        if uri:
+            cfg, origin = load_config(uri), f"{ENV_SESSION_URI}={uri}"
+        else:
+            cfg, origin = ros_default_config(), "rmw_zenoh's default node session"
+        override = env.get(ENV_OVERRIDE, "")
+        if override.strip():
+            keys = apply_override(cfg, override)
+            origin += f" + {ENV_OVERRIDE} ({', '.join(keys)})"
+        if listen is not None:
+            _set(cfg, "listen/endpoints", listen)
+        if connect is not None:
+            _set(cfg, "connect/endpoints", connect)
+        plan = SessionPlan(cfg, origin, ros_style=mode_of(cfg) != "router" and bool(endpoints(cfg, "connect")))
+    else:
+        cfg = service_config_for(listen, connect)
+        plan = SessionPlan(cfg, "loopback default")
+    for reason in is_exposed(plan.config):
+        notes.append(f"{reason}; make sure authentication and ACLs are configured (docs/zenoh.md)")
+    plan.notes = notes
+    return plan
+
+
+def service_config_for(listen: Sequence[str] | None, connect: Sequence[str] | None) -> zenoh.Config:
+    return service_config(listen if listen is not None else (DEFAULT_ENDPOINT,), connect or ())
+
+
+def _flag(value: str | Sequence[str] | None, *, listen: bool = False) -> list[str] | None:
+    if value is None or value == "":
+        return None
+    return [normalize_endpoint(e, listen=listen) for e in ([value] if isinstance(value, str) else value)]
+
+
+def no_router_hint(connect: Sequence[str]) -> str:
+    """What to say when an rmw_zenoh-style session finds no router (ROS nodes cannot see it)."""
+    where = ", ".join(connect) or ROS_ROUTER_ENDPOINT
+    return (
+        f"no Zenoh router answers at {where}: ROS 2 nodes will not see this robot until one does "
+        "(the service keeps trying). Start one on this machine with `p3dx-rt router` "
+        "(or `ros2 run rmw_zenoh_cpp rmw_zenohd`), point at another with --connect ENDPOINT, "
+        "or run without a router: --zenoh-listen tcp/127.0.0.1:7447 for local p3dx-rt clients "
+        "(docs/ros2.md, 'Robot PC setups')"
+    )

@@ -446,8 +446,7 @@ class _Pending:
         else:
             from p3dx_rt.services import zenoh_config as zc
 
-            path = getattr(config, "zenoh_config", None)
-            zcfg = zc.load_config(path) if path else zc.service_config()
+            zcfg = zc.session_plan(config).config  # the session the bridge would have opened
             session, owns = await asyncio.to_thread(zenoh.open, zcfg), True
         node = Ros2Node(service, session, config.ros2, owns_session=owns)
         self.node = node.start()  # on the loop, like the bridge: declarations do not wait for the network
