@@ -39,10 +39,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, helptext) in SUBCOMMANDS.items():
         module = importlib.import_module(mod)
-        p = sub.add_parser(name, help=helptext, description=(module.__doc__ or helptext).strip().splitlines()[0])
+        p = sub.add_parser(name, help=helptext, description=_description(module.__doc__, helptext))
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
+
+
+def _description(doc: str | None, helptext: str) -> str:
+    """A subcommand's `--help` text: the first paragraph of its module docstring, whole (a first
+    line alone can stop mid-sentence)."""
+    first = (doc or helptext).strip().split("\n\n", 1)[0]
+    return " ".join(first.split())
 
 
 #: exit status after the reader of stdout went away (`p3dx-rt schema | head -1`): what a shell

@@ -1,6 +1,8 @@
 """A live Foxglove view of a robot: `p3dx-rt view --robot ID [--listen 127.0.0.1:8765]`, or of a
 recording: `p3dx-rt view FILE.mcap [--rate N]`. Open Foxglove, "Open connection", Foxglove
-WebSocket, ws://127.0.0.1:8765, and load deploy/foxglove/p3dx-rt.json as the layout.
+WebSocket, ws://127.0.0.1:8765, and load deploy/foxglove/p3dx-rt.json as the layout. Clients may
+offer either subprotocol name, `foxglove.sdk.v1` (Foxglove, current Lichtblick) or
+`foxglove.websocket.v1` (`@foxglove/ws-protocol`, older Lichtblick, roslibjs-foxglove).
 
 A separate process rather than part of the service: the service's loop carries no WebSocket server
 and no per-client encoding, the view reaches the robot through Zenoh like `watch` (so the Zenoh ACL's
@@ -36,8 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="HOST:PORT",
         help="Foxglove WebSocket address (default 127.0.0.1:8765; port 0 = any free port)",
     )
-    parser.add_argument("--rate", default="1", help="with FILE: 1, N or max")
-    parser.add_argument("--duration", type=float, default=None, metavar="S")
+    parser.add_argument("--rate", default="1", help="with FILE: replay speed, 1 (recorded timing), N times or max")
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)"
+    )
     add_zenoh_arguments(parser)
 
 
@@ -93,7 +97,7 @@ def _start(fv: Any, view: Any, host: str, port: int) -> Any:
     server = fv.start_server(view, host, port)
     print(
         f"Foxglove view of {view.robot_id} on ws://{host}:{server.port} "
-        f"(subprotocol foxglove.sdk.v1); channels: {', '.join(view.topics())}",
+        f"(subprotocol foxglove.sdk.v1 or foxglove.websocket.v1); channels: {', '.join(view.topics())}",
         flush=True,
     )
     return server

@@ -379,9 +379,18 @@ def subscribe(session: Any, prefix: str, feed: Feed, clock_ns: Callable[[], int]
 
 
 def start_server(view: View, host: str, port: int) -> Any:
-    """The Foxglove WebSocket server for `view` (view-only: no client capabilities)."""
+    """The Foxglove WebSocket server for `view` (view-only: no client capabilities), on (host, port)
+    for clients offering either subprotocol name: the SDK server listens on a private loopback port
+    behind `foxglove_shim.SubprotocolShim` (the SDK accepts only `foxglove.sdk.v1`)."""
     import foxglove
 
-    return foxglove.start_server(
-        name=f"p3dx-rt {view.robot_id}", host=host, port=port, context=view.context, capabilities=[]
+    from p3dx_rt.services.foxglove_shim import SubprotocolShim
+
+    sdk = foxglove.start_server(
+        name=f"p3dx-rt {view.robot_id}", host="127.0.0.1", port=0, context=view.context, capabilities=[]
     )
+    try:
+        return SubprotocolShim(sdk, host, port)
+    except BaseException:
+        sdk.stop()
+        raise

@@ -72,3 +72,13 @@ def test_a_reader_that_stays_gets_everything_and_status_0() -> None:
         [sys.executable, "-m", "p3dx_rt.services.cli", "schema", "--list"], capture_output=True, timeout=60
     )
     assert done.returncode == 0 and b"telemetry" in done.stdout
+
+
+def test_every_subcommand_help_ends_its_first_sentence() -> None:
+    """`--help` shows the module docstring's first paragraph whole, never a line cut mid-sentence."""
+    from p3dx_rt.services.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        assert p.description and p.description.rstrip("`)").endswith("."), (name, p.description)

@@ -6,6 +6,7 @@ the robot's payloads arriving over a real Zenoh session."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import base64
 import json
 import math
@@ -239,3 +240,169 @@ def test_the_layout_only_names_channels_the_view_offers():
         for p in cfg.get("paths", []):
             topic, field = p["value"].split(".")
             assert field in fields[topic.rsplit("/", 1)[-1]], p
+
+
+# ------------------------------------------------------------------ both subprotocol names
+
+CLASSIC = "foxglove.websocket.v1"
+
+
+def _telemetry(robot: str, k: int) -> dict:
+    return S.Telemetry(
+        robot_id=robot, t=float(k), seq=k, state="RUNNING", pose={"x": 0.1 * k, "y": 0.0, "theta": 0.0}
+    ).model_dump(mode="json")
+
+
+@pytest.mark.parametrize("name", [SUBPROTOCOL, CLASSIC])
+async def test_a_client_offering_either_name_gets_that_name_and_the_data(name):
+    """The SDK speaks only foxglove.sdk.v1; the shim in front answers a classic client under the
+    name it offered (a client closes a connection whose chosen name it did not offer)."""
+    view = fv.View("r2")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[name]) as ws:
+            assert ws.subprotocol == name
+            client = FoxgloveClient(ws)
+            await client.handshake(view.topics())
+            assert client.server_info["name"] == "p3dx-rt r2"
+            await client.subscribe_all()
+            await asyncio.sleep(0.2)
+            for k in range(3):
+                view.on_payload("telemetry", _telemetry("r2", k), 10**18 + k)
+            await client.collect(lambda m: len(m.get("/p3dx/r2/tf", [])) == 3)
+        assert client.messages["/p3dx/r2/tf"][-1][1].translation.x == pytest.approx(0.2)
+        assert server.renamed == (1 if name == CLASSIC else 0)
+    finally:
+        server.stop()
+
+
+async def test_offering_both_names_picks_the_current_one():
+    view = fv.View("r3")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[CLASSIC, SUBPROTOCOL]) as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+            await FoxgloveClient(ws).handshake(view.topics())
+    finally:
+        server.stop()
+
+
+async def test_a_client_offering_neither_name_is_told_which_are_accepted():
+    view = fv.View("r4")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    try:
+        with pytest.raises(websockets.exceptions.InvalidStatus) as info:
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=["chat.v2"]):
+                pass
+        resp = info.value.response
+        assert resp.status_code == 400
+        body = resp.body.decode()
+        assert SUBPROTOCOL in body and CLASSIC in body and "chat.v2" in body, body
+        assert server.refused == 1
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[CLASSIC]) as ws:
+            await FoxgloveClient(ws).handshake(view.topics())  # a refusal leaves the server serving
+    finally:
+        server.stop()
+
+
+async def test_a_client_that_sends_garbage_or_nothing_costs_nothing():
+    view = fv.View("r5")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    try:
+        r, w = await asyncio.open_connection("127.0.0.1", server.port)
+        w.write(b"\x00" * 70000)  # no end of head within the limit
+        await w.drain()
+        assert await asyncio.wait_for(r.read(), 5) == b""  # closed on it
+        w.close()
+        r, w = await asyncio.open_connection("127.0.0.1", server.port)
+        w.close()  # connect and leave
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[CLASSIC]) as ws:
+            await FoxgloveClient(ws).handshake(view.topics())
+    finally:
+        server.stop()
+
+
+def test_a_busy_port_is_an_error_not_a_hang():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        with pytest.raises(OSError):
+            fv.start_server(fv.View("r6"), "127.0.0.1", s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def ws_protocol_client(tmp_path_factory):
+    """@foxglove/ws-protocol and ws installed into a temp dir (npm, registry only); skipped with
+    the reason where node/npm or the registry is not there."""
+    import shutil
+
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if not node or not npm:
+        pytest.skip("node/npm not installed: the @foxglove/ws-protocol client check needs them")
+    d = tmp_path_factory.mktemp("npm")
+    try:
+        done = subprocess.run(
+            [npm, "install", "--no-audit", "--no-fund", "--silent", "--prefer-offline", "@foxglove/ws-protocol", "ws"],
+            cwd=d,
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.skip("npm install of @foxglove/ws-protocol took over 90 s (no registry?)")
+    if done.returncode != 0:
+        pytest.skip(f"npm install of @foxglove/ws-protocol failed (no registry?): {done.stderr.strip()[-300:]}")
+    from pathlib import Path
+
+    script = d / "client.js"
+    script.write_text((Path(__file__).parent / "data" / "foxglove_ws_client.js").read_text())
+    return node, script
+
+
+async def test_foxglove_ws_protocol_client_connects_with_its_default_subprotocol(ws_protocol_client):
+    node, script = ws_protocol_client
+    view = fv.View("r7")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    proc = await asyncio.create_subprocess_exec(
+        node,
+        str(script),
+        f"ws://127.0.0.1:{server.port}",
+        "/p3dx/r7/telemetry",
+        cwd=script.parent,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        k = 0
+        while proc.returncode is None:  # publish until the client has its message and leaves
+            view.on_payload("telemetry", _telemetry("r7", k), 10**18 + k)
+            k += 1
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(proc.wait(), 0.1)
+        out, err = await proc.communicate()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        server.stop()
+    events = [json.loads(line) for line in out.decode().splitlines()]
+    assert proc.returncode == 0, (events, err.decode())
+    info = next(e for e in events if e["event"] == "serverInfo")
+    assert info["offered"] == CLASSIC and info["subprotocol"] == CLASSIC and info["name"] == "p3dx-rt r7"
+    adv = next(e for e in events if e["event"] == "advertise")
+    assert set(view.topics()) <= set(adv["topics"])
+    msg = next(e for e in events if e["event"] == "message")
+    assert msg["topic"] == "/p3dx/r7/telemetry" and msg["json"]["robot_id"] == "r7"
+
+
+def test_view_help_is_complete():
+    out = subprocess.run(
+        [sys.executable, "-m", "p3dx_rt.services.cli", "view", "--help"], capture_output=True, text=True, timeout=30
+    ).stdout
+    flat = " ".join(out.split())
+    assert "or of a recording: `p3dx-rt view FILE.mcap [--rate N]`." in flat, out
+    assert "foxglove.sdk.v1" in flat and "foxglove.websocket.v1" in flat, out
+    for opt in ("--robot ID", "--listen HOST:PORT", "--rate", "--duration S"):
+        assert opt in out, opt
