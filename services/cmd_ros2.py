@@ -1,7 +1,9 @@
 """ROS 2 interface helpers: `p3dx-rt ros2 topics` prints the keys, types and graph tokens.
 
 Compare its output with `ros2 topic list -t` / `ros2 service list -t` on the ROS side, or with
-`z_sub -k '0/**'` on the Zenoh side. Nothing is opened: the Zenoh id in tokens is a placeholder.
+`z_sub -k '0/**'` on the Zenoh side. `p3dx-rt ros2 session` prints the Zenoh session `run --ros2`
+would open (mode, listen and connect endpoints, where they came from, warnings). Nothing is
+opened: the Zenoh id in tokens is a placeholder.
 """
 
 from __future__ import annotations
@@ -21,6 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--distro", choices=["jazzy", "humble", "kilted", "rolling"], help="override [ros2] distro")
     p.add_argument("--tokens", action="store_true", help="also print the liveliness tokens (rmw_zenoh)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    q = sub.add_parser("session", help="the Zenoh session `run --ros2` would open, and why")
+    q.add_argument("--config", metavar="FILE", help="TOML config (default: /etc/p3dx-rt/config.toml if present)")
+    q.add_argument("--zenoh-config", metavar="FILE", help="as for run")
+    q.add_argument("--zenoh-listen", metavar="ENDPOINT", help="as for run")
+    q.add_argument("--connect", metavar="ENDPOINT", help="as for run")
+    q.add_argument("--json", action="store_true", help="machine-readable output")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -28,8 +36,14 @@ def run(args: argparse.Namespace) -> int:
     from p3dx_rt.services.ros2.topics import resolve
     from p3dx_rt.services.ros2.wire import Codec
 
+    if getattr(args, "ros2_command", None) == "session":
+        return _session(args)
     if getattr(args, "ros2_command", None) != "topics":
-        print("usage: p3dx-rt ros2 topics [--config FILE] [--ros-namespace NS] [--ros-domain N] ...", file=sys.stderr)
+        print(
+            "usage: p3dx-rt ros2 topics [--config FILE] [--ros-namespace NS] [--ros-domain N] ...\n"
+            "       p3dx-rt ros2 session [--config FILE] [--zenoh-config FILE] [--connect EP] [--zenoh-listen EP]",
+            file=sys.stderr,
+        )
         return 2
     try:
         base = load_config(args.config, use_default_path=True).ros2.model_dump()
@@ -81,4 +95,37 @@ def run(args: argparse.Namespace) -> int:
             print(f"      token: {r.token}")
     if args.tokens and node_tok:
         print(f"  node token: {node_tok}")
+    return 0
+
+
+def _session(args: argparse.Namespace) -> int:
+    """What `run --ros2` with these options opens: the same decision (`session_plan`), not opened."""
+    from p3dx_rt.config import ConfigError, load_config
+    from p3dx_rt.services import zenoh_config as zc
+
+    try:
+        base = load_config(args.config, use_default_path=True).ros2.model_dump()
+        base["enabled"] = True
+        config = load_config(
+            args.config,
+            use_default_path=True,
+            zenoh_config=args.zenoh_config,
+            zenoh_listen=args.zenoh_listen,
+            zenoh_connect=args.connect,
+            ros2=base,
+        )
+        plan = zc.session_plan(config)
+    except (ConfigError, zc.ZenohConfigError) as e:
+        print(f"p3dx-rt ros2 session: {e}", file=sys.stderr)
+        return 2
+    mode = zc.mode_of(plan.config)
+    if args.json:
+        doc = {"mode": mode, "origin": plan.origin, "listen": plan.listen, "connect": plan.connect}
+        print(json.dumps({**doc, "expects_router": plan.ros_style, "warnings": plan.notes}, indent=2))
+        return 0
+    print(plan.summary())
+    if plan.ros_style:
+        print(f"  ROS 2 nodes see this robot through the router at {', '.join(plan.connect)}")
+    for note in plan.notes:
+        print(f"  warning: {note}")
     return 0

@@ -326,7 +326,7 @@ class SessionPlan:
 
     def summary(self) -> str:
         mode = mode_of(self.config)
-        listen = ", ".join(self.listen) or "nothing"
+        listen = ", ".join(e + (" (a free port)" if e.endswith(":0") else "") for e in self.listen) or "nothing"
         connect = ", ".join(self.connect) or "nothing"
         return f"zenoh {mode} session ({self.origin}): listens on {listen}, connects to {connect}"
 

@@ -56,8 +56,9 @@ class Proc:
     def __init__(self, argv: list[str], tmp: Path, name: str, env: dict[str, str] | None = None) -> None:
         self.err_path = tmp / f"{name}.stderr"
         self.err = self.err_path.open("w")
+        base = {k: v for k, v in os.environ.items() if k not in (zc.ENV_OVERRIDE, zc.ENV_SESSION_URI)}
         self.proc = subprocess.Popen(
-            argv, stdout=subprocess.PIPE, stderr=self.err, text=True, env={**os.environ, **(env or {})}, cwd=tmp
+            argv, stdout=subprocess.PIPE, stderr=self.err, text=True, env={**base, **(env or {})}, cwd=tmp
         )
 
     def ready_line(self, prefix: str, timeout: float = 20.0) -> str:

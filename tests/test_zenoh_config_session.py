@@ -169,3 +169,37 @@ def test_run_refuses_a_bad_endpoint_flag_before_starting(flag: str, value: str, 
 def test_run_help_names_both_flags() -> None:
     out = subprocess.run([*CLI, "run", "--help"], capture_output=True, text=True, timeout=60).stdout
     assert "--connect ENDPOINT" in out and "--zenoh-listen ENDPOINT" in out and "--zenoh-config FILE" in out
+
+
+# ------------------------------------------------------------------ p3dx-rt ros2 session
+
+
+def _session_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    import os
+
+    base = {k: v for k, v in os.environ.items() if k not in (zc.ENV_OVERRIDE, zc.ENV_SESSION_URI)}
+    return subprocess.run(
+        [*CLI, "ros2", "session", *args], capture_output=True, text=True, timeout=60, env={**base, **(env or {})}
+    )
+
+
+def test_ros2_session_prints_what_run_would_open() -> None:
+    done = _session_cli(env={zc.ENV_OVERRIDE: 'connect/endpoints=["tcp/127.0.0.1:17447"]'})
+    assert done.returncode == 0, done.stderr
+    assert "zenoh peer session (rmw_zenoh's default node session + ZENOH_CONFIG_OVERRIDE" in done.stdout
+    assert "listens on tcp/127.0.0.1:0 (a free port), connects to tcp/127.0.0.1:17447" in done.stdout
+    js = json.loads(_session_cli("--json", "--connect", "tcp/127.0.0.1:17449").stdout)
+    assert js["mode"] == "peer" and js["connect"] == ["tcp/127.0.0.1:17449"] and js["expects_router"] is True
+
+
+def test_ros2_session_of_a_client_file_claims_no_listener(tmp_path: Path) -> None:
+    f = tmp_path / "client.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17001"] } }')
+    done = _session_cli("--zenoh-config", str(f))
+    assert done.returncode == 0, done.stderr
+    assert "listens on nothing" in done.stdout and "tcp/[::]" not in done.stdout, done.stdout
+
+
+def test_ros2_session_refuses_a_bad_override_with_the_form() -> None:
+    done = _session_cli(env={zc.ENV_OVERRIDE: "mode"})
+    assert done.returncode == 2 and "is not key=value" in done.stderr and "Traceback" not in done.stderr
