@@ -6,8 +6,8 @@ the robot's payloads arriving over a real Zenoh session."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import base64
+import contextlib
 import json
 import math
 import struct

@@ -43,7 +43,11 @@ def ros_node_config(router: str) -> zenoh.Config:
                 "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
                 "scouting": {
                     "multicast": {"enabled": False},
-                    "gossip": {"enabled": True, "multihop": False, "autoconnect": {"router": [], "peer": ["router", "peer"]}},
+                    "gossip": {
+                        "enabled": True,
+                        "multihop": False,
+                        "autoconnect": {"router": [], "peer": ["router", "peer"]},
+                    },
                 },
             }
         )
@@ -200,7 +204,8 @@ def test_doc_setup_service_beside_a_router(tmp_path: Path, ports: dict[str, int]
     try:
         router.ready_line("router ready")
         env = {zc.ENV_OVERRIDE: f'connect/endpoints=["{router_ep}"]'}
-        err = _check_ros_and_json(tmp_path, router_ep, _argv(lines[1], port="fake://", router_ep=router_ep), "ros1", env)
+        run_argv = _argv(lines[1], port="fake://", router_ep=router_ep)
+        err = _check_ros_and_json(tmp_path, router_ep, run_argv, "ros1", env)
         assert "is busy" not in err
         assert "no Zenoh router answers" not in err, err
         assert "rmw_zenoh's default node session" in err and "ZENOH_CONFIG_OVERRIDE" in err, err

@@ -17,6 +17,7 @@ from p3dx_rt.config import load_config
 from p3dx_rt.services import zenoh_config as zc
 
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
+NO_MCAST = ", scouting: { multicast: { enabled: false } }"
 
 
 def plan(env: dict[str, str] | None = None, **over: object) -> zc.SessionPlan:
@@ -31,7 +32,10 @@ def get(cfg: zenoh.Config, key: str) -> object:
 
 
 def test_override_pairs_split_on_semicolons_outside_values() -> None:
-    text = 'mode="client";connect/endpoints=["tcp/10.0.0.2:7447", "tcp/a;b:1"];scouting/gossip/autoconnect={router:[],peer:["peer"]};'
+    text = (
+        'mode="client";connect/endpoints=["tcp/10.0.0.2:7447", "tcp/a;b:1"];'
+        'scouting/gossip/autoconnect={router:[],peer:["peer"]};'
+    )
     assert zc.parse_override(text) == [
         ("mode", '"client"'),
         ("connect/endpoints", '["tcp/10.0.0.2:7447", "tcp/a;b:1"]'),
@@ -92,7 +96,7 @@ def test_ros2_applies_the_override_then_the_flags() -> None:
 
 def test_ros2_reads_zenoh_session_config_uri(tmp_path: Path) -> None:
     f = tmp_path / "node.json5"
-    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17000"] }, scouting: { multicast: { enabled: false } } }')
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17000"] }' + NO_MCAST + " }")
     p = plan({zc.ENV_SESSION_URI: str(f)}, ros2={"enabled": True})
     assert zc.mode_of(p.config) == "client" and p.connect == ["tcp/127.0.0.1:17000"]
     assert p.listen == [] and p.notes == []  # a client listens on nothing, and nobody says otherwise
@@ -102,7 +106,7 @@ def test_ros2_reads_zenoh_session_config_uri(tmp_path: Path) -> None:
 def test_a_client_file_is_never_said_to_listen(tmp_path: Path) -> None:
     """The issue's false warning: a client config was reported as listening on tcp/[::]:7447."""
     f = tmp_path / "client.json5"
-    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17001"] }, scouting: { multicast: { enabled: false } } }')
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17001"] }' + NO_MCAST + " }")
     p = plan(zenoh_config=str(f), ros2={"enabled": True})
     assert p.listen == [] and not any("listens" in n for n in p.notes), p.notes
     assert zc.is_exposed(p.config) == []
@@ -110,7 +114,7 @@ def test_a_client_file_is_never_said_to_listen(tmp_path: Path) -> None:
 
 def test_a_file_with_ros2_ignores_the_override_and_says_so(tmp_path: Path) -> None:
     f = tmp_path / "peer.json5"
-    f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:17002"] }, scouting: { multicast: { enabled: false } } }')
+    f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:17002"] }' + NO_MCAST + " }")
     p = plan({zc.ENV_OVERRIDE: 'mode="client"'}, zenoh_config=str(f), ros2={"enabled": True})
     assert zc.mode_of(p.config) == "peer" and p.listen == ["tcp/127.0.0.1:17002"]
     assert any("ZENOH_CONFIG_OVERRIDE is set but not applied" in n for n in p.notes), p.notes
