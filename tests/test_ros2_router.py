@@ -264,3 +264,57 @@ def test_bad_override_is_refused_before_anything_starts(tmp_path: Path) -> None:
     assert rc == 2, err
     assert "ZENOH_CONFIG_OVERRIDE" in err and "scouting/nosuch" in err, err
     assert "Traceback" not in err
+
+
+def test_router_started_after_the_service_is_found(tmp_path: Path, ports: dict[str, int]) -> None:
+    """The wrong order on a robot PC: the service first (it warns), the router a few seconds
+    later; Zenoh keeps trying the connect endpoint and ROS nodes then see the robot."""
+    router_ep = f"tcp/127.0.0.1:{ports['router']}"
+    svc = Proc(
+        [*CLI, "run", "--ros2", "--port", "fake://", "--robot-id", "ros5"],
+        tmp_path,
+        "run",
+        {zc.ENV_OVERRIDE: f'connect/endpoints=["{router_ep}"]'},
+    )
+    router = None
+    node = None
+    try:
+        wait_until_sync(lambda: "no Zenoh router answers" in svc.stderr() or svc.proc.poll() is not None, timeout=30)
+        assert svc.proc.poll() is None, svc.stderr()
+        router = Proc([*CLI, "router", "--listen", router_ep], tmp_path, "router")
+        router.ready_line("router ready")
+        node = RosNode(router_ep)
+        wait_until_sync(lambda: node.odom_count() >= 3, timeout=40, step=0.1)
+        wait_until_sync(lambda: "zenoh router" in svc.stderr() and "reached" in svc.stderr(), timeout=10)
+    finally:
+        if node is not None:
+            node.close()
+        assert svc.stop() == 0, svc.stderr()
+        if router is not None:
+            router.stop()
+
+
+def test_a_client_mode_config_claims_no_listener(tmp_path: Path, ports: dict[str, int]) -> None:
+    """The issue's hand-written workaround, `mode: "client"` through the router: it works, and the
+    start-up log no longer says it listens on tcp/[::]:7447 (a client listens on nothing)."""
+    router_ep = f"tcp/127.0.0.1:{ports['router']}"
+    cfg = tmp_path / "client.json5"
+    cfg.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [router_ep]},
+                "scouting": {"multicast": {"enabled": False}},
+                "timestamping": {"enabled": True},
+            }
+        )
+    )
+    router = Proc([*CLI, "router", "--listen", router_ep], tmp_path, "router")
+    try:
+        router.ready_line("router ready")
+        argv = [*CLI, "run", "--ros2", "--port", "fake://", "--zenoh-config", str(cfg)]
+        err = _check_ros_and_json(tmp_path, router_ep, argv, "ros6", {})
+        assert "listens on nothing" in err, err
+        assert "tcp/[::]" not in err and "make sure authentication and ACLs" not in err, err
+    finally:
+        router.stop()
