@@ -357,8 +357,9 @@ class ZenohBridge:
                     ep = re.search(r"bound to (\S+?):? \[", text)
                     self._die(
                         f"zenoh listen endpoint {ep.group(1) if ep else ''} is busy (another "
-                        "`p3dx-rt run` on this machine?): give this one --zenoh-listen "
-                        "tcp/127.0.0.1:<free port>, or make both clients of one router"
+                        "`p3dx-rt run`, or a Zenoh router such as rmw_zenohd, on this machine?): give this "
+                        "one --zenoh-listen tcp/127.0.0.1:<free port>, or connect to that router instead "
+                        "(--connect ENDPOINT; with --ros2 no --zenoh-config is needed, docs/ros2.md)"
                     )
                     return
                 log.warning("zenoh session not open (%s); retrying in %.0f s", text.split(" at /")[0], retry_s)
