@@ -353,7 +353,10 @@ def session_plan(service_config: Any, environ: Mapping[str, str] | None = None) 
     elif ros2:
         uri = env.get(ENV_SESSION_URI, "").strip()
         if uri:
-            cfg, origin = load_config(uri), f"{ENV_SESSION_URI}={uri}"
+            try:
+                cfg, origin = load_config(uri), f"{ENV_SESSION_URI}={uri}"
+            except ZenohConfigError as exc:
+                raise ZenohConfigError(f"{ENV_SESSION_URI}={uri}: {exc} (unset it for rmw_zenoh's default)") from exc
         else:
             cfg, origin = ros_default_config(), "rmw_zenoh's default node session"
         override = env.get(ENV_OVERRIDE, "")

@@ -103,6 +103,11 @@ def test_ros2_reads_zenoh_session_config_uri(tmp_path: Path) -> None:
     assert f"ZENOH_SESSION_CONFIG_URI={f}" in p.summary() and "listens on nothing" in p.summary()
 
 
+def test_a_missing_session_config_uri_names_the_variable(tmp_path: Path) -> None:
+    with pytest.raises(zc.ZenohConfigError, match=r"ZENOH_SESSION_CONFIG_URI=.*not found.*unset it"):
+        plan({zc.ENV_SESSION_URI: str(tmp_path / "nope.json5")}, ros2={"enabled": True})
+
+
 def test_a_client_file_is_never_said_to_listen(tmp_path: Path) -> None:
     """The issue's false warning: a client config was reported as listening on tcp/[::]:7447."""
     f = tmp_path / "client.json5"
