@@ -163,7 +163,12 @@ def _argv(line: str, *, port: str, router_ep: str) -> list[str]:
     return [*CLI, *out]
 
 
-def _check_ros_and_json(tmp: Path, router_ep: str, run_argv: list[str], robot: str, env: dict[str, str]) -> str:
+def _check_ros_and_json(
+    tmp: Path, router_ep: str, run_argv: list[str], robot: str, env: dict[str, str], local: str | None = None
+) -> str:
+    """Start the service; a ROS-style peer on the router gets /odom, the graph and /enable_motors;
+    a Zenoh client of the router (and of `local`, the service's own listener, when given) reads
+    the JSON status. Returns the service's stderr."""
     node = RosNode(router_ep)
     client = zenoh.open(zc.client_config([router_ep]))
     svc = Proc([*run_argv, "--robot-id", robot], tmp, "run", env)
@@ -185,6 +190,12 @@ def _check_ros_and_json(tmp: Path, router_ep: str, run_argv: list[str], robot: s
         replies = node.call_empty("enable_motors")
         assert len(replies) == 1 and replies[0].ok is not None, replies
         wait_until_sync(lambda: (status(client, robot) or {}).get("state") == "READY", timeout=10)
+        if local is not None:
+            near = zenoh.open(zc.client_config([local]))
+            try:
+                assert (status(near, robot) or {}).get("state") == "READY"
+            finally:
+                near.close()
         return svc.stderr()
     finally:
         rc = svc.stop()
@@ -225,7 +236,7 @@ def test_doc_setup_service_alone(tmp_path: Path, ports: dict[str, int]) -> None:
     try:
         laptop.ready_line("router ready")
         argv = [a.replace("tcp/127.0.0.1:7447", local) for a in _argv(lines[0], port="fake://", router_ep=router_ep)]
-        err = _check_ros_and_json(tmp_path, router_ep, argv, "ros2", {})
+        err = _check_ros_and_json(tmp_path, router_ep, argv, "ros2", {}, local=local)
         assert "no Zenoh router answers" not in err, err
     finally:
         laptop.stop()
