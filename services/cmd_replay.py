@@ -1,8 +1,10 @@
 """Replay a recording (MCAP or JSONL) on Zenoh at the recorded timing: `p3dx-rt replay FILE`.
 
-Republishes what the robot published (telemetry, odom, state, events, recorded ROS 2 CDR
-channels) on the same keys, at `--rate 1` (recorded timing), `N` (N times faster) or `max`.
-Refuses to publish over a robot that is alive on the same keys unless `--as-robot` renames it.
+Republishes what the robot published (telemetry, odom, state, events on the same keys; recorded
+ROS 2 CDR channels under the ROS namespace `--ros2-namespace`, `/replay` by default) at `--rate 1`
+(recorded timing), `N` (N times faster) or `max`. Refuses, before opening a Zenoh session, a file
+holding any key that intersects a command key of any robot or ROS 2 node (exit 2, the key named),
+and refuses to publish over a robot that is alive on the same keys unless `--as-robot` renames it.
 """
 
 from __future__ import annotations
@@ -54,7 +56,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-gap", type=float, default=None, metavar="S", help="shorten pauses longer than S s (e.g. between runs)"
     )
-    parser.add_argument("--force", action="store_true", help="publish even if that robot is alive on Zenoh")
+    parser.add_argument(
+        "--ros2-namespace",
+        default="replay",
+        metavar="NS",
+        help="ROS namespace the recorded ROS 2 channels are replayed under (default: replay, i.e. /replay/odom)",
+    )
+    parser.add_argument(
+        "--ros2-distro",
+        default=None,
+        metavar="DISTRO",
+        help="the robot's ROS 2 distro, for the type hashes of recorded ROS 2 keys (default: the config's [ros2])",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="publish even if that robot is alive on Zenoh (never on a command key)"
+    )
     parser.add_argument("--quiet", action="store_true")
     add_zenoh_arguments(parser)
 
@@ -62,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from p3dx_rt.recording import Pacer, parse_rate
     from p3dx_rt.services.record_mcap import read_recording
-    from p3dx_rt.services.replay import replay, robots_in
+    from p3dx_rt.services.replay import ReplayRefused, plan, replay, robots_in
 
     try:
         rate = parse_rate(args.rate)
@@ -82,6 +98,16 @@ def run(args: argparse.Namespace) -> int:
     robots = robots_in(rec.records, rec.channels)
     if not rec.records:
         print(f"p3dx-rt replay: nothing to replay in {args.file}", file=sys.stderr)
+        return USAGE
+    try:
+        codec = _codec(args.ros2_distro)
+    except ValueError as exc:
+        print(f"p3dx-rt replay: {exc}", file=sys.stderr)
+        return USAGE
+    try:
+        planned = plan(rec, as_robot=args.as_robot, ros2_namespace=args.ros2_namespace, type_hash=codec.type_hash)
+    except ReplayRefused as exc:
+        print(f"p3dx-rt replay: refused {args.file}: {exc}", file=sys.stderr)
         return USAGE
     try:
         session = open_session(args)
@@ -119,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.3)  # let subscribers' interest reach us before the first sample
         pacer = Pacer(rate, time.monotonic, _sleeper(halt), max_gap_s=args.max_gap)
         try:
-            stats = replay(rec, publish, pacer, as_robot=args.as_robot, stop=halt.is_set)
+            stats = replay(rec, publish, pacer, as_robot=args.as_robot, stop=halt.is_set, planned=planned)
         except KeyboardInterrupt:
             return OK
         time.sleep(0.2)  # let the last samples leave before the session closes
@@ -133,6 +159,17 @@ def run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
         session.close()
+
+
+def _codec(distro: str | None) -> Any:
+    """The ROS 2 codec of the robot's distro (the config's `[ros2] distro` unless named)."""
+    from p3dx_rt.services.ros2 import wire as W
+
+    if distro is None:
+        from p3dx_rt.config import load_config
+
+        distro = load_config(use_default_path=True).ros2.distro
+    return W.Codec(distro)
 
 
 def _sleeper(halt: threading.Event) -> Any:

@@ -14,8 +14,9 @@ import pytest
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Pacer, Sample, parse_rate
-from p3dx_rt.services.record_mcap import McapSink, Record, Recording, json_channels
-from p3dx_rt.services.replay import replay
+from p3dx_rt.services.command_keys import COMMAND_KEYS
+from p3dx_rt.services.record_mcap import ChannelSpec, McapSink, Record, Recording, json_channels
+from p3dx_rt.services.replay import ReplayRefused, plan, replay
 
 pytestmark = pytest.mark.timeout(60)
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
@@ -92,23 +93,13 @@ def test_rates():
     assert parse_rate("1") == 1 and parse_rate("4x") == 4 and parse_rate("MAX") == math.inf
 
 
-def test_a_recording_never_commands_and_can_be_renamed():
+def test_outbound_keys_are_replayed_renamed_and_ros2_channels_go_to_the_replay_namespace():
     recs = [
         Record(k, i, 0, {"robot_id": "r1", "t": 0.0})
-        for i, k in enumerate(
-            [
-                "p3dx/r1/cmd/estop",
-                "p3dx/r1/cmd/teleop",
-                "p3dx/r1/status",
-                "p3dx/r1/telemetry",
-                "p3dx/*/telemetry",
-                "p3dx/r1/odom",
-                "elsewhere/x",
-            ]
-        )
+        for i, k in enumerate(["p3dx/r1/status", "p3dx/r1/telemetry", "p3dx/r1/odom", "elsewhere/x"])
     ]
-    recs.append(Record("0/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_x", 9, 0, b"\x00\x01", "cdr"))
-    recs.append(Record("p3dx/r1/cmd/x", 10, 0, b"\x00", "cdr"))
+    recs.append(Record("0/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_x", 9, 0, b"\x00\x01", "cdr"))
+    recs.append(Record("bot/odom", 10, 0, b"\x00", "cdr"))
     out: list[tuple[str, bytes]] = []
     stats = replay(
         Recording(records=recs),
@@ -119,9 +110,72 @@ def test_a_recording_never_commands_and_can_be_renamed():
     assert [k for k, _ in out] == [
         "p3dx/sim1/telemetry",
         "p3dx/sim1/odom",
-        "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_x",
+        "0/replay/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_x",
+        "replay/bot/odom",
     ]
-    assert json.loads(out[0][1])["robot_id"] == "sim1" and stats.skipped == 6
+    assert json.loads(out[0][1])["robot_id"] == "sim1" and stats.skipped == 2
+
+
+def _instances(key: str) -> list[str]:
+    """The row's own key expression and a concrete key it covers."""
+    concrete = "/".join({"*": "r1", "**": "x"}.get(c, c) for c in key.split("/"))
+    if key.startswith("**/"):  # a ROS 2 row: the rmw_zenoh key of that name, in a namespace
+        concrete = f"0/ns/{key.split('/')[1]}/geometry_msgs::msg::dds_::Twist_/RIHS01_0"
+    return [key, concrete]
+
+
+COMMAND_ROWS = [(row.key, k) for row in COMMAND_KEYS for k in _instances(row.key)]
+
+
+@pytest.mark.parametrize("encoding", ["json", "cdr"])
+@pytest.mark.parametrize("row, key", COMMAND_ROWS)
+def test_a_record_on_any_command_key_refuses_the_whole_file_before_publishing(row, key, encoding):
+    payload = b"\x00\x01\x00\x00" if encoding == "cdr" else {"schema_version": 1, "source": "x"}
+    recs = [Record("p3dx/r1/telemetry", 0, 0, {"robot_id": "r1", "t": 0.0})]  # replayable, first in time
+    recs.append(Record(key, 1, 0, payload, encoding))
+    out: list[str] = []
+    with pytest.raises(ReplayRefused) as err:
+        replay(Recording(records=recs), lambda k, d, e: out.append(k), Pacer(math.inf, lambda: 0.0, lambda s: None))
+    assert out == [] and repr(key) in str(err.value) and "nothing was published" in str(err.value)
+
+
+@pytest.mark.parametrize("row, key", COMMAND_ROWS)
+def test_a_channel_without_records_on_a_command_key_is_refused(row, key):
+    rec = Recording(records=[Record("p3dx/r1/telemetry", 0, 0, {"robot_id": "r1", "t": 0.0})])
+    rec.channels["evil"] = ChannelSpec(key=key, schema_name="x", schema_text=b"", topic="evil")
+    with pytest.raises(ReplayRefused, match="command key"):
+        plan(rec)
+
+
+@pytest.mark.parametrize("ns", ["", "a/b", "1x", "cmd vel", "**"])
+def test_bad_ros2_namespaces_are_refused(ns):
+    with pytest.raises(ReplayRefused, match="namespace"):
+        plan(Recording(records=[]), ros2_namespace=ns)
+
+
+def test_the_replay_namespace_cannot_make_a_command_out_of_a_recorded_key():
+    """`cmd_vel` as the namespace puts the output keys on the table: refused like a recorded one."""
+    rec = Recording(records=[Record("0/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_x", 0, 0, b"\x00", "cdr")])
+    assert [k for k, _ in plan(rec).keyed] == ["0/replay/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_x"]
+    with pytest.raises(ReplayRefused, match=r"replay key .*'0/cmd_vel/odom/"):
+        plan(rec, ros2_namespace="cmd_vel")
+    rec = Recording(records=[Record("0/estop/std_srvs::srv::dds_::Trigger_/RIHS01_x", 0, 0, b"\x00", "cdr")])
+    with pytest.raises(ReplayRefused, match="estop"):
+        plan(rec)
+
+
+def test_a_recorded_wildcard_type_hash_is_made_concrete():
+    """`record --ros2` subscribes with `*` for the hash; a put on `.../*` would reach a `cmd_vel` chunk."""
+    from p3dx_rt.services.ros2 import wire as W
+
+    key = "0/odom/nav_msgs::msg::dds_::Odometry_/*"
+    rec = Recording(records=[Record("/odom", 0, 0, b"\x00", "cdr")])
+    rec.channels["/odom"] = ChannelSpec(key, "nav_msgs/msg/Odometry", b"", "cdr", "ros2msg", "/odom")
+    h = W.Codec("jazzy").type_hash("nav_msgs/msg/Odometry")
+    assert [k for k, _ in plan(rec).keyed] == [f"0/replay/odom/nav_msgs::msg::dds_::Odometry_/{h}"]
+    rec.channels["/odom"] = ChannelSpec(key, "no_such/msg/Type", b"", "cdr", "ros2msg", "/odom")
+    with pytest.raises(ReplayRefused, match="unknown"):
+        plan(rec)
 
 
 # ------------------------------------------------------------------ real Zenoh
@@ -194,3 +248,37 @@ def test_replay_refuses_to_talk_over_a_live_robot(peer, tmp_path):
         [*CLI, "replay", str(_file(tmp_path, 3)), "--rate", "0"], capture_output=True, text=True, timeout=30
     )
     assert out.returncode == 2 and "rate" in out.stderr
+
+
+def _evil_file(tmp_path: Path, key: str) -> Path:
+    """A recording with good telemetry and one channel (JSON or CDR) on `key`."""
+    cdr = not key.startswith("p3dx/")
+    path = tmp_path / f"evil{abs(hash(key))}.mcap"
+    evil = ChannelSpec(key, "geometry_msgs/msg/Twist" if cdr else "x", b"", "cdr" if cdr else "json")
+    sink = McapSink(path, [*json_channels("p3dx/r1", ["telemetry"]), evil])
+    body = S.Telemetry(robot_id="r1", t=0.0, seq=0, state="IDLE").to_json()
+    sink.write(Sample(10**18, 0, "p3dx/r1/telemetry", body))
+    sink.write(Sample(10**18 + 1, 0, evil.mcap_topic, b"\x00\x01\x00\x00" if cdr else b'{"schema_version":1}'))
+    sink.close()
+    return path
+
+
+@pytest.mark.parametrize("row", [r.key for r in COMMAND_KEYS])
+def test_the_cli_refuses_a_file_on_every_command_key_and_publishes_nothing(peer, tmp_path, row):
+    session, ep = peer
+    got: list[str] = []
+    sub = session.declare_subscriber("**", lambda s: got.append(str(s.key_expr)))
+    try:
+        for key in _instances(row):
+            out = subprocess.run(
+                [*CLI, "replay", str(_evil_file(tmp_path, key)), "--rate", "max", "--force", "--connect", ep],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
+            assert out.returncode == 2, out
+            assert f"refused {tmp_path}" in out.stderr and repr(key) in out.stderr and "the command key" in out.stderr
+            assert "Traceback" not in out.stderr
+    finally:
+        sub.undeclare()
+    assert got == []

@@ -1,0 +1,139 @@
+"""Contract rows for the edge front-ends (replay, calibrate): each drives a live service on the
+in-process fake robot, as an attacker or a tired operator would, and asserts on the bytes the
+robot's link received (`FakeRobot.received_commands`), never on the service's own state.
+
+Rows (front-end x rule):
+- replay x "a recording never commands": an MCAP with a CDR Twist on the live robot's rmw_zenoh
+  `cmd_vel` key, one with a channel on `**`, one on `p3dx/*/cmd/estop`, replayed with `--force`
+  against a READY `run --ros2`-like service: refused (exit 2, key named), no motion or e-stop byte.
+- calibrate x dead-man / stop / guard / no terminal: see the calibrate rows below.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+from support import free_port, wait_for
+from support.zenoh_pair import endpoint, open_listener
+
+from p3dx_rt.arcos.commands import Cmd
+from p3dx_rt.config import load_config
+from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.recording import Sample
+from p3dx_rt.safety import ServiceState
+from p3dx_rt.services.record_mcap import ChannelSpec, McapSink
+from p3dx_rt.services.robot_service import RobotService
+from p3dx_rt.services.ros2 import wire as W
+from p3dx_rt.services.ros2.node import Ros2Node
+from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh_bridge import ZenohBridge
+
+pytestmark = pytest.mark.timeout(120)
+MOTION = {Cmd.VEL, Cmd.RVEL, Cmd.VEL2, Cmd.MOVE, Cmd.ROTATE, Cmd.HEAD, Cmd.DHEAD, Cmd.DCHEAD}
+
+
+def motion_bytes(robot: fr.FakeRobot, since: float) -> list[tuple[float, Any]]:
+    """Every command after `since` that moves the robot or e-stops it (VEL 0 / RVEL 0 do neither)."""
+    out = []
+    for t, c in list(robot.received_commands):
+        if t < since:
+            continue
+        if c.cmd == Cmd.E_STOP or (c.cmd in MOTION and (c.int_arg or c.cmd in (Cmd.HEAD, Cmd.MOVE, Cmd.ROTATE))):
+            out.append((t, c))
+    return out
+
+
+@dataclass
+class LiveRos2:
+    svc: RobotService
+    robot: fr.FakeRobot
+    ep: str
+    name: str
+    node: Ros2Node
+
+
+@asynccontextmanager
+async def live_ros2_service() -> AsyncIterator[LiveRos2]:
+    """A service with its Zenoh bridge and ROS 2 node (rmw_zenoh) on one peer session, armed: READY."""
+    name = f"ce{free_port()}"
+    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=4)))
+    fr.register(name, server)
+    config = load_config(port=f"fake://{name}", robot_id=name, loop={"period_s": 0.1}, ros2={"enabled": True})
+    svc = RobotService(config, notifier=SdNotifier({}))
+    task = asyncio.create_task(svc.run())
+    ep = endpoint()
+    session = open_listener(ep)
+    try:
+        await wait_for(lambda: svc.state is ServiceState.IDLE, timeout=8)
+        bridge = ZenohBridge(svc, session, name).start()
+        node = Ros2Node(svc, session, config.ros2).start()
+        svc.arm()
+        await wait_for(lambda: svc.state is ServiceState.READY, timeout=5)
+        yield LiveRos2(svc, server.robot, ep, name, node)
+        await node.aclose()
+        await bridge.aclose()
+    finally:
+        svc.request_shutdown()
+        await asyncio.wait_for(task, timeout=5)
+        fr.unregister(name)
+        await server.aclose()
+        session.close()
+
+
+def _twist(codec: W.Codec, v: float) -> bytes:
+    V = codec.types["geometry_msgs/msg/Vector3"]
+    tw = codec.msg("geometry_msgs/msg/Twist", linear=V(x=v, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.0))
+    return codec.serialize(tw, "geometry_msgs/msg/Twist")
+
+
+def _mcap(path: Path, key: str, payload: bytes, encoding: str, n: int = 40) -> Path:
+    """A recording of one telemetry sample, then `n` samples (20 Hz) on `key`."""
+    tel = ChannelSpec("p3dx/ghost/telemetry", "p3dx_rt.Telemetry", b"{}")
+    evil = ChannelSpec(key, "geometry_msgs/msg/Twist", b"", encoding, "ros2msg" if encoding == "cdr" else "jsonschema")
+    sink = McapSink(path, [tel, evil])
+    sink.write(Sample(10**18, 0, tel.mcap_topic, b'{"robot_id":"ghost","t":0.0,"state":"IDLE"}'))
+    for k in range(n):
+        sink.write(Sample(10**18 + (k + 1) * 50_000_000, 0, evil.mcap_topic, payload))
+    sink.close()
+    return path
+
+
+@pytest.mark.parametrize("attack", ["ros2-cmd_vel", "double-star", "fleet-estop"])
+async def test_replay_row_a_recording_never_moves_or_stops_a_live_robot(tmp_path, attack):
+    from support.zenoh_service import CLI
+
+    async with live_ros2_service() as live:
+        codec = W.Codec(live.node.cfg.distro)
+        cmd_vel = next(r.key for r in live.node.resolved if r.ep.type_name == "geometry_msgs/msg/Twist")
+        key, payload, enc = {
+            "ros2-cmd_vel": (cmd_vel, _twist(codec, 0.3), "cdr"),
+            "double-star": ("**", _twist(codec, 0.3), "cdr"),
+            "fleet-estop": ("p3dx/*/cmd/estop", b'{"schema_version":1,"source":"x"}', "json"),
+        }[attack]
+        path = _mcap(tmp_path / "evil.mcap", key, payload, enc)
+        t0 = time.monotonic()
+        proc = await asyncio.create_subprocess_exec(
+            *CLI,
+            "replay",
+            str(path),
+            "--rate",
+            "4",
+            "--force",
+            "--connect",
+            live.ep,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        out, err = await asyncio.wait_for(proc.communicate(), timeout=60)
+        await asyncio.sleep(0.3)  # SIPs after the attempt: any motion would show on the link by now
+        assert proc.returncode == 2, (out, err)
+        assert repr(key) in err.decode() and "nothing was published" in err.decode()
+        assert motion_bytes(live.robot, t0) == []
+        assert live.robot.received_commands, "the link is alive (the service kept talking to the robot)"
