@@ -18,7 +18,8 @@ _PEER_RULE = """      {
         flows: ["ingress", "egress"],
         messages: ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-        key_exprs: ["**"],
+        // `**` does not match a verbatim chunk such as @ros2_lv: the ROS 2 graph is named too
+        key_exprs: ["**", "@ros2_lv/**"],
       },
 """
 
