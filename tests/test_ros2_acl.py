@@ -8,9 +8,9 @@ the router; the viewer still receives /odom and sees the robot's node in the gra
 from __future__ import annotations
 
 import asyncio
+import shutil
 import threading
 import time
-import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -25,9 +25,9 @@ from p3dx_rt.drivers import fake_robot as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.router import RouterProcess
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
+from p3dx_rt.services.router import RouterProcess
 from p3dx_rt.services.sdnotify import SdNotifier
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
