@@ -12,6 +12,7 @@ Rows (front-end x rule):
 from __future__ import annotations
 
 import asyncio
+import signal
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -137,3 +138,133 @@ async def test_replay_row_a_recording_never_moves_or_stops_a_live_robot(tmp_path
         assert repr(key) in err.decode() and "nothing was published" in err.decode()
         assert motion_bytes(live.robot, t0) == []
         assert live.robot.received_commands, "the link is alive (the service kept talking to the robot)"
+
+
+# ------------------------------------------------------------------ calibrate rows
+
+
+@asynccontextmanager
+async def tcp_fake(**cfg: Any) -> AsyncIterator[tuple[fr.FakeRobot, str, fr.FakeRobotServer]]:
+    """A fake robot served over loopback TCP (what calibrate --port tcp://... opens)."""
+    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=6, **cfg)))
+    host, port = await server.serve_tcp("127.0.0.1", 0)
+    try:
+        yield server.robot, f"tcp://{host}:{port}", server
+    finally:
+        await server.aclose()
+
+
+async def _calibrate(*argv: str, stdin: bytes | None = None) -> asyncio.subprocess.Process:
+    from support.zenoh_service import CLI
+
+    proc = await asyncio.create_subprocess_exec(
+        *CLI,
+        "calibrate",
+        "umbmark",
+        *argv,
+        stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    if stdin is not None:
+        assert proc.stdin is not None
+        proc.stdin.write(stdin)
+        await proc.stdin.drain()
+    return proc
+
+
+def _moving(robot: fr.FakeRobot, since: float) -> bool:
+    return any(c.cmd == Cmd.VEL and c.int_arg > 0 for t, c in list(robot.received_commands) if t >= since)
+
+
+def _vel(robot: fr.FakeRobot, since: float) -> list[tuple[float, int]]:
+    return [(t, c.int_arg) for t, c in list(robot.received_commands) if t >= since and c.cmd == Cmd.VEL]
+
+
+def _zero_after(robot: fr.FakeRobot, t: float) -> float | None:
+    return next((ts for ts, v in _vel(robot, t) if v == 0), None)
+
+
+async def _finish(proc: asyncio.subprocess.Process, timeout: float = 20) -> tuple[int, str]:
+    try:
+        _, err = await asyncio.wait_for(proc.communicate(), timeout=timeout)
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
+        raise
+    return int(proc.returncode or 0), err.decode()
+
+
+SQUARE = ["--size", "2", "--runs", "1", "--speed", "0.4", "--truth", "operator", "--yes"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+async def test_calibrate_row_sigterm_or_sigint_stops_the_robot_through_the_service(sig):
+    async with tcp_fake() as (robot, url, _):
+        t0 = time.monotonic()
+        proc = await _calibrate("--port", url, *SQUARE, stdin=b"\n")
+        await wait_for(lambda: _moving(robot, t0), timeout=30)
+        t_sig = time.monotonic()
+        proc.send_signal(sig)
+        rc, err = await _finish(proc)
+        assert rc == 1 and "Traceback" not in err, err
+        t_zero = _zero_after(robot, t_sig)
+        assert t_zero is not None and t_zero - t_sig < 1.0, _vel(robot, t_sig)
+        assert not any(v for ts, v in _vel(robot, t_zero + 0.05))  # nothing moves it after the stop
+
+
+async def test_calibrate_row_sigstop_the_services_dead_man_stops_the_robot():
+    async with tcp_fake() as (robot, url, server):
+        t0 = time.monotonic()
+        proc = await _calibrate("--port", url, *SQUARE, stdin=b"\n")
+        try:
+            await wait_for(lambda: _moving(robot, t0), timeout=30)
+            t_stop = time.monotonic()
+            proc.send_signal(signal.SIGSTOP)
+            await wait_for(lambda: _zero_after(robot, t_stop) is not None, timeout=3)
+            t_zero = _zero_after(robot, t_stop)
+            assert t_zero is not None and t_zero - t_stop < 1.5  # teleop setpoint timeout 0.5 s + a tick
+            await asyncio.sleep(0.5)
+            assert not any(v for _, v in _vel(robot, t_zero + 0.05))
+        finally:
+            proc.kill()  # SIGKILL works on a stopped process; its child service sees the pipe close
+            await proc.wait()
+        # the child service went with it: the port is free for the next client
+        from p3dx_rt.drivers.client import ArcosClient
+
+        async def reconnect() -> None:
+            while True:
+                try:
+                    c = ArcosClient(url)
+                    await c.connect()
+                    await c.disconnect()
+                    return
+                except Exception:  # noqa: BLE001 - still held by the child: retry
+                    await asyncio.sleep(0.2)
+
+        await asyncio.wait_for(reconnect(), timeout=15)
+        del server
+
+
+async def test_calibrate_row_a_wall_in_the_way_the_guard_stops_it_before_contact():
+    """0.7 m from the box in room_box, a 2 m square: the service's collision guard holds the robot
+    and calibrate ends naming the guard; the true pose never reaches the box."""
+    async with tcp_fake(map_path="room_box", start=(1800.0, 0.0, 0.0)) as (robot, url, _):
+        t0 = time.monotonic()
+        proc = await _calibrate("--port", url, *SQUARE, stdin=b"\n")
+        rc, err = await _finish(proc, timeout=60)
+        assert rc == 1 and "collision guard" in err, err
+        assert _moving(robot, t0)
+        x, _, _ = robot.true_pose
+        assert x < 2.5 - 0.25, robot.true_pose  # body radius short of the box face: no contact
+        assert "Traceback" not in err
+
+
+async def test_calibrate_row_no_terminal_without_yes_is_refused_before_anything_moves():
+    async with tcp_fake() as (robot, url, _):
+        t0 = time.monotonic()
+        proc = await _calibrate("--port", url, "--truth", "operator")
+        proc.stdin.close()  # type: ignore[union-attr]
+        rc, err = await _finish(proc)
+        assert rc == 2 and "--yes" in err and "no terminal" in err and "Traceback" not in err, err
+        assert not _vel(robot, t0) and not [c for t, c in robot.received_commands if t >= t0]

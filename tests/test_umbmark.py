@@ -182,7 +182,7 @@ def test_cli_refuses_bad_options_before_connecting(argv: list[str], capsys: pyte
 def test_cli_fake_truth_needs_an_in_process_fake(capsys: pytest.CaptureFixture[str]) -> None:
     from p3dx_rt.services.cli import main
 
-    assert main(["calibrate", "umbmark", "--port", "tcp://127.0.0.1:9", "--truth", "fake", "--yes"]) == 1
+    assert main(["calibrate", "umbmark", "--port", "tcp://127.0.0.1:9", "--truth", "fake", "--yes"]) == 2
     assert "in-process fake" in capsys.readouterr().err
 
 
