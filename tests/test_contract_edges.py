@@ -268,3 +268,42 @@ async def test_calibrate_row_no_terminal_without_yes_is_refused_before_anything_
         rc, err = await _finish(proc)
         assert rc == 2 and "--yes" in err and "no terminal" in err and "Traceback" not in err, err
         assert not _vel(robot, t0) and not [c for t, c in robot.received_commands if t >= t0]
+
+
+async def test_calibrate_row_robot_mode_is_a_client_of_the_running_service_and_obeys_its_estop():
+    """`--robot ID`: calibrate drives a running service under its own owner name; a Zenoh e-stop
+    from another client stops the robot (E_STOP on the wire) and ends calibrate with the reason."""
+    from support.zenoh_service import remote, zenoh_service
+
+    async with zenoh_service("calr", lease_s=1.0) as zs:
+        robot = zs.robot
+        t0 = time.monotonic()
+        proc = await _calibrate("--robot", zs.name, "--connect", zs.ep, *SQUARE, stdin=b"\n")
+        await wait_for(lambda: _moving(robot, t0), timeout=30)
+        owner = (zs.svc.status().get("owner") or {}).get("name", "")
+        assert owner.startswith("calibrate-"), zs.svc.status().get("owner")
+        t_e = time.monotonic()
+        other = remote(zs.ep, zs.name, "operator")
+        try:
+            await asyncio.to_thread(other.estop, "operator at the wall")
+            rc, err = await _finish(proc)
+        finally:
+            await asyncio.to_thread(other.close)
+        assert rc == 1 and "ESTOP" in err and "Traceback" not in err, err
+        assert any(c.cmd == Cmd.E_STOP for t, c in list(robot.received_commands) if t >= t_e)
+        t_end = _zero_after(robot, t_e)
+        assert t_end is not None
+        assert not any(v for _, v in _vel(robot, t_end + 0.05))
+
+
+async def test_calibrate_refuses_apply_with_robot_and_bad_mixes_before_connecting():
+    for argv, needle in (
+        (["--robot", "r1", "--apply", "--yes"], "--apply needs --port"),
+        (["--port", "tcp://127.0.0.1:9", "--connect", "tcp/127.0.0.1:1", "--yes"], "go with --robot"),
+        (["--robot", "r1", "--constants", "1,2", "--yes"], "three integers"),
+        (["--robot", "r1", "--truth", "fake", "--yes"], "--truth fake needs"),
+    ):
+        proc = await _calibrate(*argv)
+        proc.stdin.close()  # type: ignore[union-attr]
+        rc, err = await _finish(proc)
+        assert rc == 2 and needle in err and "Traceback" not in err, (argv, err)
