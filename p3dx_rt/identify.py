@@ -22,6 +22,9 @@ Two fits, chosen by what the data contains:
 "Excited" means the regressors carry information throughout the run, not only in a start-up
 transient: a constant-speed circle needs no torque on model (1), so after settling u_A, u_P -> 0
 and the data say nothing about alpha or pi however long the run is.
+
+Size: over 500 lines because both fits, their shared interval estimates (HAC variance,
+Levenberg-Marquardt with its Jacobian) and the excitation tests belong to one model of the data.
 """
 
 from __future__ import annotations

@@ -334,21 +334,35 @@ def identify(
     return ident.fit_servo(data["cmd_t"], data["cmd_v"], data["cmd_w"], mt, mv, mw)
 
 
-def snippet(fit: Any, source: str) -> str:
-    """TOML lines to paste into a config: RobotParams names for the torque model, servo names otherwise."""
-    ok = "excited run" if fit.excited else "NOT excited: treat as a rough guess"
+def snippet(fit: Any, source: str) -> str | None:
+    """TOML lines to paste into a config (`[robot]` for the torque model, `[servo]` otherwise), or
+    None for a run that is not excited: its numbers are not worth configuring."""
+    if not fit.excited:
+        return None
     if hasattr(fit, "m_kg"):
         return (
-            f"# p3dx-rt identify {source}: torque model, {fit.samples} samples, {ok}\n[robot]\n"
+            f"# p3dx-rt identify {source}: torque model, {fit.samples} samples, excited run\n[robot]\n"
             f"mass_kg = {fit.m_kg:.4g}          # +- {fit.m_kg_ci95:.2g} (95 %)\n"
             f"inertia_kgm2 = {fit.I_kg_m2:.4g}   # +- {fit.I_kg_m2_ci95:.2g} (95 %)\n"
         )
     return (
-        f"# p3dx-rt identify {source}: ARCOS velocity servo, {fit.samples} samples, {ok}\n[servo]\n"
+        f"# p3dx-rt identify {source}: ARCOS velocity servo, {fit.samples} samples, excited run\n[servo]\n"
         f"v_gain = {fit.v.gain:.4g}\nv_tau_s = {fit.v.tau_s:.4g}\n"
         f"w_gain = {fit.w.gain:.4g}\nw_tau_s = {fit.w.tau_s:.4g}\n"
         f"dead_time_s = {fit.dead_time_s:.4g}\n"
         f"trans_accel_m_s2 = {fit.v.accel:.4g}\nrot_accel_deg_s2 = {math.degrees(fit.w.accel):.4g}\n"
+    )
+
+
+def no_snippet(fit: Any) -> str:
+    """Why a not-excited run gets no snippet, and which run would."""
+    from p3dx_rt.identify import EXCITE_ADVICE_SERVO, EXCITE_ADVICE_TORQUE
+
+    section, advice = ("[robot]", EXCITE_ADVICE_TORQUE) if hasattr(fit, "m_kg") else ("[servo]", EXCITE_ADVICE_SERVO)
+    why = "; ".join(n for n in fit.notes if not n.startswith("not exciting enough")) or "the data are not informative"
+    return (
+        f"no {section} snippet: this run is not excited ({why}), so its numbers would only be a guess. "
+        f"To get one, {advice}."
     )
 
 
@@ -415,6 +429,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"p3dx-rt identify: error: cannot read {args.file}: {exc.strerror or exc}", file=sys.stderr)
         return FAIL
     text = snippet(fit, args.file.name)
+    if text is None:
+        if args.json:
+            out = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in fit.as_json().items()}
+            print(json.dumps(out))
+        else:
+            print(report(fit, data))
+        print(f"p3dx-rt identify: {no_snippet(fit)}", file=sys.stderr)
+        if args.snippet is not None:
+            print(f"p3dx-rt identify: {args.snippet} was not written", file=sys.stderr)
+            return FAIL
+        return OK
     if args.snippet is not None:
         try:
             args.snippet.write_text(text)

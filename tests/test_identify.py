@@ -338,3 +338,38 @@ def test_client_excite_starts_where_the_robot_stands(x: float, y: float, th: flo
     r = parse_trajectory(spec).build().sample(0.0)
     assert (r.x, r.y) == pytest.approx((x, y), abs=1e-9)
     assert math.remainder(r.theta - th, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_cli_prints_no_snippet_for_a_run_it_calls_not_excited(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A constant-speed circle: the report says `excited: NO`; no `[robot]` section is printed or
+    written; stderr says why and which run would excite the model."""
+    rec = _sim_record(tmp_path, Circle(), 14.0, 3, duration=90.0)
+    assert main(["identify", str(rec)]) == 0
+    out, err = capsys.readouterr()
+    assert "excited: NO" in out and "[robot]" not in out and "mass_kg" not in out
+    assert "no [robot] snippet" in err and "interval" in err and "--trajectory excite" in err
+    snip = tmp_path / "snip.toml"
+    assert main(["identify", str(rec), "--snippet", str(snip)]) == 1
+    assert not snip.exists() and "was not written" in capsys.readouterr().err
+    assert main(["identify", str(rec), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["excited"] is False
+
+
+def _servo_fit(excited: bool) -> object:
+    from p3dx_rt.identify import AxisFit, ServoFit
+
+    def axis(name: str) -> AxisFit:
+        return AxisFit(name, 1.0, 0.01, 0.05, float("nan"), 0.0, float("nan"), 1.7, 0.1, 0.01, 100, 3.0, True)
+
+    notes = [] if excited else ["v: the set-point changed substantially only ~3 times", "not exciting enough: ..."]
+    return ServoFit(axis("v"), axis("w"), 0.0, float("nan"), 0.1, 200, excited, notes)
+
+
+def test_servo_snippet_is_withheld_when_not_excited() -> None:
+    """No `rot_accel_deg_s2 = 5730` / `tau ... +- nan` from a run that says `excited: NO`."""
+    assert ci.snippet(_servo_fit(excited=False), "x") is None
+    assert "[servo]" in (ci.snippet(_servo_fit(excited=True), "x") or "")
+    why = ci.no_snippet(_servo_fit(excited=False))
+    assert "no [servo] snippet" in why and "only ~3 times" in why and "client --robot ID excite" in why
