@@ -206,6 +206,9 @@ def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
         )
         == 0
     )
-    d = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
     assert set(d) == {"e_max_before_mm", "e_max_after_mm", "ticks_mm", "drift_factor", "rev_count"}
     assert d["e_max_after_mm"] * 5 < d["e_max_before_mm"]
+    # the constants it sent do not survive a power-off unless stored, and it says how and what then
+    assert "lost at power-off" in cap.err and "ARCOScf" in cap.err and "old constants" in cap.err
