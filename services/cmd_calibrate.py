@@ -187,8 +187,8 @@ def _fake_of(port: str, clock: Callable[[], float] | None) -> tuple[Any, str | N
     if spec.path:
         server = fr.registered(spec.path)
         return (server.robot if server is not None else None), None, port
-    kw = {} if clock is None else {"clock": clock}
-    robot = fr.FakeRobot(fr.FakeRobotConfig.from_options(spec.options, source=port), **kw)
+    cfg = fr.FakeRobotConfig.from_options(spec.options, source=port)
+    robot = fr.FakeRobot(cfg) if clock is None else fr.FakeRobot(cfg, clock=clock)
     name = f"umbmark-{id(robot):x}"
     fr.register(name, fr.FakeRobotServer(robot))
     return robot, name, f"fake://{name}"

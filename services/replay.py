@@ -132,8 +132,8 @@ def plan(
     out = Plan()
     seen: set[str] = set()
     for r in recording.records:
-        spec = recording.channels.get(r.topic)
-        src = resolved.get(spec.key, spec.key) if spec else r.topic
+        ch = recording.channels.get(r.topic)
+        src = resolved.get(ch.key, ch.key) if ch else r.topic
         if src not in seen:
             seen.add(src)
             _refuse_commands([(src, "record key")])
