@@ -25,7 +25,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -239,6 +238,8 @@ class ServiceLink:
         self._wake.set()
         if self._sender is not None:
             self._sender.join(2.0)
+        if not self.started:  # never drove: another client's motion is not ours to stop
+            return
         with contextlib.suppress(Exception):
             rep = self.r.release()
             if rep is None or not rep.ok:
@@ -377,11 +378,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
 
-    try:
-        return asyncio.run(run())
-    finally:
-        with contextlib.suppress(Exception):
-            os.close(1)
+    return asyncio.run(run())
 
 
 if __name__ == "__main__":

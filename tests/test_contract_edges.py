@@ -6,7 +6,15 @@ Rows (front-end x rule):
 - replay x "a recording never commands": an MCAP with a CDR Twist on the live robot's rmw_zenoh
   `cmd_vel` key, one with a channel on `**`, one on `p3dx/*/cmd/estop`, replayed with `--force`
   against a READY `run --ros2`-like service: refused (exit 2, key named), no motion or e-stop byte.
-- calibrate x dead-man / stop / guard / no terminal: see the calibrate rows below.
+- calibrate x stop: SIGTERM or SIGINT of `calibrate --port tcp://...` mid-leg -> VEL 0 within 1 s,
+  written by the service it started, nothing after;
+- calibrate x dead-man: SIGSTOP of calibrate -> the child service's setpoint timeout writes VEL 0
+  (< 1.5 s); SIGKILL then frees the port (the child followed);
+- calibrate x guard: the box 0.7 m ahead in room_box -> the guard holds it short of contact,
+  calibrate ends naming the guard, last VEL 0;
+- calibrate x e-stop: `--robot ID` on a running service, another client's Zenoh e-stop -> E_STOP on
+  the wire, calibrate ends naming ESTOP;
+- calibrate x no terminal: no --yes and stdin not a tty -> exit 2, not one byte to the robot.
 """
 
 from __future__ import annotations
@@ -258,6 +266,7 @@ async def test_calibrate_row_a_wall_in_the_way_the_guard_stops_it_before_contact
         x, _, _ = robot.true_pose
         assert x < 2.5 - 0.25, robot.true_pose  # body radius short of the box face: no contact
         assert "Traceback" not in err
+        assert _vel(robot, t0)[-1][1] == 0  # the service left it at VEL 0
 
 
 async def test_calibrate_row_no_terminal_without_yes_is_refused_before_anything_moves():
