@@ -100,6 +100,9 @@ def _covers(pattern: str, key: str) -> bool:
         "bot1/reset_estop",
         "rt/cmd_vel",
         "p3dx/r1/clients/alice/0011",
+        "p3dx/r1/cmd/e$*",
+        "0/cmd_v$*/geometry_msgs::msg::dds_::Twist_/RIHS01_x",
+        "p3dx/cmd_vel/telemetry",
     ],
 )
 def test_these_keys_command_something(key):

@@ -282,3 +282,11 @@ def test_the_cli_refuses_a_file_on_every_command_key_and_publishes_nothing(peer,
     finally:
         sub.undeclare()
     assert got == []
+
+
+@pytest.mark.parametrize("as_robot", ["cmd_vel", "estop", "enable_motors"])
+def test_renaming_onto_a_command_name_is_refused(as_robot):
+    """`--as-robot cmd_vel` would publish on p3dx/cmd_vel/telemetry, which a `**/cmd_vel/**` subscriber hears."""
+    rec = Recording(records=[Record("p3dx/r1/telemetry", 0, 0, {"robot_id": "r1", "t": 0.0})])
+    with pytest.raises(ReplayRefused, match=f"p3dx/{as_robot}/telemetry"):
+        plan(rec, as_robot=as_robot)
