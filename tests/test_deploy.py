@@ -130,3 +130,29 @@ def test_the_mesh_configs_are_what_make_mesh_writes_from_the_single_router() -> 
     spec.loader.exec_module(mod)
     for name, text in mod.files().items():
         assert (mesh / name).read_text() == text, f"{name} is stale: run deploy/zenoh/mesh/make-mesh.py"
+
+
+def _acl(name: str) -> dict:
+    import json
+
+    import zenoh
+
+    return json.loads(str(zenoh.Config.from_file(str(DEPLOY / "zenoh" / name))))["access_control"]
+
+
+def test_usrpwd_and_tls_routers_have_one_acl_and_it_names_every_ros2_command() -> None:
+    """router.json5 and router-tls.json5 differ only in how subjects are matched; the operator's
+    ROS 2 rules cover exactly the ROS 2 command topics and services of the command-key table, and
+    the viewer's policy has none of them."""
+    from p3dx_rt.services.command_keys import COMMAND_KEYS
+
+    a, b = _acl("router.json5"), _acl("router-tls.json5")
+    assert a["rules"] == b["rules"] and a["policies"] == b["policies"]
+    rules = {r["id"]: r for r in a["rules"]}
+    ros2_names = {row.key.split("/")[1] for row in COMMAND_KEYS if row.key.startswith("**/")}
+    granted = {k.split("/")[2] for rid in ("ros2-send-cmd-vel", "ros2-call-services") for k in rules[rid]["key_exprs"]}
+    assert granted == ros2_names
+    viewer = next(p for p in a["policies"] if p["id"] == "viewer-policy")["rules"]
+    for rid in viewer:
+        r = rules[rid]
+        assert r["flows"] != ["ingress"] or not {"put", "query", "liveliness_token"} & set(r["messages"]), rid
