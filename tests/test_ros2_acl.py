@@ -72,6 +72,11 @@ class RosNode:
             session.liveliness().declare_token(pub_token),
         ]
         self.seq = W.Sequencer(W.gid_of(pub_token))
+        self.client_gid: dict[str, bytes] = {}  # one service client (SC token) per service, as rmw_zenoh has
+        for eid, ((n, t), _) in enumerate(sorted(k for k in self.keys.items() if "srv" in k[0][1]), start=2):
+            tok = W.entity_token(0, zid, 0, eid, "SC", "", name, f"/{n}", t, self.codec.type_hash(t), W.DEFAULT_QOS)
+            self.tokens.append(session.liveliness().declare_token(tok))
+            self.client_gid[n] = W.gid_of(tok)
         self.pub = session.declare_publisher(self.key("cmd_vel", twist))
         self.got: dict[str, list[float]] = {}
         self.lock = threading.Lock()
@@ -105,7 +110,7 @@ class RosNode:
         req = self.codec.serialize(
             self.codec.msg(f"{t}_Request", structure_needs_at_least_one_member=0), f"{t}_Request"
         )
-        att = W.Attachment(1, time.time_ns(), b"\x17" * 16).encode()
+        att = W.Attachment(1, time.time_ns(), self.client_gid[name]).encode()
         return sum(r.ok is not None for r in self.s.get(self.key(name), payload=req, attachment=att, timeout=1.0))
 
     def graph(self) -> list[str]:
