@@ -47,7 +47,13 @@ from p3dx_rt.services.umbmark_drive import (
     run_virtual,
 )
 
+
+class NotStarted(CalibrationError):
+    """The run could not start (no service, no session, arm refused): the robot did not move."""
+
+
 __all__ = [
+    "NotStarted",
     "CalibrationError",
     "Driver",
     "FakeTruth",
@@ -360,13 +366,13 @@ async def umbmark_service(
                         owner=owner,
                     )
                 except Exception as exc:  # noqa: BLE001 - zenoh.ZError, config errors
-                    raise CalibrationError(f"cannot open a Zenoh session: {exc}") from exc
+                    raise NotStarted(f"cannot open a Zenoh session: {exc}") from exc
                 link = cs.ServiceLink(remote)
                 try:
                     try:
                         await link.start()
                     except (cs.ServiceStopped, TimeoutError) as exc:
-                        raise CalibrationError(str(exc) or "no odometry from the service") from exc
+                        raise NotStarted(str(exc) or "no odometry from the service within 5 s") from exc
                     driver = Driver(link, speed=speed, turn_speed=turn_speed, clock=time.monotonic)
                     return await measure(driver, truth, side, runs, log)
                 finally:
@@ -386,7 +392,7 @@ async def umbmark_service(
             _after(log, e_before, e_after)
         return _result(e_before, e_after, corr, before_cal, new_cal, errors, after_errors)
     except cs.ServiceStopped as exc:
-        raise CalibrationError(str(exc)) from exc
+        raise NotStarted(str(exc)) from exc
     finally:
         await _drop_fake(name)
 
@@ -508,6 +514,9 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         result = run_virtual(main) if virtual else asyncio.run(main())
+    except NotStarted as exc:
+        print(f"p3dx-rt calibrate: not started: {exc} (the robot did not move)", file=sys.stderr)
+        return FAIL
     except CalibrationError as exc:
         print(f"p3dx-rt calibrate: stopped: {exc} (the robot was stopped)", file=sys.stderr)
         return FAIL
