@@ -290,3 +290,32 @@ def test_renaming_onto_a_command_name_is_refused(as_robot):
     rec = Recording(records=[Record("p3dx/r1/telemetry", 0, 0, {"robot_id": "r1", "t": 0.0})])
     with pytest.raises(ReplayRefused, match=f"p3dx/{as_robot}/telemetry"):
         plan(rec, as_robot=as_robot)
+
+
+def test_recorded_ros2_odom_reaches_a_subscriber_of_replay_odom(peer, tmp_path):
+    """A `record --ros2` channel (wildcard type hash) is replayed on the concrete rmw_zenoh key of
+    /replay/odom: what an rmw_zenoh node subscribed to /replay/odom declares."""
+    from p3dx_rt.services.ros2 import wire as W
+
+    session, ep = peer
+    h = W.Codec("jazzy").type_hash("nav_msgs/msg/Odometry")
+    got: list[bytes] = []
+    sub = session.declare_subscriber(
+        f"0/replay/odom/nav_msgs::msg::dds_::Odometry_/{h}", lambda s: got.append(s.payload.to_bytes())
+    )
+    path = tmp_path / "ros.mcap"
+    key = "0/odom/nav_msgs::msg::dds_::Odometry_/*"
+    spec = ChannelSpec(key, "nav_msgs/msg/Odometry", b"", "cdr", "ros2msg", "/odom")
+    sink = McapSink(path, [spec])
+    for k in range(5):
+        sink.write(Sample(10**18 + k * 10**7, 0, "/odom", bytes([0, 1, 0, 0, k])))
+    sink.close()
+    out = subprocess.run(
+        [*CLI, "replay", str(path), "--rate", "max", "--connect", ep, "--ros2-distro", "jazzy"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    sub.undeclare()
+    assert out.returncode == 0, out.stderr
+    assert got == [bytes([0, 1, 0, 0, k]) for k in range(5)]
