@@ -182,7 +182,7 @@ def test_cli_refuses_bad_options_before_connecting(argv: list[str], capsys: pyte
 def test_cli_fake_truth_needs_an_in_process_fake(capsys: pytest.CaptureFixture[str]) -> None:
     from p3dx_rt.services.cli import main
 
-    assert main(["calibrate", "umbmark", "--port", "tcp://127.0.0.1:9", "--truth", "fake", "--yes"]) == 1
+    assert main(["calibrate", "umbmark", "--port", "tcp://127.0.0.1:9", "--truth", "fake", "--yes"]) == 2
     assert "in-process fake" in capsys.readouterr().err
 
 
@@ -206,6 +206,9 @@ def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
         )
         == 0
     )
-    d = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
     assert set(d) == {"e_max_before_mm", "e_max_after_mm", "ticks_mm", "drift_factor", "rev_count"}
     assert d["e_max_after_mm"] * 5 < d["e_max_before_mm"]
+    # the constants it sent do not survive a power-off unless stored, and it says how and what then
+    assert "lost at power-off" in cap.err and "ARCOScf" in cap.err and "old constants" in cap.err
