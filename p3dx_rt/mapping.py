@@ -110,9 +110,28 @@ class VelocityMapper:
         self.alpha_n = float(alpha_n)
         self.pi_n = float(pi_n)
         self._prev: tuple[float, float] | None = None
+        self._residual = (0.0, 0.0)
 
     def reset(self) -> None:
         self._prev = None
+        self._residual = (0.0, 0.0)
+
+    def on_grid(self, v_cmd: float, omega_cmd: float) -> tuple[float, float]:
+        """The command on the wire's grid (1 mm/s, 1 deg/s), the rounding residual carried into the next one.
+
+        Plain rounding has a dead band: a correction smaller than half a step is lost every sample,
+        so a speed 1 mm/s short of the reference is held for ever and the along-track lag grows.
+        Carrying the residual makes the mean command the requested one; each command stays within
+        one step of the request.
+        """
+        if not self.config.quantise:
+            return v_cmd, omega_cmd
+        rv, rw = self._residual
+        want_v, want_w = v_cmd * 1000.0 + rv, omega_cmd * _RAD2DEG + rw
+        qv, qw = _round_half_away(want_v), _round_half_away(want_w)
+        # a residual never outlives a sign change or a stop: zero stays exactly zero
+        self._residual = (want_v - qv if qv * v_cmd > 0 else 0.0, want_w - qw if qw * omega_cmd > 0 else 0.0)
+        return qv / 1000.0, math.radians(qw)
 
     def setpoint(self, v: float, omega: float, out: ControlOutput) -> tuple[float, float]:
         """Unlimited, unquantised (v_cmd m/s, omega_cmd rad/s) predicted by the model."""

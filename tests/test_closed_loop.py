@@ -68,9 +68,13 @@ def test_arcos_preset_on_arcos_plant_tracks_within_10mm() -> None:
     assert m["settle_time_5cm_s"] <= 10.0
 
 
-def test_rvel_quantisation_sets_the_arcos_error_floor() -> None:
+def test_rvel_quantisation_costs_nothing_with_the_residual_carried() -> None:
+    """Unquantised: the oracle's 3.3 mm. Plain rounding set a floor near 1 cm (oracle: 9.6 mm); with the
+    rounding residual carried into the next command the integer VEL/RVEL run tracks as well."""
     m = issue_case("arcos", "arcos", mapping_cfg=MappingConfig(quantise=False)).metrics
     assert m["rms_position_error_m"] == pytest.approx(0.0033, rel=0.1)  # oracle: 3.3 mm
+    q = issue_case("arcos", "arcos").metrics
+    assert q["rms_position_error_m"] == pytest.approx(m["rms_position_error_m"], rel=0.1)
 
 
 def test_paper_preset_diverges() -> None:
@@ -115,13 +119,14 @@ def test_rls_off_is_the_better_arcos_default() -> None:
     on_est = issue_case("arcos", "arcos", p0_A=10.0, p0_P=10.0, mapping="estimated").metrics
     assert off["rms_position_error_m"] < on_nominal["rms_position_error_m"]
     assert off["settle_time_5cm_s"] < on_est["settle_time_5cm_s"]
-    assert on_est["final_pi_hat"] == pytest.approx(0.05 * RobotParams().pi, rel=1e-6)  # at the floor
+    assert on_est["final_pi_hat"] < 0.1 * RobotParams().pi  # next to the 5 % floor: no information about the robot
     # torque-limited servos (0.15 N m per wheel binds during the 0.3 m/s^2 ramps): same ranking
     weak = RobotParams(max_wheel_torque_nm=0.15)
     off_w = issue_case("arcos", "arcos", params=weak).metrics
     on_w = issue_case("arcos", "arcos", params=weak, p0_A=10.0, p0_P=10.0).metrics
     assert off_w["peak_wheel_torque_nm"] == pytest.approx(0.15)
-    assert off_w["rms_position_error_m"] <= 0.010 < on_w["rms_position_error_m"]
+    assert off_w["rms_position_error_m"] <= 0.010
+    assert off_w["rms_position_error_m"] < on_w["rms_position_error_m"]
 
 
 def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
