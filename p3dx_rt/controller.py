@@ -66,6 +66,13 @@ class ControllerConfig(BaseModel):
     )
     kappa: float = Field(1.5, gt=0.0, description="heading-gain factor: 1 = Euler model, 1.5 = ZOH torques")
     vd_max: float | None = Field(None, gt=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
+    heading_blend_m_s: float = Field(
+        0.02,
+        ge=0.0,
+        le=1.0,
+        description="below this |vd| (m/s) the desired heading leans on the reference's own heading, so a "
+        "reference at rest or turning in place (v = 0) is tracked; 0 = atan2(vd) only, as printed",
+    )
     estimate_only: bool = Field(False, description="diagnostic: never take the robust branches")
     mapping: Literal["nominal", "estimated"] = Field(
         "nominal", description="velocity-command mapping (ARCOS plant) through nominal or estimated alpha, pi"
@@ -119,6 +126,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         lam=1.0,
         kappa=1.0,
         vd_max=None,
+        heading_blend_m_s=0.0,
         mapping="nominal",
     ),
     # Torque plant: recommended gains of the notes (c).
@@ -158,6 +166,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         mapping="nominal",
     ),
 }
+
+
+def _desired_heading(vx: float, vy: float, ref: Any, vh: float) -> float:
+    """atan2(vd), with the reference's heading added in as |vd| falls below ``vh``.
+
+    atan2 of a vanishing vd is the direction of a millimetre of position error: a reference that
+    turns in place (v = 0) or waits at rest would never be followed. The blend is continuous in vd
+    and the paper's law wherever |vd| >= vh.
+    """
+    n = math.hypot(vx, vy)
+    th = getattr(ref, "theta", None)
+    if n >= vh or th is None:
+        return math.atan2(vy, vx)
+    w = vh - n
+    return math.atan2(vy + w * math.sin(th), vx + w * math.cos(th))
 
 
 class RefLike(Protocol):
@@ -270,6 +293,7 @@ class SlidingModeController:
         self._dP_max = c.dP_max
         self._kT2 = c.kappa * c.T * c.T
         self._vd_max = c.vd_max
+        self._vh = c.heading_blend_m_s
         self._robust_ok = not c.estimate_only
         self.rls_A = ScalarRLS(self.alpha_n, p0=c.p0_A, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.alpha_n)
         self.rls_P = ScalarRLS(self.pi_n, p0=c.p0_P, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.pi_n)
@@ -338,9 +362,15 @@ class SlidingModeController:
             vdx0, vdy0 = self._sat(vdx0, vdy0)
             vdx1, vdy1 = self._sat(vdx1, vdy1)
             vdx2, vdy2 = self._sat(vdx2, vdy2)
-        thd0 = math.atan2(vdy0, vdx0)
-        thd1 = math.atan2(vdy1, vdx1)
-        thd2 = math.atan2(vdy2, vdx2)
+        vh = self._vh
+        if vh > 0.0:
+            thd0 = _desired_heading(vdx0, vdy0, ref_k, vh)
+            thd1 = _desired_heading(vdx1, vdy1, ref_k1, vh)
+            thd2 = _desired_heading(vdx2, vdy2, ref_k2, vh)
+        else:
+            thd0 = math.atan2(vdy0, vdx0)
+            thd1 = math.atan2(vdy1, vdx1)
+            thd2 = math.atan2(vdy2, vdx2)
         # 4. angular surface
         A0 = wrap_angle(x3 - thd0)
         A1 = wrap_angle(x3p - thd1)

@@ -148,7 +148,7 @@ def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
             "--omega",
             "0.2",
             "--duration",
-            "20",
+            "30",
             "--mass",
             "12:16",
             "--ic",
@@ -175,7 +175,7 @@ def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
     ):
         assert key in metrics
     assert metrics["diverged"] is False and metrics["rms_position_error_m"] < 0.003
-    assert metrics["config"]["mass"]["end_mass_kg"] == 16.0 and metrics["config"]["duration_s"] == 20.0
+    assert metrics["config"]["mass"]["end_mass_kg"] == 16.0 and metrics["config"]["duration_s"] == 30.0
     for name in ("path.png", "errors.png", "estimates.png", "inputs.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
@@ -186,7 +186,8 @@ def test_cli_diverged_run_exits_zero_and_says_so(tmp_path: Path, capsys: pytest.
     from p3dx_rt.services.cli import main
 
     out = tmp_path / "paper"
-    rc = main(["simulate", "--preset", "paper", "--duration", "30", "--out", str(out), "--dpi", "40"])
+    argv = ["simulate", "--preset", "paper", "--profile", "none", "--duration", "30", "--out", str(out), "--dpi", "40"]
+    rc = main(argv)  # the paper's reference as printed: its constants diverge
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["diverged"] is True and m["diverged_at_s"] is not None
