@@ -86,10 +86,12 @@ class CommandAPI(ServiceCore):
         res = sup.start_trajectory(owner, token)
         self._traj = _Trajectory(prep.spec, prep.built, k0, owner)
         self._schedule_check()
+        plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
         res.update(
             {
                 "trajectory": str(self._traj.type),
-                "duration_s": self._traj.duration,
+                "duration_s": plan["duration_s"] if plan else self._traj.duration,
+                "plan": plan,
                 "lease": token,
                 "lease_s": sup.timeouts.lease_s,
             }

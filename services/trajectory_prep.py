@@ -79,12 +79,7 @@ class _Trajectory:
         from p3dx_rt import trajectories as tr
 
         try:
-            lim = tr.ProfileLimits().capped(
-                max_speed_m_s=limits.max_speed_m_s,
-                max_accel_m_s2=limits.max_accel_m_s2,
-                max_turn_rate_rad_s=math.radians(limits.max_turn_rate_deg_s),
-                max_turn_accel_rad_s2=math.radians(limits.max_turn_accel_deg_s2),
-            )
+            lim = service_profile_limits(limits)
             self.built = tr.plan(self.spec, tr.StartPose(st.x, st.y, st.theta, st.v), lim, nominal=nominal)
         except Exception as exc:  # noqa: BLE001 - a planning bug must not stop the tick
             log.warning("trajectory re-plan from the robot's pose failed, driving as built: %r", exc)
@@ -93,7 +88,29 @@ class _Trajectory:
         self.duration = float(dur) if dur is not None and math.isfinite(dur) else None
 
 
-def _build_trajectory(spec: Any) -> tuple[Any, Any]:
+def service_profile_limits(limits: Any) -> Any:
+    """The profile limits a plan must stay inside: the defaults capped by the service's safety limits."""
+    from p3dx_rt import trajectories as tr
+
+    def rad(name: str) -> float:  # the safety supervisor's limits are in rad, the configuration's in deg
+        v = getattr(limits, f"{name}_rad_s" if name == "max_turn_rate" else f"{name}_rad_s2", None)
+        if v is None:
+            v = math.radians(getattr(limits, f"{name}_deg_s" if name == "max_turn_rate" else f"{name}_deg_s2"))
+        return float(v)
+
+    return tr.ProfileLimits().capped(
+        max_speed_m_s=limits.max_speed_m_s,
+        max_accel_m_s2=limits.max_accel_m_s2,
+        max_turn_rate_rad_s=rad("max_turn_rate"),
+        max_turn_accel_rad_s2=rad("max_turn_accel"),
+    )
+
+
+#: a path that only fits slower than this fraction of its nominal timing is refused
+MIN_TIME_SCALE = 0.05
+
+
+def _build_trajectory(spec: Any, limits: Any | None = None) -> tuple[Any, Any]:
     """Validate a TrajectorySpec (or a dict / JSON of one) and return (spec, sampler)."""
     from pydantic import ValidationError
 
@@ -106,7 +123,10 @@ def _build_trajectory(spec: Any) -> tuple[Any, Any]:
         loc = ".".join(str(p) for p in first["loc"]) or "(spec)"
         raise CommandRejected(f"invalid trajectory: {loc}: {first['msg']}") from None
     try:
-        built = spec.build()
+        if limits is not None and getattr(spec, "profile", None) == "smooth":
+            built = spec.build(limits=service_profile_limits(limits))
+        else:
+            built = spec.build()
     except (ValueError, TypeError) as e:
         raise CommandRejected(f"invalid trajectory: {e}") from None
     return spec, built
@@ -115,13 +135,40 @@ def _build_trajectory(spec: Any) -> tuple[Any, Any]:
 class PreparedTrajectory:
     """A parsed, built and feasibility-checked trajectory, ready for `start_trajectory` on the loop."""
 
-    __slots__ = ("spec", "built", "start")
+    __slots__ = ("spec", "built", "start", "limits", "preview")
 
-    def __init__(self, spec: Any, built: Any) -> None:
+    def __init__(self, spec: Any, built: Any, limits: Any | None = None) -> None:
         self.spec = spec
         self.built = built
+        self.limits = limits
         r0 = built.sample(0.0)
         self.start = (float(r0.x), float(r0.y), float(r0.theta))
+        #: the path's plan (time scale, what slowed it, limits that bind), computed here, off the loop
+        self.preview: dict[str, Any] | None = None
+        if limits is not None and getattr(spec, "profile", None) is not None:
+            from p3dx_rt import trajectories as tr
+
+            self.preview = tr.describe_plan(spec, service_profile_limits(limits))
+
+    def plan_info(self, st: Any | None = None) -> dict[str, Any] | None:
+        """What the run will do from the robot's state ``st``, as the first tick will plan it: the
+        preview with the approach's segments and duration added (cheap enough for the loop)."""
+        if self.preview is None:
+            return None
+        info = dict(self.preview)
+        if st is None or getattr(self.spec, "profile", None) != "smooth" or not hasattr(self.built, "base"):
+            return info
+        from p3dx_rt import trajectories as tr
+
+        lim = self.spec.profile_limits(service_profile_limits(self.limits))
+        planned = tr.with_approach(self.built, tr.StartPose(st.x, st.y, st.theta, st.v), lim)
+        info["approach_s"] = float(getattr(planned, "approach_s", 0.0))
+        info["duration_s"] = planned.duration
+        segs = tr.segments(planned)
+        info["segments"] = [
+            {"kind": s.kind, "start_s": s.start_s, "duration_s": s.duration_s, **s.detail} for s in segs
+        ]
+        return info
 
 
 #: feasibility is checked over at most this much of an endless (or very long) reference
@@ -183,14 +230,27 @@ def check_feasible(built: Any, limits: Any) -> None:
 def prepare_trajectory(spec: Any, limits: Any | None = None) -> PreparedTrajectory:
     """Parse, build and check a trajectory. Thread-safe, pure CPU: run it off the event loop.
 
-    `limits` (a `SafetyLimits`) enables the feasibility check; raises CommandRejected.
+    `limits` (a `SafetyLimits`) plans a smooth path inside them (slowed where its nominal timing asks
+    for more) and checks what will run; raises CommandRejected only when the path cannot be driven.
     """
     if isinstance(spec, PreparedTrajectory):
         return spec
-    spec, built = _build_trajectory(spec)
+    spec, built = _build_trajectory(spec, limits)
     if limits is not None:
-        # what the spec asks for at its own timing: a smooth profile would slow an infeasible
-        # path down silently; an operator who asked for 2 m/s is told instead
-        nominal = spec.nominal() if callable(getattr(spec, "nominal", None)) else built
-        check_feasible(nominal, limits)
-    return PreparedTrajectory(spec, built)
+        scale = getattr(built, "time_scale", 1.0)
+        if scale < MIN_TIME_SCALE:
+            why = getattr(built, "binding", None) or {}
+            raise CommandRejected(
+                f"infeasible trajectory: the path fits the limits only at {scale * 100:.1f} % of its nominal "
+                f"timing ({why.get('limit', 'a limit')} {why.get('nominal_peak', float('nan')):.3g} against "
+                f"{why.get('limit_value', float('nan')):.3g} at nominal t = {why.get('at_nominal_s', 0.0):.1f} s); "
+                "widen its tightest turn or lengthen its period"
+            )
+        try:
+            # a smooth path is slowed to the limits where its nominal timing asks for more, so what is
+            # checked is what will run; an unramped (profile none) reference is checked as given
+            check_feasible(built, limits)
+        except CommandRejected as e:
+            hint = " (profile 'smooth' slows a path to the limits)" if getattr(spec, "profile", None) == "none" else ""
+            raise CommandRejected(e.reason + hint) from None
+    return PreparedTrajectory(spec, built, limits)

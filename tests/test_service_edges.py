@@ -159,7 +159,8 @@ async def test_robot_stop_flags_refuse_arm_and_start_and_the_stop_button_latches
     "spec,why",
     [
         (
-            {"type": "circle", "radius": 2.0, "omega": 1.0, "center_x": 0.0, "center_y": 2.0, "phase": -math.pi / 2},
+            {"type": "circle", "radius": 2.0, "omega": 1.0, "center_x": 0.0, "center_y": 2.0, "phase": -math.pi / 2}
+            | {"profile": "none"},  # a smooth one is slowed to the limits instead
             "speed 2.000 m/s",
         ),
         (
@@ -167,7 +168,8 @@ async def test_robot_stop_flags_refuse_arm_and_start_and_the_stop_button_latches
             "starts .* m from the robot",
         ),
         (
-            {"type": "circle", "radius": 0.5, "omega": 3.0, "center_x": 0.0, "center_y": 0.5, "phase": -math.pi / 2},
+            {"type": "circle", "radius": 0.5, "omega": 3.0, "center_x": 0.0, "center_y": 0.5, "phase": -math.pi / 2}
+            | {"profile": "none"},
             "turn rate 171.9 deg/s",
         ),
         ({"type": "line", "speed": 0.3, "length": 1.0, "start_x": 0.45, "start_y": 0.3}, "starts 0.54 m"),

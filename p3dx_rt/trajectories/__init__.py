@@ -28,10 +28,11 @@ from pydantic import BaseModel, Field, TypeAdapter
 
 from ..excitation import Excite
 from ..reference import RefSample, Trajectory
-from .approach import PlannedTrajectory, Segment, plan_path, rotate_drive_rotate_s, segments
+from .approach import PlannedTrajectory, Segment, plan_path, rotate_drive_rotate_s, segments, with_approach
 from .base import MAX_SPEED_M_S, START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose
 from .pathspec import _PathSpec
 from .paths import Circle, CircleTrajectory, Figure8, Figure8Trajectory, Line, LineTrajectory
+from .preview import describe_plan, format_plan
 from .profile import ProfiledTrajectory, reference_peaks
 from .velocity import VelocityMode, VelocityTrajectory
 from .waypoints import Waypoints, WaypointsTrajectory
@@ -67,6 +68,9 @@ __all__ = [
     "segments",
     "rotate_drive_rotate_s",
     "trajectory_json_schema",
+    "describe_plan",
+    "with_approach",
+    "format_plan",
 ]
 
 

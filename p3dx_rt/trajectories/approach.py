@@ -192,10 +192,14 @@ def plan_path(
         built: Trajectory = base
         return built
     lim = spec.profile_limits(limits or ProfileLimits())
-    path = ProfiledTrajectory(base, lim)
+    return with_approach(ProfiledTrajectory(base, lim), start, lim)
+
+
+def with_approach(path: ProfiledTrajectory, start: StartPose | None, lim: ProfileLimits) -> Any:
+    """``path`` preceded by the approach from ``start`` (the path itself when the robot is on its start)."""
     if start is None:
         return path
-    r0 = base.sample(0.0)
+    r0 = path.base.sample(0.0)
     off = math.hypot(start.x - r0.x, start.y - r0.y)
     dth = abs(math.remainder(start.theta - r0.theta, 2 * math.pi))
     if off <= START_TOL_M and dth <= START_TOL_RAD and abs(start.v) <= START_TOL_SPEED:

@@ -1,0 +1,74 @@
+"""What a plan will do, without running it: segments, duration, time scale and the limits that bind."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .approach import segments
+from .base import ProfileLimits, StartPose
+from .profile import _LIMIT_FIELD, reference_peaks
+
+#: a peak within this fraction of its limit counts as binding
+_BINDS = 0.98
+
+
+def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPose | None = None) -> dict[str, Any]:
+    """A JSON-ready description of the trajectory ``spec`` planned from ``start`` inside ``limits``.
+
+    ``slowed`` says which limit made the path slower than its nominal timing, where (nominal time
+    of the largest demand) and by how much (the time scale); ``binding`` lists every limit the plan
+    reaches. Raises what :func:`p3dx_rt.trajectories.plan` raises for a bad spec.
+    """
+    from . import parse_trajectory, plan  # the package's own entry points: parse, then plan
+
+    spec = parse_trajectory(spec)
+    lim = limits or ProfileLimits()
+    built = plan(spec, start, lim)
+    dur = getattr(built, "duration", None)
+    horizon = dur if dur is not None and math.isfinite(dur) else 120.0
+    peaks = reference_peaks(built, horizon)
+    eff = spec.profile_limits(lim) if hasattr(spec, "profile_limits") else lim
+    binding = [n for n, f in _LIMIT_FIELD.items() if peaks[n] >= _BINDS * getattr(eff, f)]
+    path = getattr(built, "path", built)
+    slowed = getattr(path, "binding", None)
+    return {
+        "type": getattr(spec, "type", type(spec).__name__),
+        "profile": getattr(spec, "profile", None),
+        "duration_s": dur,
+        "approach_s": float(getattr(built, "approach_s", 0.0)),
+        "time_scale": float(getattr(path, "time_scale", 1.0)),
+        "slowed": dict(slowed) if slowed else None,
+        "segments": [
+            {"kind": s.kind, "start_s": s.start_s, "duration_s": s.duration_s, **s.detail} for s in segments(built)
+        ],
+        "peaks": peaks,
+        "limits": eff.model_dump(),
+        "binding": binding,
+    }
+
+
+def format_plan(desc: dict[str, Any]) -> str:
+    """The description as lines for a terminal."""
+    dur = desc["duration_s"]
+    lines = [
+        f"{desc['type']} (profile {desc['profile']}): "
+        + (f"{dur:.1f} s" if dur is not None else "endless")
+        + (f", approach {desc['approach_s']:.1f} s" if desc["approach_s"] else "")
+    ]
+    for s in desc["segments"]:
+        extra = ", ".join(
+            f"{k} {v:.3g}" for k, v in s.items() if k not in ("kind", "start_s", "duration_s") and v is not None
+        )
+        d = s["duration_s"]
+        lines.append(
+            f"  {s['start_s']:6.1f} s  {s['kind']:<6} " + (f"{d:5.1f} s" if d is not None else "  ...  ") + f"  {extra}"
+        )
+    sl = desc["slowed"]
+    if sl:
+        lines.append(
+            f"  slowed to {sl['scale'] * 100:.0f} % of the nominal timing: {sl['limit']} "
+            f"{sl['nominal_peak']:.3g} > limit {sl['limit_value']:.3g} at nominal t = {sl['at_nominal_s']:.1f} s"
+        )
+    lines.append("  limits that bind: " + (", ".join(desc["binding"]) or "none"))
+    return "\n".join(lines)
