@@ -28,11 +28,11 @@ S = ServiceState
 pytestmark = [pytest.mark.timeout(90), pytest.mark.slow]
 
 
-async def _drive(spec: dict[str, Any]) -> dict[str, Any]:
+async def _drive(spec: dict[str, Any], **safety: Any) -> dict[str, Any]:
     robot = FakeRobot(FakeRobotConfig(seed=1))
     server = FakeRobotServer(robot)
     path = await server.serve_pty()
-    r = Running(RobotService(service_config(f"serial://{path}", loop={"period_s": 0.3}), notifier=SdNotifier({})))
+    r = Running(RobotService(service_config(f"serial://{path}", loop={"period_s": 0.3}, **({"safety": safety} if safety else {})), notifier=SdNotifier({})))
     svc = r.svc
     states: list[str] = []
     errors: list[tuple[float, float]] = []
@@ -106,3 +106,31 @@ async def test_path_ends_at_goal_at_rest_like_the_simulator(spec: dict[str, Any]
     assert m["end_position_error_m"] <= 0.01 and m["time_to_rest_s"] is not None and m["time_to_rest_s"] < 2.0
     assert m["motion_after_rest_m"] < 0.002
     assert abs(m["end_position_error_m"] - end_err) < 0.01
+
+
+async def test_waypoints_behind_the_robot_turn_drive_turn_within_20s() -> None:
+    """Robot at the origin facing +x; the path starts 0.8 m behind it: turn, drive, turn, path, at rest."""
+    spec = {"type": "waypoints", "points": [[-0.8, 0.0], [-0.8, 0.8]], "speed": 0.3}
+    out = await _drive(spec, max_start_distance_m=1.0)  # the default refuses starts over 0.5 m away
+    x, y, _ = out["pose"]
+    assert math.hypot(x + 0.8, y - 0.8) <= 0.01, out["pose"]
+    assert out["states"][-2:] == ["STOPPING", "READY"], out["states"]
+    assert out["drift"] < 0.002
+    assert out["t_ready"] <= 20.0, out["t_ready"]
+    # what the service said is what the run took (the stop after the end included: +5 %)
+    assert out["t_ready"] <= 1.05 * out["duration"] + 1.0, (out["t_ready"], out["duration"])
+    assert max(e for _, e in out["errors"]) <= 0.05  # no loop away from the path: it turns in place
+
+
+async def test_infeasible_corners_are_slowed_not_refused() -> None:
+    """The issue's waypoints at 0.3 m/s asked 122 deg/s at a corner: now slowed there, and the reply says so."""
+    from p3dx_rt.safety import SafetyLimits
+    from p3dx_rt.services.trajectory_prep import prepare_trajectory
+
+    spec = {"type": "waypoints", "points": [[0.5, 0], [0.5, 0.5], [0, 0.5]], "speed": 0.3}
+    lim = SafetyLimits(max_turn_rate_rad_s=math.radians(100.0))
+    prep = prepare_trajectory(spec, lim)
+    info = prep.plan_info(None)
+    assert info is not None and info["time_scale"] < 1.0
+    assert info["slowed"]["limit"] in ("turn_rate", "turn_accel")
+    assert info["peaks"]["turn_rate"] <= math.radians(100.0) * 1.02
