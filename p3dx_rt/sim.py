@@ -11,6 +11,9 @@
 
 Both follow a payload ``MassSchedule``. A diverged run is a result: it stops at the first sample
 where the error, the torque or the state is out of bounds and records when.
+
+Size: over 500 lines because the run loop, its metrics and its three plants are one unit; the plants
+are small adapters and splitting them out would only move the loop's private helpers around.
 """
 
 from __future__ import annotations
@@ -394,8 +397,12 @@ def planned_sampler(cfg: SimConfig, x0: Sequence[float], traj: Any = None) -> An
     traj = traj if traj is not None else as_sampler(spec)
     if getattr(spec, "profile", None) != "smooth" or not hasattr(spec, "nominal"):
         return traj
-    v = x0[3] * math.cos(x0[2]) + x0[4] * math.sin(x0[2])
-    return plan(spec, StartPose(x0[0], x0[1], x0[2], v), cfg.limits)
+    return plan(spec, start_pose(cfg, x0), cfg.limits)
+
+
+def start_pose(cfg: SimConfig, x0: Sequence[float]) -> StartPose:
+    """The planner's start from a simulator state: pose and the signed speed along the heading."""
+    return StartPose(x0[0], x0[1], x0[2], x0[3] * math.cos(x0[2]) + x0[4] * math.sin(x0[2]))
 
 
 class _Stopped:

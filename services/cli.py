@@ -15,6 +15,7 @@ from collections.abc import Sequence
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fake-robot": ("p3dx_rt.services.cmd_fake_robot", "run the fake P3-DX (ARCOS server) over TCP or a pty"),
     "simulate": ("p3dx_rt.services.cmd_simulate", "offline closed-loop simulation of the controller"),
+    "plan": ("p3dx_rt.services.cmd_plan", "preview a trajectory's plan: segments, duration, limits that bind"),
     "run": ("p3dx_rt.services.cmd_run", "run the robot service"),
     "config": ("p3dx_rt.services.cmd_config", "check or print the service configuration"),
     "client": ("p3dx_rt.services.cmd_client", "remote client over Zenoh"),

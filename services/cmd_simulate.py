@@ -29,13 +29,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("torque", "arcos", "euler"),
         default="torque",
         help="torque: model (1) with held torques; arcos: velocity servo + VEL/RVEL quantisation; "
-        "euler: the paper's discrete model (4), diagnostic",
+        "euler: the paper's discrete model (4), diagnostic (default torque)",
     )
     g.add_argument(
         "--measure",
         choices=("true", "odometry"),
         default="true",
-        help="arcos plant: the controller sees the true state or the encoder odometry",
+        help="arcos plant: the controller sees the true state or the encoder odometry (default true)",
     )
     g.add_argument("--duration", type=float, default=90.0, help="seconds (default 90)")
     g.add_argument(
@@ -48,16 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ic",
         default="paper",
         help="initial state: paper (printed state projected onto the constraint), paper-raw (as printed, "
-        "with 0.4 m/s sideslip), reference, reference-rest, or 'x,y,theta,vx,vy,omega'",
+        "with 0.4 m/s sideslip), reference, reference-rest, or 'x,y,theta,vx,vy,omega' (default paper)",
     )
     g.add_argument("--T", type=float, default=None, help="sampling period, s (default: the preset's 0.3)")
-    g.add_argument("--seed", type=int, default=None, help="seed for the ARCOS plant's sensor noise")
+    g.add_argument("--seed", type=int, default=None, help="seed for the ARCOS plant's sensor noise (default: none)")
     g.add_argument("--noise", type=float, default=0.0, help="ARCOS plant: wheel-speed noise std, m/s (default 0)")
     g.add_argument(
         "--integrator",
         choices=("fast", "rk4"),
         default="fast",
-        help="torque plant integrator: fast (semi-analytic) or rk4 (1 ms reference, slow)",
+        help="torque plant integrator: fast (semi-analytic) or rk4 (1 ms reference, slow) (default fast)",
     )
     g.add_argument(
         "--set",
@@ -65,7 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable)",
+        help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable; default: the "
+        "preset's)",
     )
     g.add_argument("--out", type=Path, default=Path("sim-output"), help="output directory (default ./sim-output)")
     g.add_argument("--no-plots", action="store_true", help="write metrics.json only")
@@ -77,33 +78,57 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="FILE",
         help="also write the run's samples (state, u_A, u_P, set-points) as JSONL for `p3dx-rt identify`; "
-        "on the torque plant --noise adds that wheel-speed noise to the recorded speeds",
+        "on the torque plant --noise adds that wheel-speed noise to the recorded speeds (default: none)",
     )
+    g.add_argument(
+        "--dry-run", action="store_true", help="print the plan (segments, duration, limits that bind) and exit"
+    )
+    add_trajectory_arguments(parser)
+
+
+def _d(model: Any, name: str) -> str:
+    """' (default X)' from a spec model's field default, so the help says what an omitted option means."""
+    return f" (default {model.model_fields[name].default})"
+
+
+def add_trajectory_arguments(parser: argparse.ArgumentParser) -> None:
+    """The trajectory options shared by `simulate` and `plan`."""
+    from p3dx_rt import trajectories as tr
+
+    C, L, F, W = tr.Circle, tr.Line, tr.Figure8, tr.Waypoints
     t = parser.add_argument_group("trajectory")
-    t.add_argument("--trajectory", choices=TRAJECTORIES, default="circle")
+    t.add_argument("--trajectory", choices=TRAJECTORIES, default="circle", help="(default circle)")
     t.add_argument(
         "--profile",
         choices=("smooth", "none"),
         default=None,
-        help="smooth (default): from rest to rest inside the limits, approach from the initial state; "
-        "none: the paper's unramped reference",
+        help="smooth (default): from rest to rest inside the limits (slowed where the path asks for more), "
+        "approach by turning in place, driving and turning from the initial state; none: the paper's "
+        "unramped reference",
     )
-    t.add_argument("--radius", type=float, help="circle radius, m (default 1)")
-    t.add_argument("--omega", type=float, help="circle angular rate, rad/s (default 0.2)")
-    t.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), help="circle/figure8 centre, m")
-    t.add_argument("--direction", choices=("ccw", "cw"), help="circle direction")
-    t.add_argument("--phase", type=float, help="circle/figure8 phase, rad")
-    t.add_argument("--speed", type=float, help="line speed / waypoints speed limit, m/s")
-    t.add_argument("--heading", type=float, help="line heading, rad")
-    t.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), help="line/velocity start point, m")
-    t.add_argument("--size", type=float, help="figure8 half-width, m")
-    t.add_argument("--period", type=float, help="figure8 period, s")
-    t.add_argument("--shape", choices=("gerono", "bernoulli"), help="figure8 shape")
+    t.add_argument("--radius", type=float, help="circle radius, m" + _d(C, "radius"))
+    t.add_argument("--omega", type=float, help="circle angular rate, rad/s" + _d(C, "omega"))
+    t.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), help="circle/figure8 centre, m (default 0 0)")
+    t.add_argument("--direction", choices=("ccw", "cw"), help="circle direction" + _d(C, "direction"))
+    t.add_argument("--phase", type=float, help="circle/figure8 phase, rad" + _d(C, "phase"))
+    t.add_argument(
+        "--speed",
+        type=float,
+        help=f"line speed (default {L.model_fields['speed'].default}) / waypoints speed limit"
+        f" (default {W.model_fields['speed'].default}), m/s",
+    )
+    t.add_argument("--heading", type=float, help="line heading, rad" + _d(L, "heading"))
+    t.add_argument(
+        "--start", type=float, nargs=2, metavar=("X", "Y"), help="line/velocity start point, m (default 0 0)"
+    )
+    t.add_argument("--size", type=float, help="figure8 half-width, m" + _d(F, "size"))
+    t.add_argument("--period", type=float, help="figure8 period, s" + _d(F, "period"))
+    t.add_argument("--shape", choices=("gerono", "bernoulli"), help="figure8 shape" + _d(F, "shape"))
     t.add_argument(
         "--waypoints", type=Path, metavar="FILE", help="JSON: a list of [x, y] points, or a full trajectory spec object"
     )
-    t.add_argument("--v", type=float, help="velocity mode: linear speed, m/s")
-    t.add_argument("--w", type=float, help="velocity mode: angular speed, rad/s")
+    t.add_argument("--v", type=float, help="velocity mode: linear speed, m/s (default 0)")
+    t.add_argument("--w", type=float, help="velocity mode: angular speed, rad/s (default 0)")
 
 
 def _given(**kw: Any) -> dict[str, Any]:
@@ -353,9 +378,16 @@ def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> l
     a2.set_xlabel("t [s]")
     a2.legend(fontsize=8)
     a2.grid(True, alpha=0.3)
-    a1.set_title(
-        title + ("; ARCOS plant: estimates measure the servo gain" if cfg.plant == "arcos" else ""), fontsize=9
-    )
+    if cfg.plant == "arcos":
+        why = "ARCOS plant: mass is invisible at a velocity interface, the estimates measure the servo's gain"
+    elif cfg.controller.p0_A == 0.0 and cfg.controller.p0_P == 0.0:
+        why = "RLS off (P(0) = 0): the estimates stay at the nominal values"
+    else:
+        why = (
+            "estimates converge to the controller's model (Euler design, kappa-scaled), not the plant's values; "
+            "on a steady path the torques (regressors) vanish and they freeze"
+        )
+    a1.set_title(title + "\n" + why, fontsize=8)
     save(fig, "estimates.png")
 
     rows = 2 if cfg.plant == "arcos" else 1
@@ -398,6 +430,13 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ValidationError) as exc:
         print(f"p3dx-rt simulate: error: {exc}", file=sys.stderr)
         return 2
+    if args.dry_run:
+        from p3dx_rt.sim import as_sampler, initial_state, start_pose
+        from p3dx_rt.trajectories import describe_plan, format_plan
+
+        x0 = initial_state(cfg, as_sampler(cfg.trajectory))
+        print(format_plan(describe_plan(cfg.trajectory, cfg.limits, start_pose(cfg, x0))))
+        return 0
     from p3dx_rt.sim import simulate
 
     out: Path = args.out

@@ -1,0 +1,101 @@
+"""Previewing a plan: the pure description, the `plan` subcommand, `simulate --dry-run` and its help."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from p3dx_rt.services.cli import main
+from p3dx_rt.trajectories import Circle, Line, ProfileLimits, StartPose, Waypoints, describe_plan, plan
+
+
+@pytest.mark.parametrize(
+    "start,kinds",
+    [
+        (StartPose(0.0, 0.0, 0.0), ["path"]),  # on the path's start
+        (StartPose(-0.5, 0.0, 0.0), ["drive", "path"]),  # 0.5 m behind, facing along it
+        (StartPose(0.0, -0.3, 0.0), ["turn", "drive", "turn", "path"]),  # 0.3 m beside
+        (StartPose(0.0, 0.0, math.pi), ["turn", "path"]),  # facing away
+        (StartPose(0.0, 0.0, 0.0, 0.3), ["brake", "turn", "drive", "turn", "path"]),  # moving: brake first
+    ],
+)
+def test_approach_is_turn_drive_turn_and_the_duration_adds_up(start: StartPose, kinds: list[str]) -> None:
+    spec = Line(speed=0.3, length=1.0)
+    d = describe_plan(spec, ProfileLimits(), start)
+    assert [s["kind"] for s in d["segments"]] == kinds
+    assert d["duration_s"] == pytest.approx(sum(s["duration_s"] for s in d["segments"]))
+    assert d["duration_s"] == pytest.approx(plan(spec, start).duration)
+    for n, f in (("speed", "max_speed_m_s"), ("accel", "max_accel_m_s2"), ("turn_rate", "max_turn_rate_rad_s")):
+        assert d["peaks"][n] <= getattr(ProfileLimits(), f) * 1.02, n
+
+
+def test_a_turn_in_place_keeps_the_position_and_stays_inside_the_turn_limits() -> None:
+    lim = ProfileLimits(max_turn_rate_rad_s=1.0, max_turn_accel_rad_s2=0.8)
+    traj = plan(Line(speed=0.2, length=1.0), StartPose(0.0, 0.0, math.pi), lim)
+    t_turn = traj.approach_s
+    import numpy as np
+
+    rows = traj.sample_many(np.arange(0.0, t_turn, 0.01), unwrap=True)
+    assert np.allclose(rows[:, 0:2], 0.0) and np.allclose(rows[:, 3:5], 0.0)
+    assert np.abs(rows[:, 5]).max() <= 1.0 + 1e-9
+    assert abs(rows[-1, 2] - rows[0, 2]) == pytest.approx(math.pi, abs=0.02)
+
+
+def test_slowed_path_says_which_limit_and_by_how_much() -> None:
+    spec = Circle(radius=1.0, omega=1.0)  # 1 m/s: over the 0.75 m/s limit
+    d = describe_plan(spec, ProfileLimits())
+    assert d["slowed"]["limit"] == "speed" and d["slowed"]["scale"] == pytest.approx(0.75, rel=1e-3)
+    assert d["time_scale"] <= 0.75 + 1e-6 and "speed" in d["binding"]
+    assert describe_plan(Circle(), ProfileLimits())["slowed"] is None
+
+
+def test_profile_none_is_the_nominal_reference_unplanned() -> None:
+    d = describe_plan(Circle(profile="none"), ProfileLimits(), StartPose(0.33, 0.33, 0.45))
+    assert [s["kind"] for s in d["segments"]] == ["path"] and d["approach_s"] == 0.0
+
+
+def test_plan_subcommand_prints_segments_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pts = tmp_path / "pts.json"
+    pts.write_text(json.dumps([[-0.8, 0.0], [-0.8, 0.8]]))
+    assert main(["plan", "--trajectory", "waypoints", "--waypoints", str(pts), "--pose", "0", "0", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "turn" in out and "drive" in out and "limits that bind" in out
+    assert main(["plan", "--trajectory", "circle", "--omega", "1", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["slowed"]["limit"] == "speed"
+    assert main(["plan", "--trajectory", "circle", "--radius", "-1"]) == 2
+    assert "radius" in capsys.readouterr().err
+
+
+def test_simulate_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sim"
+    assert main(["simulate", "--dry-run", "--out", str(out)]) == 0
+    assert "approach" in capsys.readouterr().out and not out.exists()
+
+
+FLAGS = ("-h", "--help", "--waypoints", "--no-plots", "--quiet", "--dry-run")  # on/off switches, or required
+
+
+def test_simulate_help_shows_every_default(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    entries: dict[str, str] = {}
+    name = ""
+    for line in capsys.readouterr().out.splitlines():
+        if line.startswith("  -"):
+            name = line.split()[0].rstrip(",")
+            entries[name] = line
+        elif name and line.startswith("    "):
+            entries[name] += " " + line.strip()
+    missing = [n for n, text in entries.items() if n not in FLAGS and "default" not in text]
+    assert not missing  # every option says what it does when left out
+    assert {"--period", "--size", "--ic"} <= set(entries)
+
+
+def test_waypoints_cap_the_approach_speed() -> None:
+    d = describe_plan(Waypoints(points=[(-0.8, 0.0), (-0.8, 0.8)], speed=0.2), ProfileLimits(), StartPose(0, 0, 0))
+    drive = next(s for s in d["segments"] if s["kind"] == "drive")
+    assert drive["peak_speed_m_s"] <= 0.2 + 1e-9
