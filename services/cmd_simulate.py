@@ -65,8 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable; default: the "
-        "preset's)",
+        help="override a controller constant, e.g. --set kappa=1 --set vd_max=0.6 (repeatable; default: the preset's)",
     )
     g.add_argument("--out", type=Path, default=Path("sim-output"), help="output directory (default ./sim-output)")
     g.add_argument("--no-plots", action="store_true", help="write metrics.json only")

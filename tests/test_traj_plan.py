@@ -70,7 +70,9 @@ def test_plan_subcommand_prints_segments_and_json(tmp_path: Path, capsys: pytest
     assert "radius" in capsys.readouterr().err
 
 
-def test_simulate_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_simulate_dry_run_prints_the_plan_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "sim"
     assert main(["simulate", "--dry-run", "--out", str(out)]) == 0
     assert "approach" in capsys.readouterr().out and not out.exists()

@@ -32,7 +32,9 @@ async def _drive(spec: dict[str, Any], **safety: Any) -> dict[str, Any]:
     robot = FakeRobot(FakeRobotConfig(seed=1))
     server = FakeRobotServer(robot)
     path = await server.serve_pty()
-    r = Running(RobotService(service_config(f"serial://{path}", loop={"period_s": 0.3}, **({"safety": safety} if safety else {})), notifier=SdNotifier({})))
+    extra: dict[str, Any] = {"safety": safety} if safety else {}
+    config = service_config(f"serial://{path}", loop={"period_s": 0.3}, **extra)
+    r = Running(RobotService(config, notifier=SdNotifier({})))
     svc = r.svc
     states: list[str] = []
     errors: list[tuple[float, float]] = []

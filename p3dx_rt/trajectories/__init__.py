@@ -30,8 +30,8 @@ from ..excitation import Excite
 from ..reference import RefSample, Trajectory
 from .approach import PlannedTrajectory, Segment, plan_path, rotate_drive_rotate_s, segments, with_approach
 from .base import MAX_SPEED_M_S, START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose
-from .pathspec import _PathSpec
 from .paths import Circle, CircleTrajectory, Figure8, Figure8Trajectory, Line, LineTrajectory
+from .pathspec import _PathSpec
 from .preview import describe_plan, format_plan
 from .profile import ProfiledTrajectory, reference_peaks
 from .velocity import VelocityMode, VelocityTrajectory

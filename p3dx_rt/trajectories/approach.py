@@ -195,7 +195,9 @@ def plan_path(
     return with_approach(ProfiledTrajectory(base, lim), start, lim)
 
 
-def with_approach(path: ProfiledTrajectory, start: StartPose | None, lim: ProfileLimits) -> Any:
+def with_approach(
+    path: ProfiledTrajectory, start: StartPose | None, lim: ProfileLimits
+) -> ProfiledTrajectory | PlannedTrajectory:
     """``path`` preceded by the approach from ``start`` (the path itself when the robot is on its start)."""
     if start is None:
         return path

@@ -63,6 +63,7 @@ class ProfileLimits(BaseModel):
         upd = {k: min(getattr(self, k), float(v)) for k, v in caps.items() if v is not None}
         return self.model_copy(update=upd)
 
+
 Coord = Annotated[float, Field(ge=-_COORD, le=_COORD)]
 Angle = Annotated[float, Field(ge=-100.0, le=100.0, description="rad")]
 

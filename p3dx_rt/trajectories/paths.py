@@ -230,5 +230,3 @@ class Figure8Trajectory(_Sampler):
         return np.column_stack(
             [sp.center_x + co * x - so * y, sp.center_y + so * x + co * y, np.arctan2(rvy, rvx), rvx, rvy, om]
         )
-
-

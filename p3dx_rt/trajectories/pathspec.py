@@ -7,8 +7,8 @@ from typing import Literal
 from pydantic import Field
 
 from ..reference import Trajectory
-from .base import ProfileLimits, StartPose, _Spec
 from .approach import plan_path
+from .base import ProfileLimits, StartPose, _Spec
 
 
 class _PathSpec(_Spec):

@@ -190,4 +190,3 @@ class ProfiledTrajectory(_Sampler):
         out: np.ndarray = self.base.sample_many(tau)
         out[:, 3:6] *= sig[:, None]
         return out
-

@@ -14,6 +14,7 @@ from ..model import wrap_angle
 from ..reference import RefSample
 from .base import MAX_SPEED_M_S, Angle, Coord, _Sampler, _Spec
 
+
 class VelocityMode(_Spec):
     """Teleop: the reference is the unicycle integral of (v, omega) from the start pose.
 
@@ -88,4 +89,3 @@ class VelocityTrajectory(_Sampler):
     def _many(self, ts: np.ndarray) -> np.ndarray:
         ts = np.asarray(ts, dtype=float)
         return np.array([self.sample(float(t)) for t in ts.ravel()], dtype=float).reshape(-1, 6)
-

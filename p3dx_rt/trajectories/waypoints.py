@@ -197,4 +197,3 @@ class WaypointsTrajectory(_Sampler):
         tx, ty = px / n, py / n
         kappa = (px * qy - py * qx) / (n2 * n)
         return np.column_stack([x, y, np.arctan2(ty, tx), sd * tx, sd * ty, kappa * sd])
-
