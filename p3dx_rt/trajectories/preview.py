@@ -8,6 +8,7 @@ from typing import Any
 from .approach import segments
 from .base import ProfileLimits, StartPose
 from .profile import _LIMIT_FIELD, reference_peaks
+from .registry import parse_trajectory, plan
 
 #: a peak within this fraction of its limit counts as binding
 _BINDS = 0.98
@@ -20,8 +21,6 @@ def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPo
     of the largest demand) and by how much (the time scale); ``binding`` lists every limit the plan
     reaches. Raises what :func:`p3dx_rt.trajectories.plan` raises for a bad spec.
     """
-    from . import parse_trajectory, plan  # the package's own entry points: parse, then plan
-
     spec = parse_trajectory(spec)
     lim = limits or ProfileLimits()
     built = plan(spec, start, lim)
