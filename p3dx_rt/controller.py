@@ -67,7 +67,7 @@ class ControllerConfig(BaseModel):
     kappa: float = Field(1.5, gt=0.0, description="heading-gain factor: 1 = Euler model, 1.5 = ZOH torques")
     vd_max: float | None = Field(None, gt=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
     heading_blend_m_s: float = Field(
-        0.02,
+        0.05,
         ge=0.0,
         le=1.0,
         description="below this |vd| (m/s) the desired heading leans on the reference's own heading, so a "
@@ -168,19 +168,28 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _desired_heading(vx: float, vy: float, ref: Any, vh: float) -> float:
-    """atan2(vd), with the reference's heading added in as |vd| falls below ``vh``.
+def _desired(vx: float, vy: float, ref: Any, vh: float) -> tuple[float, float]:
+    """(desired heading, desired signed speed along it) from the desired velocity vd = (vx, vy).
 
-    atan2 of a vanishing vd is the direction of a millimetre of position error: a reference that
-    turns in place (v = 0) or waits at rest would never be followed. The blend is continuous in vd
-    and the paper's law wherever |vd| >= vh.
+    The paper's law is (atan2(vd), |vd|): the robot always faces vd. As |vd| vanishes (a reference at
+    rest or turning in place, v = 0), atan2(vd) is the direction of a millimetre of position error
+    and the robot would spin to chase it. Below ``vh`` the heading is drawn toward the reference's
+    own heading (interpolated by |vd|/vh, facing vd or away from it, whichever is nearer) and the
+    speed is vd's signed projection on that heading, so a small error behind is taken out by
+    rolling back, not by turning round. At |vd| >= vh it is the paper's law.
     """
     n = math.hypot(vx, vy)
     th = getattr(ref, "theta", None)
     if n >= vh or th is None:
-        return math.atan2(vy, vx)
-    w = vh - n
-    return math.atan2(vy + w * math.sin(th), vx + w * math.cos(th))
+        return math.atan2(vy, vx), n
+    if n == 0.0:
+        return th, 0.0
+    d = math.atan2(vy, vx)
+    off = wrap_angle(d - th)
+    if abs(off) > 0.5 * math.pi:  # vd points behind the reference heading: face away from it
+        off = wrap_angle(off + math.pi)
+    thd = th + (n / vh) * off
+    return thd, vx * math.cos(thd) + vy * math.sin(thd)
 
 
 class RefLike(Protocol):
@@ -364,12 +373,12 @@ class SlidingModeController:
             vdx2, vdy2 = self._sat(vdx2, vdy2)
         vh = self._vh
         if vh > 0.0:
-            thd0 = _desired_heading(vdx0, vdy0, ref_k, vh)
-            thd1 = _desired_heading(vdx1, vdy1, ref_k1, vh)
-            thd2 = _desired_heading(vdx2, vdy2, ref_k2, vh)
+            thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
+            thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
+            thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
         else:
-            thd0 = math.atan2(vdy0, vdx0)
-            thd1 = math.atan2(vdy1, vdx1)
+            thd0, vd0n = math.atan2(vdy0, vdx0), math.hypot(vdx0, vdy0)
+            thd1, vd1n = math.atan2(vdy1, vdx1), math.hypot(vdx1, vdy1)
             thd2 = math.atan2(vdy2, vdx2)
         # 4. angular surface
         A0 = wrap_angle(x3 - thd0)
@@ -378,8 +387,6 @@ class SlidingModeController:
         # 5. linear surfaces
         c = math.cos(T * x6)
         v = x4 * math.cos(x3) + x5 * math.sin(x3)
-        vd0n = math.hypot(vdx0, vdy0)
-        vd1n = math.hypot(vdx1, vdy1)
         S_P = v - vd0n
         St_P = v / c - vd1n
         # 6. RLS with the corrected innovations (9) and (43); skipped at k = 0

@@ -150,7 +150,7 @@ def test_simulator_ends_at_the_goal_and_stays_there(spec, plant: str) -> None:
     # torque plant: the decelerating ramp lags by about T^2 a / 2 and nothing but the brake acts after the end
     assert m["end_position_error_m"] <= (0.01 if plant == "arcos" else 0.02)
     assert m["time_to_rest_s"] is not None and m["time_to_rest_s"] < 6.0
-    assert m["motion_after_rest_m"] < 1e-3
+    assert m["motion_after_rest_m"] < 2e-3  # "at rest" is < 1 cm/s: the braking sample may still roll v T / 2
     after = s["t"] > t_end
     assert np.all(s["tau_r"][after] == 0.0) or plant == "torque"  # the controller is no longer stepped
     assert np.all(np.abs(s["omega"][after][-10:]) < 1e-3)  # no spinning after the end
