@@ -132,8 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         figs.append(figure(f"{label}: RMS smooth", "circle", round(smooth, 2), "mm", goal))
         figs.append(figure(f"{label}: smooth / none", "circle", round(smooth / none, 3), "x", "<= 1.2"))
     path = write_results("approach", figs, {"quick": args.quick, "table": table, "circles": circles})
-    print(f"{'path':<10} {'start':<13} {'plant':<6} {'plan s':>7} {'tdt s':>7} {'ratio':>6} {'max mm':>8} "
-          f"{'steady mm':>9} {'end mm':>7}")
+    print(
+        f"{'path':<10} {'start':<13} {'plant':<6} {'plan s':>7} {'tdt s':>7} {'ratio':>6} {'max mm':>8} "
+        f"{'steady mm':>9} {'end mm':>7}"
+    )
     for r in table:
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
         end = "-" if r["end_mm"] is None else f"{r['end_mm']:.1f}"
