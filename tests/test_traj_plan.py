@@ -101,3 +101,29 @@ def test_waypoints_cap_the_approach_speed() -> None:
     d = describe_plan(Waypoints(points=[(-0.8, 0.0), (-0.8, 0.8)], speed=0.2), ProfileLimits(), StartPose(0, 0, 0))
     drive = next(s for s in d["segments"] if s["kind"] == "drive")
     assert drive["peak_speed_m_s"] <= 0.2 + 1e-9
+
+
+def test_a_tight_corner_is_slowed_there_and_the_straights_keep_their_speed() -> None:
+    import numpy as np
+
+    spec = Waypoints(points=[(0.0, 0.0), (2.0, 0.0), (2.0, 0.3), (0.0, 0.3)], speed=0.6)
+    lim = ProfileLimits(max_turn_rate_rad_s=math.radians(100.0))
+    traj = plan(spec, None, lim)
+    d = describe_plan(spec, lim)
+    assert d["time_scale"] < 0.8 and d["slowed"]["limit"] in ("turn_rate", "turn_accel")
+    assert d["peaks"]["speed"] >= 0.95 * 0.6  # the straights at the nominal cruise, not the corner's pace
+    for n, f in (("speed", "max_speed_m_s"), ("accel", "max_accel_m_s2"), ("turn_rate", "max_turn_rate_rad_s")):
+        assert d["peaks"][n] <= getattr(lim.capped(max_speed_m_s=0.6, max_accel_m_s2=0.3), f) * 1.02, n
+    assert d["peaks"]["turn_accel"] <= lim.max_turn_accel_rad_s2 * 1.02
+    # where: the slowest stretch is at the corners (x near 2), and it is listed with its times
+    rows = traj.sample_many(np.arange(0.0, traj.duration, 0.02))
+    speed = np.hypot(rows[:, 3], rows[:, 4])
+    inner = (rows[:, 0] > 0.5) & (rows[:, 1] < 0.15)
+    assert rows[inner][np.argmin(speed[inner]), 0] > 1.6
+    (stretch,) = [s for s in traj.slowed if s["from_s"] < traj.duration / 2 < s["to_s"]] or [traj.slowed[0]]
+    assert 0.0 < stretch["from_s"] < stretch["to_s"] < traj.duration
+    uniform = Waypoints(points=spec.points, speed=spec.speed)
+    from p3dx_rt.trajectories import ProfiledTrajectory
+
+    slow_all = ProfiledTrajectory(uniform.nominal(), uniform.profile_limits(lim))
+    assert traj.duration < slow_all.duration  # slowing only the corner is faster than slowing everything

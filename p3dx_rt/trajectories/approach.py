@@ -19,6 +19,7 @@ import numpy as np
 from ..reference import RefSample, Trajectory
 from .base import START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose, _Sampler, _wrap_np
 from .profile import ProfiledTrajectory, _smooth
+from .timescale import ScaledPath
 
 #: a turn smaller than this is not driven; a drive shorter than this is left to the controller
 _MIN_TURN_RAD = math.radians(2.0)
@@ -133,7 +134,7 @@ class _Drive(_Piece):
 class PlannedTrajectory(_Sampler):
     """Approach pieces (brake, turns, drive, each from rest to rest) followed by the profiled path."""
 
-    def __init__(self, pieces: list[_Piece], path: ProfiledTrajectory) -> None:
+    def __init__(self, pieces: list[_Piece], path: Any) -> None:
         self.pieces = pieces
         self.path = path
         self.base = path.base
@@ -192,12 +193,14 @@ def plan_path(
         built: Trajectory = base
         return built
     lim = spec.profile_limits(limits or ProfileLimits())
-    return with_approach(ProfiledTrajectory(base, lim), start, lim)
+    path: Any = ProfiledTrajectory(base, lim)
+    if path.time_scale < 1.0 and base.duration is not None:
+        path = ScaledPath(base, lim)  # slowed only where the nominal timing asks for more than the limits
+    planned: Trajectory = with_approach(path, start, lim)
+    return planned
 
 
-def with_approach(
-    path: ProfiledTrajectory, start: StartPose | None, lim: ProfileLimits
-) -> ProfiledTrajectory | PlannedTrajectory:
+def with_approach(path: Any, start: StartPose | None, lim: ProfileLimits) -> Any:
     """``path`` preceded by the approach from ``start`` (the path itself when the robot is on its start)."""
     if start is None:
         return path

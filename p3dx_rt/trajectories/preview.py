@@ -31,13 +31,18 @@ def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPo
     binding = [n for n, f in _LIMIT_FIELD.items() if peaks[n] >= _BINDS * getattr(eff, f)]
     path = getattr(built, "path", built)
     slowed = getattr(path, "binding", None)
+    approach = float(getattr(built, "approach_s", 0.0))
     return {
         "type": getattr(spec, "type", type(spec).__name__),
         "profile": getattr(spec, "profile", None),
         "duration_s": dur,
-        "approach_s": float(getattr(built, "approach_s", 0.0)),
+        "approach_s": approach,
         "time_scale": float(getattr(path, "time_scale", 1.0)),
         "slowed": dict(slowed) if slowed else None,
+        "slowed_stretches": [
+            {**st, "from_s": st["from_s"] + approach, "to_s": st["to_s"] + approach}
+            for st in getattr(path, "slowed", [])
+        ],
         "segments": [
             {"kind": s.kind, "start_s": s.start_s, "duration_s": s.duration_s, **s.detail} for s in segments(built)
         ],
@@ -66,8 +71,13 @@ def format_plan(desc: dict[str, Any]) -> str:
     sl = desc["slowed"]
     if sl:
         lines.append(
-            f"  slowed to {sl['scale'] * 100:.0f} % of the nominal timing: {sl['limit']} "
-            f"{sl['nominal_peak']:.3g} > limit {sl['limit_value']:.3g} at nominal t = {sl['at_nominal_s']:.1f} s"
+            f"  slowed to {sl['scale'] * 100:.0f} % of the nominal pace where it binds most: {sl['limit']} "
+            f"{sl['nominal_peak']:.3g} at the nominal timing > limit {sl['limit_value']:.3g} "
+            f"(nominal t = {sl['at_nominal_s']:.1f} s)"
+        )
+    for st in desc.get("slowed_stretches", []):
+        lines.append(
+            f"  slower than nominal from {st['from_s']:.1f} s to {st['to_s']:.1f} s (down to {st['scale'] * 100:.0f} %)"
         )
     lines.append("  limits that bind: " + (", ".join(desc["binding"]) or "none"))
     return "\n".join(lines)
