@@ -136,3 +136,14 @@ async def test_infeasible_corners_are_slowed_not_refused() -> None:
     assert info is not None and info["time_scale"] < 1.0
     assert info["slowed"]["limit"] in ("turn_rate", "turn_accel")
     assert info["peaks"]["turn_rate"] <= math.radians(100.0) * 1.02
+
+
+async def test_a_path_slowed_at_its_corners_takes_what_the_reply_said() -> None:
+    """The issue's waypoints at 0.3 m/s were refused (122 deg/s at a corner); now slowed there and driven."""
+    spec = {"type": "waypoints", "points": [[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]], "speed": 0.3}
+    out = await _drive(spec)
+    x, y, _ = out["pose"]
+    assert math.hypot(x, y - 0.5) <= 0.01, out["pose"]
+    assert out["states"][-2:] == ["STOPPING", "READY"], out["states"]
+    assert out["t_ready"] <= 1.05 * out["duration"] + 1.0, (out["t_ready"], out["duration"])
+    assert out["t_ready"] >= 0.95 * out["duration"], (out["t_ready"], out["duration"])
