@@ -127,3 +127,45 @@ def test_a_tight_corner_is_slowed_there_and_the_straights_keep_their_speed() -> 
 
     slow_all = ProfiledTrajectory(uniform.nominal(), uniform.profile_limits(lim))
     assert traj.duration < slow_all.duration  # slowing only the corner is faster than slowing everything
+
+
+def test_only_an_undrivable_geometry_is_refused_and_the_refusal_says_what_would_fix_it() -> None:
+    from p3dx_rt.safety import CommandRejected, SafetyLimits
+    from p3dx_rt.services.trajectory_prep import prepare_trajectory
+
+    lim = SafetyLimits()
+    # a 1 cm zigzag at 2 m/s: its corners need 0.4 % of the nominal pace
+    tight = {"type": "waypoints", "points": [[0, 0], [0.01, 0], [0.01, 0.01], [0, 0.01]], "speed": 2.0}
+    with pytest.raises(CommandRejected, match="widen its tightest turn"):
+        prepare_trajectory(tight, lim)
+    # 2 m/s is over the 0.75 m/s limit: slowed, not refused, unless the unramped reference is asked for
+    fast = {"type": "circle", "radius": 2.0, "omega": 1.0}
+    prep = prepare_trajectory(fast, lim)
+    info = prep.plan_info(None)
+    assert info is not None and info["slowed"]["limit"] == "speed" and info["time_scale"] <= 0.375 + 1e-6
+    with pytest.raises(CommandRejected, match=r"speed 2\.000 m/s .*profile 'smooth' slows"):
+        prepare_trajectory(fast | {"profile": "none"}, lim)
+
+
+@pytest.mark.parametrize("plant", ["torque", "arcos"])
+def test_the_planned_duration_is_what_the_simulated_run_takes(plant: str) -> None:
+    from p3dx_rt.controller import ControllerConfig
+    from p3dx_rt.params import MassSchedule
+    from p3dx_rt.sim import SimConfig, planned_sampler, simulate
+
+    spec = Waypoints(points=[(-0.8, 0.0), (-0.8, 0.8)], speed=0.3)
+    ic = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    cfg = SimConfig(
+        controller=ControllerConfig.preset("tuned" if plant == "torque" else "arcos"),
+        plant=plant,  # type: ignore[arg-type]
+        trajectory=spec,
+        duration_s=25.0,
+        mass=MassSchedule.constant(12.0),
+        ic=ic,
+    )
+    planned = planned_sampler(cfg, ic).duration
+    m = simulate(cfg).metrics
+    assert m["trajectory_end_s"] == pytest.approx(planned)
+    assert planned + m["time_to_rest_s"] <= 1.05 * planned  # at rest within 5 % of what was said
+    assert m["end_position_error_m"] <= 0.01
+    assert planned <= 20.0
