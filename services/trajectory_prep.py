@@ -80,7 +80,12 @@ class _Trajectory:
 
         try:
             lim = service_profile_limits(limits)
-            self.built = tr.plan(self.spec, tr.StartPose(st.x, st.y, st.theta, st.v), lim, nominal=nominal)
+            start = tr.StartPose(st.x, st.y, st.theta, st.v)
+            if getattr(self.built, "limits", None) == self.spec.profile_limits(lim):
+                # the path was profiled off the loop inside these limits: only the approach is new
+                self.built = tr.with_approach(self.built, start, self.built.limits)
+            else:
+                self.built = tr.plan(self.spec, start, lim, nominal=nominal)
         except Exception as exc:  # noqa: BLE001 - a planning bug must not stop the tick
             log.warning("trajectory re-plan from the robot's pose failed, driving as built: %r", exc)
             return

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from p3dx_rt.services.cli import main
-from p3dx_rt.trajectories import Circle, Line, ProfileLimits, StartPose, Waypoints, describe_plan, plan
+from p3dx_rt.trajectories import Circle, Line, ProfileLimits, StartPose, Waypoints, describe_plan, plan, segments
 
 
 @pytest.mark.parametrize(
@@ -169,3 +169,25 @@ def test_the_planned_duration_is_what_the_simulated_run_takes(plant: str) -> Non
     assert planned + m["time_to_rest_s"] <= 1.05 * planned  # at rest within 5 % of what was said
     assert m["end_position_error_m"] <= 0.01
     assert planned <= 20.0
+
+
+def test_the_first_tick_adds_only_the_approach_to_the_path_profiled_off_the_loop() -> None:
+    from types import SimpleNamespace
+
+    from p3dx_rt.safety import SafetyLimits
+    from p3dx_rt.services.trajectory_prep import _Trajectory, prepare_trajectory
+
+    lim = SafetyLimits()
+    prep = prepare_trajectory({"type": "waypoints", "points": [[-0.8, 0], [-0.8, 0.8]], "speed": 0.3}, lim)
+    traj = _Trajectory(prep.spec, prep.built, 0, None)
+    st = SimpleNamespace(x=0.0, y=0.0, theta=0.0, v=0.0)
+    traj.plan_from(st, lim)
+    assert traj.built.path is prep.built  # the same profiled path, not planned again on the loop
+    assert [s.kind for s in segments(traj.built)] == [
+        "turn",
+        "drive",
+        "turn",
+        "path",
+    ]
+    info = prep.plan_info(st)
+    assert info is not None and traj.duration == pytest.approx(info["duration_s"])  # the reply's duration
