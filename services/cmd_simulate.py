@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -378,15 +379,15 @@ def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> l
     a2.legend(fontsize=8)
     a2.grid(True, alpha=0.3)
     if cfg.plant == "arcos":
-        why = "ARCOS plant: mass is invisible at a velocity interface, the estimates measure the servo's gain"
+        why = "ARCOS plant: mass is invisible at a velocity interface; the estimates measure the servo's gain"
     elif cfg.controller.p0_A == 0.0 and cfg.controller.p0_P == 0.0:
         why = "RLS off (P(0) = 0): the estimates stay at the nominal values"
     else:
         why = (
-            "estimates converge to the controller's model (Euler design, kappa-scaled), not the plant's values; "
-            "on a steady path the torques (regressors) vanish and they freeze"
+            "the estimates converge to the controller's model (Euler design, kappa-scaled), not to the "
+            "plant's values; on a steady path the torques (regressors) vanish and they freeze"
         )
-    a1.set_title(title + "\n" + why, fontsize=8)
+    a1.set_title(title + "\n" + textwrap.fill(why, 95), fontsize=8)
     save(fig, "estimates.png")
 
     rows = 2 if cfg.plant == "arcos" else 1
