@@ -77,14 +77,11 @@ class ProfiledTrajectory(_Sampler):
     Position is the nominal path's at tau; velocities scale by sigma. sigma follows 3u^2 - 2u^3
     over ``ramp_s``, so speed and acceleration are continuous and the reference starts and ends
     at rest. ``c`` <= 1 slows the whole path when the nominal one is faster than the limits allow.
-    With ``ramp_up=False`` the path is entered at cruise (after an approach segment).
     """
 
-    def __init__(self, base: Any, limits: ProfileLimits, ramp_up: bool = True, tau0: float = 0.0) -> None:
+    def __init__(self, base: Any, limits: ProfileLimits) -> None:
         self.base = base
         self.limits = limits
-        self.ramp_up = ramp_up
-        self.tau0 = tau0  # nominal time at which the path is entered (> 0: its beginning is skipped)
         D = base.duration
         horizon = D if D is not None else 120.0
         dt = _CHECK_DT
@@ -128,30 +125,25 @@ class ProfiledTrajectory(_Sampler):
         self.time_scale = self.c
 
     def _set(self, c: float, ramp: float, D: float | None) -> None:
-        up = self.ramp_up
-        if D is not None:
-            D = D - (0.0 if up else self.tau0)  # nominal time still to drive
-            need = (1.0 if up else 0.5) * c * ramp  # nominal time the ramps cover
-            if need > D:
-                # too short to reach cruise: lower the peak (ramp length scales with it, floor _T_RAMP_MIN)
-                frac = D / need
-                c2 = c * math.sqrt(frac)
-                ramp2 = ramp * math.sqrt(frac)
-                if ramp2 < _T_RAMP_MIN:
-                    ramp2 = _T_RAMP_MIN
-                    c2 = D / ((1.0 if up else 0.5) * ramp2)
-                c, ramp = c2, ramp2
+        if D is not None and c * ramp > D:
+            # too short to reach cruise: lower the peak (ramp length scales with it, floor _T_RAMP_MIN)
+            frac = D / (c * ramp)
+            c2, ramp2 = c * math.sqrt(frac), ramp * math.sqrt(frac)
+            if ramp2 < _T_RAMP_MIN:
+                ramp2 = _T_RAMP_MIN
+                c2 = D / ramp2
+            c, ramp = c2, ramp2
         self.c = c
         self.ramp_s = ramp
-        self._t1 = ramp if up else 0.0  # end of the up-ramp
-        self._tau1 = 0.5 * c * ramp if up else self.tau0
+        self._t1 = ramp  # end of the up-ramp
+        self._tau1 = 0.5 * c * ramp  # nominal time it covers
         if D is None:
             self._t2 = math.inf
             self.duration: float | None = None
         else:
-            self._t2 = self._t1 + max(D - (0.0 if up else 0.0) - (self._tau1 if up else 0.0) - 0.5 * c * ramp, 0.0) / c
+            self._t2 = self._t1 + max(D - 2.0 * self._tau1, 0.0) / c
             self.duration = self._t2 + ramp
-        self._D = None if D is None else self.base.duration
+        self._D = D
 
     def warp(self, t: Any) -> tuple[np.ndarray, np.ndarray]:
         """(tau, sigma) at times t (arrays)."""
@@ -171,10 +163,10 @@ class ProfiledTrajectory(_Sampler):
             end = t >= t2 + R
         tau = np.select(
             [t <= 0.0, t < t1, t < t2, ~end],
-            [self.tau0, tau_up, tau_cr, tau_dn],
+            [0.0, tau_up, tau_cr, tau_dn],
             self._D if self._D is not None else 0.0,
         )
-        sig = np.select([t <= 0.0, t < t1, t < t2, ~end], [0.0 if self.ramp_up else c, sig_up, c, sig_dn], 0.0)
+        sig = np.select([t <= 0.0, t < t1, t < t2, ~end], [0.0, sig_up, c, sig_dn], 0.0)
         if self._D is not None:
             tau = np.minimum(tau, self._D)
         return tau, sig
