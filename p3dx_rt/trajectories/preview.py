@@ -12,6 +12,8 @@ from .registry import parse_trajectory, plan
 
 #: a peak within this fraction of its limit counts as binding
 _BINDS = 0.98
+#: peaks are looked for over at most this much of a plan (the service's feasibility horizon)
+_HORIZON_S = 600.0
 
 
 def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPose | None = None) -> dict[str, Any]:
@@ -25,7 +27,7 @@ def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPo
     lim = limits or ProfileLimits()
     built = plan(spec, start, lim)
     dur = getattr(built, "duration", None)
-    horizon = dur if dur is not None and math.isfinite(dur) else 120.0
+    horizon = min(dur, _HORIZON_S) if dur is not None and math.isfinite(dur) else 120.0
     peaks = reference_peaks(built, horizon)
     eff = spec.profile_limits(lim) if hasattr(spec, "profile_limits") else lim
     binding = [n for n, f in _LIMIT_FIELD.items() if peaks[n] >= _BINDS * getattr(eff, f)]

@@ -24,6 +24,7 @@ from .profile import _CHECK_DT, _LIMIT_FIELD, _T_RAMP_MIN, _smooth, _within, ref
 _DTAU = 0.01  # s of nominal time per grid step
 _WINDOW_S = 1.0  # s of nominal time: width over which a corner's bound is spread
 _DT = 0.01  # s, time grid of the rate profile
+_MAX_GRID = 60_000  # grid points at most (a 10 min path at 10 ms)
 _SMOOTH_S = 0.5  # s, moving average of the rate in time (continuous acceleration)
 
 
@@ -62,7 +63,8 @@ class ScaledPath(_Sampler):
             raise ValueError("only a path that ends can be time-scaled locally")
         self.base = base
         self.limits = limits
-        tau = np.linspace(0.0, D, max(int(math.ceil(D / _DTAU)), 8) + 1)
+        # 10 ms of nominal time, coarser on a very long path so the grid stays bounded
+        tau = np.linspace(0.0, D, min(max(int(math.ceil(D / _DTAU)), 8), _MAX_GRID) + 1)
         dtau = tau[1] - tau[0]
         # the nominal demands inside (0, D): its steps from and to rest are what sigma replaces
         nom = base.sample_many(np.clip(tau, 1e-6, D - 1e-6))
@@ -131,7 +133,7 @@ class ScaledPath(_Sampler):
         """
         mid = np.maximum(0.5 * (sig[1:] + sig[:-1]), 1e-9)
         t_raw = np.concatenate([[0.0], np.cumsum(np.diff(tau) / mid)])
-        n = max(int(math.ceil(t_raw[-1] / _DT)), 4)
+        n = min(max(int(math.ceil(t_raw[-1] / _DT)), 4), 4 * _MAX_GRID)
         t = np.linspace(0.0, t_raw[-1], n + 1)
         s = np.interp(t, t_raw, sig)
         w = max(1, int(round(0.5 * _SMOOTH_S / (t[1] - t[0]))))
