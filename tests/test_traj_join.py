@@ -82,3 +82,10 @@ def test_torque_issue_case_after_the_approach_equals_the_unramped_reference() ->
     none = _issue("tuned", "torque", "none")
     assert smooth <= 0.003
     assert smooth == pytest.approx(none, rel=0.1), (smooth, none)
+
+
+@pytest.mark.parametrize("preset,plant", [("tuned", "euler"), ("arcos", "torque")])
+def test_other_plants_and_presets_join_without_drift(preset: str, plant: str) -> None:
+    smooth = _issue(preset, plant, "smooth")
+    none = _issue(preset, plant, "none")
+    assert smooth == pytest.approx(none, rel=0.05), (smooth, none)
