@@ -191,3 +191,10 @@ def test_the_first_tick_adds_only_the_approach_to_the_path_profiled_off_the_loop
     ]
     info = prep.plan_info(st)
     assert info is not None and traj.duration == pytest.approx(info["duration_s"])  # the reply's duration
+
+
+def test_a_non_finite_start_pose_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match="start pose must be finite"):
+        plan(Line(), StartPose(math.nan, 0.0, 0.0))
+    assert main(["plan", "--pose", "nan", "0", "0"]) == 2
+    assert "finite" in capsys.readouterr().err

@@ -205,6 +205,8 @@ def with_approach(path: Any, start: StartPose | None, lim: ProfileLimits) -> Any
     """``path`` preceded by the approach from ``start`` (the path itself when the robot is on its start)."""
     if start is None:
         return path
+    if not all(math.isfinite(v) for v in start):
+        raise ValueError(f"the start pose must be finite numbers (x, y, theta, v), got {tuple(start)!r}")
     r0 = path.base.sample(0.0)
     off = math.hypot(start.x - r0.x, start.y - r0.y)
     dth = abs(math.remainder(start.theta - r0.theta, 2 * math.pi))
