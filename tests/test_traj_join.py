@@ -70,10 +70,13 @@ def test_arcos_issue_case_after_the_approach_equals_the_unramped_reference() -> 
     assert smooth == pytest.approx(none, rel=0.1, abs=0.0005), (smooth, none)
 
 
+@pytest.mark.parametrize("preset,plant", [("arcos", "arcos"), ("tuned", "torque")])
 @pytest.mark.parametrize("radius,omega", [(0.5, 0.4), (2.0, 0.15)])
-def test_arcos_other_radii_within_1_2x_of_the_unramped_reference(radius: float, omega: float) -> None:
-    smooth = _issue("arcos", "arcos", "smooth", radius, omega)
-    none = _issue("arcos", "arcos", "none", radius, omega)
+def test_other_radii_within_1_2x_of_the_unramped_reference(
+    preset: str, plant: str, radius: float, omega: float
+) -> None:
+    smooth = _issue(preset, plant, "smooth", radius, omega)
+    none = _issue(preset, plant, "none", radius, omega)
     assert smooth <= 1.2 * none + 0.0005, (smooth, none)
 
 
