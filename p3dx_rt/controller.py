@@ -219,8 +219,9 @@ class ControlOutput:
     """Everything computed at one sample, for the plant/mapping and for telemetry.
 
     ``A_k``/``A_k1`` are A(k) and A(k+1); ``heading_error`` is wrap(theta - theta_ref(k)) against the
-    reference's own heading; ``v`` the measured signed speed; ``vd_x``, ``vd_y``, ``vd_norm`` describe
-    vd(k) and ``vd1_norm`` is |vd(k+1)|; ``c`` = cos(T x6). Estimates are those after this step's update.
+    reference's own heading; ``v`` the measured signed speed; ``vd_x``, ``vd_y`` are vd(k) and
+    ``vd_norm``, ``vd1_norm`` the target speeds at k and k+1 (|vd|, or below ``heading_blend_m_s`` vd's
+    signed projection on the desired heading); ``c`` = cos(T x6). Estimates are those after this step's update.
     """
 
     k: int
