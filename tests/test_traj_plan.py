@@ -198,3 +198,14 @@ def test_a_non_finite_start_pose_is_refused(capsys: pytest.CaptureFixture[str]) 
         plan(Line(), StartPose(math.nan, 0.0, 0.0))
     assert main(["plan", "--pose", "nan", "0", "0"]) == 2
     assert "finite" in capsys.readouterr().err
+
+
+def test_a_very_long_path_is_planned_and_previewed_quickly() -> None:
+    """A remote client may send the longest line the spec allows: planning must stay cheap."""
+    import time
+
+    t0 = time.perf_counter()
+    spec = Line(length=1.0e5, speed=0.01)  # 10^7 s of nominal travel
+    d = describe_plan(spec, ProfileLimits(), StartPose(0.0, 0.0, 0.0))
+    assert d["duration_s"] == pytest.approx(1.0e7, rel=1e-3)
+    assert time.perf_counter() - t0 < 5.0

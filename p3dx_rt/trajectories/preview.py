@@ -7,13 +7,11 @@ from typing import Any
 
 from .approach import segments
 from .base import ProfileLimits, StartPose
-from .profile import _LIMIT_FIELD, reference_peaks
+from .profile import _LIMIT_FIELD, bounded_peaks
 from .registry import parse_trajectory, plan
 
 #: a peak within this fraction of its limit counts as binding
 _BINDS = 0.98
-#: peaks are looked for over at most this much of a plan (the service's feasibility horizon)
-_HORIZON_S = 600.0
 
 
 def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPose | None = None) -> dict[str, Any]:
@@ -27,8 +25,8 @@ def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPo
     lim = limits or ProfileLimits()
     built = plan(spec, start, lim)
     dur = getattr(built, "duration", None)
-    horizon = min(dur, _HORIZON_S) if dur is not None and math.isfinite(dur) else 120.0
-    peaks = reference_peaks(built, horizon)
+    horizon = dur if dur is not None and math.isfinite(dur) else 120.0
+    peaks = bounded_peaks(built, horizon)
     eff = spec.profile_limits(lim) if hasattr(spec, "profile_limits") else lim
     binding = [n for n, f in _LIMIT_FIELD.items() if peaks[n] >= _BINDS * getattr(eff, f)]
     path = getattr(built, "path", built)

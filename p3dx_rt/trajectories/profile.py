@@ -62,6 +62,25 @@ def reference_peaks(traj: Trajectory, t_end: float | None = None, dt: float = _C
     return _peaks(traj.sample_many(ts), dt)
 
 
+#: samples per scan at most: a 10^5 m line at 0.01 m/s would otherwise be 5 * 10^8 samples
+_MAX_SAMPLES = 100_000
+_DENSE_S = 600.0  # s at each end of a long plan still checked on the fine grid (its ramps are there)
+
+
+def bounded_peaks(traj: Trajectory, end: float) -> dict[str, float]:
+    """:func:`reference_peaks` over [0, end] with a bounded number of samples: the first and last
+    _DENSE_S on the fine grid, a long middle more coarsely."""
+    if end <= 2.0 * _DENSE_S + _CHECK_DT:
+        return reference_peaks(traj, end)
+    parts = [
+        _peaks(traj.sample_many(np.arange(0.0, _DENSE_S, _CHECK_DT)), _CHECK_DT),
+        _peaks(traj.sample_many(np.arange(end - _DENSE_S, end + _CHECK_DT, _CHECK_DT)), _CHECK_DT),
+    ]
+    dt = max(_CHECK_DT, end / _MAX_SAMPLES)
+    parts.append(_peaks(traj.sample_many(np.arange(_DENSE_S, end - _DENSE_S, dt)), dt))
+    return {k: max(p[k] for p in parts) for k in parts[0]}
+
+
 def _within(p: dict[str, float], lim: ProfileLimits, slack: float = 1.0 + 1e-6) -> bool:
     return (
         p["speed"] <= lim.max_speed_m_s * slack
@@ -84,7 +103,7 @@ class ProfiledTrajectory(_Sampler):
         self.limits = limits
         D = base.duration
         horizon = D if D is not None else 120.0
-        dt = _CHECK_DT
+        dt = max(_CHECK_DT, horizon / _MAX_SAMPLES)  # a very long path is scanned more coarsely
         # the nominal path's own cruise demands (inside (0, D): its start/end steps are what the ramps replace)
         ts = np.arange(dt, horizon - dt, dt) if D is not None else np.arange(0.0, horizon + dt, dt)
         nom = _peaks(base.sample_many(ts if len(ts) > 1 else np.array([0.5 * horizon])), dt)
@@ -118,7 +137,7 @@ class ProfiledTrajectory(_Sampler):
                 check_end = self._t1 + min(horizon, 60.0)
             else:
                 check_end = self.duration
-            if _within(reference_peaks(self, check_end), limits) or v_pk == 0.0:
+            if _within(bounded_peaks(self, check_end), limits) or v_pk == 0.0:
                 break
             k *= 1.2
             c *= 0.97

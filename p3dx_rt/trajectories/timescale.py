@@ -19,7 +19,7 @@ import numpy as np
 
 from ..reference import RefSample
 from .base import ProfileLimits, _Sampler
-from .profile import _CHECK_DT, _LIMIT_FIELD, _T_RAMP_MIN, _smooth, _within, reference_peaks
+from .profile import _LIMIT_FIELD, _T_RAMP_MIN, _smooth, _within, bounded_peaks
 
 _DTAU = 0.01  # s of nominal time per grid step
 _WINDOW_S = 1.0  # s of nominal time: width over which a corner's bound is spread
@@ -101,7 +101,8 @@ class ScaledPath(_Sampler):
             u = np.minimum(u, np.minimum(_rest_ramp(tau, ramp), _rest_ramp(D - tau, ramp)))
             sig = np.sqrt(np.maximum(u, 0.0))
             self._set(tau, sig)
-            if _within(reference_peaks(self, self.duration, _CHECK_DT), limits):
+            t_end = self._t[-1]
+            if _within(bounded_peaks(self, float(t_end)), limits):
                 break
         # what binds: the interior point with the lowest pointwise cap, and which limit sets it there
         cap = caps.min(axis=0)
