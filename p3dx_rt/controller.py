@@ -177,15 +177,32 @@ def _desired(vx: float, vy: float, ref: Any, vh: float) -> tuple[float, float]:
     own heading (interpolated by |vd|/vh, facing vd or away from it, whichever is nearer) and the
     speed is vd's signed projection on that heading, so a small error behind is taken out by
     rolling back, not by turning round. At |vd| >= vh it is the paper's law.
+
+    A reference that reverses (its velocity against its own heading, as a braking approach or a
+    velocity-mode reference with v < 0) is tracked backwards: the same law with vd and the
+    reference heading turned round, the robot's rear facing vd and the target speed negative.
     """
-    n = math.hypot(vx, vy)
     th = getattr(ref, "theta", None)
-    if n >= vh or th is None:
+    if th is None:
+        return math.atan2(vy, vx), math.hypot(vx, vy)
+    if ref.vx * math.cos(th) + ref.vy * math.sin(th) < -_REVERSING_M_S:
+        # a virtual robot facing the other way drives vd forwards; the real one faces away from it
+        thd, spd = _forward(vx, vy, th + math.pi, vh)
+        return thd + math.pi, -spd
+    return _forward(vx, vy, th, vh)
+
+
+#: a reference counts as reversing when its speed along its own heading is below minus this
+_REVERSING_M_S = 1e-3
+
+
+def _forward(vx: float, vy: float, th: float, vh: float) -> tuple[float, float]:
+    n = math.hypot(vx, vy)
+    if n >= vh:
         return math.atan2(vy, vx), n
     if n == 0.0:
         return th, 0.0
-    d = math.atan2(vy, vx)
-    off = wrap_angle(d - th)
+    off = wrap_angle(math.atan2(vy, vx) - th)
     if abs(off) > 0.5 * math.pi:  # vd points behind the reference heading: face away from it
         off = wrap_angle(off + math.pi)
     thd = th + (n / vh) * off

@@ -209,3 +209,10 @@ def test_a_very_long_path_is_planned_and_previewed_quickly() -> None:
     d = describe_plan(spec, ProfileLimits(), StartPose(0.0, 0.0, 0.0))
     assert d["duration_s"] == pytest.approx(1.0e7, rel=1e-3)
     assert time.perf_counter() - t0 < 5.0
+
+
+def test_a_robot_rolling_back_is_braked_first() -> None:
+    d = describe_plan(Line(speed=0.3, length=1.0), ProfileLimits(), StartPose(-0.5, 0.0, 0.0, -0.3))
+    assert [s["kind"] for s in d["segments"]][0] == "brake"
+    brake = d["segments"][0]
+    assert brake["from_speed_m_s"] == -0.3 and brake["distance_m"] < 0  # it rolls on backwards while braking

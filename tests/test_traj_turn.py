@@ -93,3 +93,48 @@ def test_above_the_blend_speed_the_law_is_the_papers() -> None:
         ]
         oa, ob = a.step(x, *refs), b.step(x, *refs)
         assert (oa.u_A, oa.u_P) == (ob.u_A, ob.u_P)
+
+
+@pytest.mark.parametrize("plant", ["torque", "arcos"])
+@pytest.mark.parametrize("omega", [0.0, 0.2])
+def test_a_reversing_reference_is_tracked_backwards_not_turned_round(plant: str, omega: float) -> None:
+    """Velocity mode with v < 0: theta is the heading the robot faces; it rolls back facing it.
+    (The printed law turned the robot round and drove forwards: 1.5 m off on the torque plant.)"""
+    from p3dx_rt.trajectories import VelocityMode
+
+    preset = "tuned" if plant == "torque" else "arcos"
+    cfg = SimConfig(
+        controller=ControllerConfig.preset(preset),
+        plant=plant,  # type: ignore[arg-type]
+        trajectory=VelocityMode(v=-0.2, omega=omega),
+        duration_s=20.0,
+        ic="reference-rest",
+    )
+    r = simulate(cfg)
+    s = r.series
+    assert r.metrics["rms_position_error_m"] < 0.005
+    assert np.abs(s["e_heading"]).max() < math.radians(10.0)  # never faces the other way
+    assert np.all(s["vx"] * np.cos(s["theta"]) + s["vy"] * np.sin(s["theta"]) <= 1e-3)  # always rolling back
+
+
+@pytest.mark.parametrize("plant", ["torque", "arcos"])
+def test_the_paper_start_reversing_at_0_36_m_s_is_braked_along_its_motion(plant: str) -> None:
+    """The printed IC moves backwards at 0.36 m/s: the approach brakes it where it rolls, then turns."""
+    from p3dx_rt.trajectories import Circle
+
+    preset = "tuned" if plant == "torque" else "arcos"
+    cfg = SimConfig(
+        controller=ControllerConfig.preset(preset),
+        plant=plant,  # type: ignore[arg-type]
+        trajectory=Circle(),
+        duration_s=40.0,
+        mass=MassSchedule.parse("12:16", 40.0),
+        ic="paper",
+    )
+    from p3dx_rt.sim import initial_state
+    from p3dx_rt.trajectories import segments
+
+    kinds = [seg.kind for seg in segments(planned_sampler(cfg, initial_state(cfg)))]
+    assert kinds[0] == "brake" and kinds[-1] == "path"
+    m = simulate(cfg).metrics
+    assert m["max_position_error_m"] < 0.02  # was 0.22 m on the ARCOS plant with no brake

@@ -1,6 +1,6 @@
 """Planning: the approach a differential drive would drive (turn in place, drive, turn), then the path.
 
-From the robot's pose the plan is: brake to rest if it moves forward, turn in place toward the
+From the robot's pose the plan is: brake to rest along its motion if it moves (forwards or back), turn in place toward the
 path's start, drive straight to it, turn in place onto the path's heading, then the path from rest
 to rest (:class:`ProfiledTrajectory`, or :class:`ScaledPath` where a finite path asks for more than
 the limits). Every piece is rest-to-rest with the smooth 3u^2 - 2u^3 speed ramps inside the limits,
@@ -99,15 +99,16 @@ class _Turn(_Piece):
 
 
 class _Drive(_Piece):
-    """Straight from (x, y) along ``th`` over ``dist``; ``v0`` > 0 makes it a brake from that speed."""
+    """Straight from (x, y) along ``th`` over ``dist``; ``v0`` != 0 makes it a brake from that signed
+    speed (negative: the robot rolls back, facing ``th``)."""
 
     def __init__(self, x: float, y: float, th: float, dist: float, lim: ProfileLimits, v0: float = 0.0) -> None:
         self.x, self.y, self.th = x, y, th
         self.c, self.s = math.cos(th), math.sin(th)
         self.v0 = v0
-        if v0 > 0.0:
+        if v0 != 0.0:
             self.kind = "brake"
-            self.duration = 1.5 * v0 / lim.max_accel_m_s2
+            self.duration = 1.5 * abs(v0) / lim.max_accel_m_s2
             self.dist = 0.5 * v0 * self.duration
             self.detail = {"from_speed_m_s": v0, "distance_m": self.dist}
         else:
@@ -118,7 +119,7 @@ class _Drive(_Piece):
             self.detail = {"distance_m": dist, "peak_speed_m_s": self.move.v}
 
     def many(self, t: np.ndarray) -> np.ndarray:
-        if self.v0 > 0.0:
+        if self.v0 != 0.0:
             d = self.duration
             u = np.clip(t / d, 0.0, 1.0)
             s = self.v0 * d * (u - u**3 + 0.5 * u**4)
@@ -162,10 +163,10 @@ class PlannedTrajectory(_Sampler):
 
 
 def approach_pieces(start: StartPose, p1: tuple[float, float], th1: float, lim: ProfileLimits) -> list[_Piece]:
-    """Brake (if moving forward), turn toward p1, drive to it, turn onto th1; small pieces left out."""
+    """Brake (if moving), turn toward p1, drive to it, turn onto th1; small pieces left out."""
     pieces: list[_Piece] = []
     x, y, th = start.x, start.y, start.theta
-    if start.v > START_TOL_SPEED:
+    if abs(start.v) > START_TOL_SPEED:
         brake = _Drive(x, y, th, 0.0, lim, v0=start.v)
         pieces.append(brake)
         x, y = brake.end()
