@@ -1,12 +1,12 @@
 """Planning: the approach a differential drive would drive (turn in place, drive, turn), then the path.
 
 From the robot's pose the plan is: brake to rest along its motion if it moves (forwards or back),
-turn in place toward the path's start, drive straight to it, turn in place onto the path's heading,
-then the path from rest to rest (:class:`ProfiledTrajectory`, or :class:`ScaledPath` where a finite
-path asks for more than the limits). Every piece is rest-to-rest with the smooth 3u^2 - 2u^3 speed ramps inside the limits,
-so the reference after the approach is the path's own profile, not a modified one. Turning in
-place is a reference with v = 0: the controller leans on the reference heading when its desired
-velocity vanishes (``ControllerConfig.heading_blend_m_s``).
+turn in place toward the path's start, drive straight to it, turn in place onto the path's
+heading, then the path from rest to rest (:class:`ProfiledTrajectory`, or :class:`ScaledPath`
+where a finite path asks for more than the limits). Every piece is rest-to-rest with the smooth
+3u^2 - 2u^3 speed ramps inside the limits, so the reference after the approach is the path's own
+profile, not a modified one. Turning in place is a reference with v = 0: the controller leans on
+the reference heading when its desired velocity vanishes (``ControllerConfig.heading_blend_m_s``).
 """
 
 from __future__ import annotations
