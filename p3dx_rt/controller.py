@@ -66,6 +66,13 @@ class ControllerConfig(BaseModel):
     )
     kappa: float = Field(1.5, gt=0.0, description="heading-gain factor: 1 = Euler model, 1.5 = ZOH torques")
     vd_max: float | None = Field(None, gt=0.0, description="saturation of |vd|, m/s; None = off (as printed)")
+    heading_blend_m_s: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="below this |vd| (m/s) the desired heading leans on the reference's own heading, so a "
+        "reference at rest or turning in place (v = 0) is tracked; 0 = atan2(vd) only, as printed",
+    )
     estimate_only: bool = Field(False, description="diagnostic: never take the robust branches")
     mapping: Literal["nominal", "estimated"] = Field(
         "nominal", description="velocity-command mapping (ARCOS plant) through nominal or estimated alpha, pi"
@@ -119,6 +126,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         lam=1.0,
         kappa=1.0,
         vd_max=None,
+        heading_blend_m_s=0.0,
         mapping="nominal",
     ),
     # Torque plant: recommended gains of the notes (c).
@@ -160,6 +168,47 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _desired(vx: float, vy: float, ref: Any, vh: float) -> tuple[float, float]:
+    """(desired heading, desired signed speed along it) from the desired velocity vd = (vx, vy).
+
+    The paper's law is (atan2(vd), |vd|): the robot always faces vd. As |vd| vanishes (a reference at
+    rest or turning in place, v = 0), atan2(vd) is the direction of a millimetre of position error
+    and the robot would spin to chase it. Below ``vh`` the heading is drawn toward the reference's
+    own heading (interpolated by |vd|/vh, facing vd or away from it, whichever is nearer) and the
+    speed is vd's signed projection on that heading, so a small error behind is taken out by
+    rolling back, not by turning round. At |vd| >= vh it is the paper's law.
+
+    A reference that reverses (its velocity against its own heading, as a braking approach or a
+    velocity-mode reference with v < 0) is tracked backwards: the same law with vd and the
+    reference heading turned round, the robot's rear facing vd and the target speed negative.
+    """
+    th = getattr(ref, "theta", None)
+    if th is None:
+        return math.atan2(vy, vx), math.hypot(vx, vy)
+    if ref.vx * math.cos(th) + ref.vy * math.sin(th) < -_REVERSING_M_S:
+        # a virtual robot facing the other way drives vd forwards; the real one faces away from it
+        thd, spd = _forward(vx, vy, th + math.pi, vh)
+        return thd + math.pi, -spd
+    return _forward(vx, vy, th, vh)
+
+
+#: a reference counts as reversing when its speed along its own heading is below minus this
+_REVERSING_M_S = 1e-3
+
+
+def _forward(vx: float, vy: float, th: float, vh: float) -> tuple[float, float]:
+    n = math.hypot(vx, vy)
+    if n >= vh:
+        return math.atan2(vy, vx), n
+    if n == 0.0:
+        return th, 0.0
+    off = wrap_angle(math.atan2(vy, vx) - th)
+    if abs(off) > 0.5 * math.pi:  # vd points behind the reference heading: face away from it
+        off = wrap_angle(off + math.pi)
+    thd = th + (n / vh) * off
+    return thd, vx * math.cos(thd) + vy * math.sin(thd)
+
+
 class RefLike(Protocol):
     """What the controller needs of a reference sample (``trajectories.RefSample`` fits)."""
 
@@ -187,8 +236,9 @@ class ControlOutput:
     """Everything computed at one sample, for the plant/mapping and for telemetry.
 
     ``A_k``/``A_k1`` are A(k) and A(k+1); ``heading_error`` is wrap(theta - theta_ref(k)) against the
-    reference's own heading; ``v`` the measured signed speed; ``vd_x``, ``vd_y``, ``vd_norm`` describe
-    vd(k) and ``vd1_norm`` is |vd(k+1)|; ``c`` = cos(T x6). Estimates are those after this step's update.
+    reference's own heading; ``v`` the measured signed speed; ``vd_x``, ``vd_y`` are vd(k) and
+    ``vd_norm``, ``vd1_norm`` the target speeds at k and k+1 (|vd|, or below ``heading_blend_m_s`` vd's
+    signed projection on the desired heading); ``c`` = cos(T x6). Estimates are those after this step's update.
     """
 
     k: int
@@ -270,6 +320,7 @@ class SlidingModeController:
         self._dP_max = c.dP_max
         self._kT2 = c.kappa * c.T * c.T
         self._vd_max = c.vd_max
+        self._vh = c.heading_blend_m_s
         self._robust_ok = not c.estimate_only
         self.rls_A = ScalarRLS(self.alpha_n, p0=c.p0_A, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.alpha_n)
         self.rls_P = ScalarRLS(self.pi_n, p0=c.p0_P, lam=c.lam, p_max=c.p_max, floor=c.estimate_floor * self.pi_n)
@@ -338,9 +389,15 @@ class SlidingModeController:
             vdx0, vdy0 = self._sat(vdx0, vdy0)
             vdx1, vdy1 = self._sat(vdx1, vdy1)
             vdx2, vdy2 = self._sat(vdx2, vdy2)
-        thd0 = math.atan2(vdy0, vdx0)
-        thd1 = math.atan2(vdy1, vdx1)
-        thd2 = math.atan2(vdy2, vdx2)
+        vh = self._vh
+        if vh > 0.0:
+            thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
+            thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
+            thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
+        else:
+            thd0, vd0n = math.atan2(vdy0, vdx0), math.hypot(vdx0, vdy0)
+            thd1, vd1n = math.atan2(vdy1, vdx1), math.hypot(vdx1, vdy1)
+            thd2 = math.atan2(vdy2, vdx2)
         # 4. angular surface
         A0 = wrap_angle(x3 - thd0)
         A1 = wrap_angle(x3p - thd1)
@@ -348,8 +405,6 @@ class SlidingModeController:
         # 5. linear surfaces
         c = math.cos(T * x6)
         v = x4 * math.cos(x3) + x5 * math.sin(x3)
-        vd0n = math.hypot(vdx0, vdy0)
-        vd1n = math.hypot(vdx1, vdy1)
         S_P = v - vd0n
         St_P = v / c - vd1n
         # 6. RLS with the corrected innovations (9) and (43); skipped at k = 0

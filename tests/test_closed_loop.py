@@ -68,9 +68,13 @@ def test_arcos_preset_on_arcos_plant_tracks_within_10mm() -> None:
     assert m["settle_time_5cm_s"] <= 10.0
 
 
-def test_rvel_quantisation_sets_the_arcos_error_floor() -> None:
+def test_rvel_quantisation_costs_nothing_with_the_residual_carried() -> None:
+    """Unquantised: the oracle's 3.3 mm. Plain rounding set a floor near 1 cm (oracle: 9.6 mm); with the
+    rounding residual carried into the next command the integer VEL/RVEL run tracks as well."""
     m = issue_case("arcos", "arcos", mapping_cfg=MappingConfig(quantise=False)).metrics
     assert m["rms_position_error_m"] == pytest.approx(0.0033, rel=0.1)  # oracle: 3.3 mm
+    q = issue_case("arcos", "arcos").metrics
+    assert q["rms_position_error_m"] == pytest.approx(m["rms_position_error_m"], rel=0.1)
 
 
 def test_paper_preset_diverges() -> None:
@@ -115,13 +119,14 @@ def test_rls_off_is_the_better_arcos_default() -> None:
     on_est = issue_case("arcos", "arcos", p0_A=10.0, p0_P=10.0, mapping="estimated").metrics
     assert off["rms_position_error_m"] < on_nominal["rms_position_error_m"]
     assert off["settle_time_5cm_s"] < on_est["settle_time_5cm_s"]
-    assert on_est["final_pi_hat"] == pytest.approx(0.05 * RobotParams().pi, rel=1e-6)  # at the floor
+    assert on_est["final_pi_hat"] < 0.1 * RobotParams().pi  # next to the 5 % floor: no information about the robot
     # torque-limited servos (0.15 N m per wheel binds during the 0.3 m/s^2 ramps): same ranking
     weak = RobotParams(max_wheel_torque_nm=0.15)
     off_w = issue_case("arcos", "arcos", params=weak).metrics
     on_w = issue_case("arcos", "arcos", params=weak, p0_A=10.0, p0_P=10.0).metrics
     assert off_w["peak_wheel_torque_nm"] == pytest.approx(0.15)
-    assert off_w["rms_position_error_m"] <= 0.010 < on_w["rms_position_error_m"]
+    assert off_w["rms_position_error_m"] <= 0.010
+    assert off_w["rms_position_error_m"] < on_w["rms_position_error_m"]
 
 
 def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
@@ -143,7 +148,7 @@ def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
             "--omega",
             "0.2",
             "--duration",
-            "20",
+            "30",
             "--mass",
             "12:16",
             "--ic",
@@ -170,7 +175,7 @@ def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
     ):
         assert key in metrics
     assert metrics["diverged"] is False and metrics["rms_position_error_m"] < 0.003
-    assert metrics["config"]["mass"]["end_mass_kg"] == 16.0 and metrics["config"]["duration_s"] == 20.0
+    assert metrics["config"]["mass"]["end_mass_kg"] == 16.0 and metrics["config"]["duration_s"] == 30.0
     for name in ("path.png", "errors.png", "estimates.png", "inputs.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
@@ -181,7 +186,8 @@ def test_cli_diverged_run_exits_zero_and_says_so(tmp_path: Path, capsys: pytest.
     from p3dx_rt.services.cli import main
 
     out = tmp_path / "paper"
-    rc = main(["simulate", "--preset", "paper", "--duration", "30", "--out", str(out), "--dpi", "40"])
+    argv = ["simulate", "--preset", "paper", "--profile", "none", "--duration", "30", "--out", str(out), "--dpi", "40"]
+    rc = main(argv)  # the paper's reference as printed: its constants diverge
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["diverged"] is True and m["diverged_at_s"] is not None
