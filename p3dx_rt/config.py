@@ -146,6 +146,10 @@ class SafetyConfig(_Section):
     tracking_heading_deg: float = Field(90.0, gt=0, le=180.0, description="heading error bound while running")
     tracking_hold_s: float = Field(1.5, gt=0, le=60.0, description="error above a bound this long: latched stop")
     collision: CollisionConfig = CollisionConfig()
+    reset_by: Literal["latcher", "operator"] = Field(
+        "latcher",
+        description="who may reset an e-stop: 'latcher' (the principal that latched it) or 'operator' (any live one)",
+    )
 
 
 _toml_data: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("p3dx_rt_toml_data")

@@ -10,6 +10,10 @@ reason; an observation is ignored). Link events (connect attempts, link loss, st
 never refused: the link supervisor can always reconnect underneath a latched e-stop or a fault,
 so no event sequence can wedge the service (tests walk the table and a stateful property test
 checks recoverability).
+
+Size: one class, the supervisor, whose rules share its latches and timers; the table and the
+limiter beside it are what the rules are written in. Who may ask (principals) is apart, in
+`p3dx_rt.authority`.
 """
 
 from __future__ import annotations
@@ -371,6 +375,7 @@ class SafetySupervisor:
         self.estop_latched = False
         self.estop_source: str | None = None
         self.stop_latch: str | None = None  # reason of a latched stop; cleared by arm()
+        self.last_stop: dict[str, Any] | None = None  # the latest stop's cause, for status and the owner
         self.fault_reason: str | None = None
         self.fault_cleared = False  # cause gone (link back, SIP fresh): re-arm / reset possible
         self.motion: _Motion | None = None
@@ -540,11 +545,15 @@ class SafetySupervisor:
         if self.state is S.RUNNING:
             # bumpers first: with BUMPSTALL the firmware raises the stall bits on contact as well
             if bumpers and self.stop_on_bumper and self._new_contact(bumpers):
-                self.latch_stop(StopReason.BUMPER, detail=describe_bumpers(bumpers))
+                self.latch_stop(
+                    StopReason.BUMPER,
+                    detail=describe_bumpers(bumpers),
+                    cause={"kind": "bumper", "mask": int(bumpers), "where": describe_bumpers(bumpers)},
+                )
             elif stall and self.stop_on_stall:
-                self.latch_stop(StopReason.STALL)
+                self.latch_stop(StopReason.STALL, cause={"kind": "stall"})
             elif estop_pressed:
-                self.latch_stop(StopReason.STOP_BUTTON)
+                self.latch_stop(StopReason.STOP_BUTTON, cause={"kind": "stop_button"})
         if estop_pressed and not was_pressed and self.state in CONNECTED_STATES:
             self._emit("warning", {"reason": "robot STOP button pressed"})
         low, hyst = self.timeouts.battery_low_v, self.timeouts.battery_hysteresis_v
@@ -632,12 +641,16 @@ class SafetySupervisor:
                 limit = to.teleop_setpoint_s if m.timeout_s is None else m.timeout_s
                 if now - m.last_setpoint > limit:
                     if m.latch_on_timeout:
-                        self.latch_stop(StopReason.TELEOP_TIMEOUT)
+                        self.latch_stop(StopReason.TELEOP_TIMEOUT, cause={"kind": "dead_man", "silent_s": limit})
                     else:
                         self.latch_stop(StopReason.STREAM_TIMEOUT, detail=f"silent for {limit:.2f} s")
             elif m.kind == "trajectory" and self.lease is not None and self.lease.owner is not None:
                 if now - self.lease.last_seen > to.lease_s:
-                    self.latch_stop(StopReason.LEASE_EXPIRED, detail=f"owner {self.lease.owner!r}")
+                    self.latch_stop(
+                        StopReason.LEASE_EXPIRED,
+                        detail=f"owner {self.lease.owner!r}",
+                        cause={"kind": "dead_man", "owner": self.lease.owner},
+                    )
         if self.state is S.STOPPING and not self.shutting_down and self._stopping_since is not None:
             if self.at_rest():
                 self._apply(E.AT_REST, "robot at rest")
@@ -792,24 +805,44 @@ class SafetySupervisor:
             self.lease.last_seen = now
         return {"state": self.state.value, "v": m.v, "omega": m.omega}
 
-    def latch_stop(self, reason: StopReason | str, detail: str = "") -> None:
-        """Zero velocity and a stop that needs an explicit re-arm (except a normal end of motion)."""
+    def latch_stop(self, reason: StopReason | str, detail: str = "", cause: dict[str, Any] | None = None) -> None:
+        """Zero velocity and a stop that needs an explicit re-arm (except a normal end of motion).
+
+        `cause` is the machine-readable part of why (e.g. the guard's side and distance): it goes
+        into the stop event and `last_stop`, so the owner sees what stopped the robot.
+        """
         text = str(reason) + (f": {detail}" if detail else "")
         if reason not in _UNLATCHED:
             self.stop_latch = text
             self.counters.latched_stops += 1
         self.lease = None
         self._apply(E.DONE if reason in _UNLATCHED else E.LATCH_STOP, text)
-        self._emit("stop", {"reason": text, "latched": self.stop_latch is not None})
+        self._record_stop(text, self.stop_latch is not None, cause)
 
-    def stop(self, reason: str = "operator stop") -> dict[str, Any]:
-        """Operator stop: zero velocity. Accepted (and harmless) in any state."""
+    def _record_stop(self, text: str, latched: bool, cause: dict[str, Any] | None, by: str | None = None) -> None:
+        self.last_stop = {"reason": text, "latched": latched, "t": self.clock(), "by": by, "cause": cause or {}}
+        extra: dict[str, Any] = {"cause": cause} if cause else {}
+        if by:
+            extra["by"] = by
+        self._emit("stop", {"reason": text, "latched": latched, **extra})
+
+    def stop(self, reason: str = "operator stop", *, by: str | None = None) -> dict[str, Any]:
+        """Operator stop: zero velocity, latched until an explicit arm. Accepted in any state.
+
+        It latches in every state so that a stream still publishing after the stop (a ROS 2
+        cmd_vel, a second client's teleop) is refused rather than resumed.
+        """
         if self.state is S.RUNNING:
             self.lease = None
-        self._apply(E.STOP, reason)
-        return {"state": self.state.value}
+        text = reason + (f" (by {by})" if by else "")
+        if self.state not in (S.ESTOP, S.DISCONNECTED):
+            self.stop_latch = text
+            self.counters.latched_stops += 1
+        self._apply(E.STOP, text)
+        self._record_stop(text, self.stop_latch is not None, {"kind": "operator"}, by)
+        return {"state": self.state.value, "latched": self.stop_latch is not None, "cause": text}
 
-    def estop(self, source: str) -> dict[str, Any]:
+    def estop(self, source: str, *, by: str | None = None) -> dict[str, Any]:
         """Latch the e-stop. The caller must already have written E_STOP on the wire."""
         self.counters.estops += 1
         self.estop_latched = True
@@ -817,8 +850,8 @@ class SafetySupervisor:
         self.lease = None
         self.limiter.reset()
         self._apply(E.ESTOP, f"e-stop from {source}")
-        self._emit("estop", {"source": source, "state": self.state.value})
-        return {"state": self.state.value, "latched": True}
+        self._emit("estop", {"source": source, "state": self.state.value, **({"by": by} if by else {})})
+        return {"state": self.state.value, "latched": True, "source": source, "by": by}
 
     def reset(self) -> dict[str, Any]:
         """ESTOP/FAULT -> IDLE, only at zero velocity and with the link up. Never resumes motion."""
@@ -860,7 +893,9 @@ class SafetySupervisor:
         lease = self.lease
         if self.state is S.RUNNING and self.motion is not None and self.motion.owner == owner:
             if lease is None or token is None or lease.matches(token):
-                self.latch_stop(StopReason.OWNER_LOST, detail=f"owner {owner!r}")
+                self.latch_stop(
+                    StopReason.OWNER_LOST, detail=f"owner {owner!r}", cause={"kind": "owner_lost", "owner": owner}
+                )
                 return {"stopped": True, "state": self.state.value}
         return {"stopped": False, "state": self.state.value}
 
@@ -938,6 +973,7 @@ class SafetySupervisor:
             "estop_latched": self.estop_latched,
             "estop_source": self.estop_source,
             "stop_latch": self.stop_latch,
+            "last_stop": self.last_stop,
             "fault": self.fault_reason,
             "fault_cleared": self.fault_cleared,
             "motion": None

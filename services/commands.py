@@ -1,4 +1,9 @@
-"""The command API: synchronous methods on the loop that return a small dict or raise CommandRejected."""
+"""The command API: `submit(request) -> Reply` (the seam, `services/api.py`) and the in-process methods.
+
+Front-ends call only `submit`: it consults the authority rules (`p3dx_rt.authority`) with the
+request's principal, then the safety supervisor through the methods below, which in-process callers
+(tests, the service itself) may also call directly as the trusted local principal.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,9 @@ import secrets
 from collections.abc import Callable
 from typing import Any
 
+from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
 from p3dx_rt.safety import CommandRejected, ServiceState
+from p3dx_rt.services import api
 from p3dx_rt.services.service_core import ServiceCore
 from p3dx_rt.services.telemetry import LISTENER_KINDS, _jsonable
 from p3dx_rt.services.trajectory_prep import _Trajectory, prepare_trajectory
@@ -21,10 +28,89 @@ S = ServiceState
 class CommandAPI(ServiceCore):
     """Mixin of `RobotService`: what operators (CLI, Zenoh bridge, tests) call."""
 
-    # ================================================================= public API
+    # ================================================================= the seam
     @property
     def state(self) -> ServiceState:
         return self.safety.state
+
+    def motion_owner(self) -> Principal | None:
+        """The principal driving the robot now (None when nothing runs)."""
+        if self.safety.state is not S.RUNNING or self.safety.motion is None:
+            self._motion_by = None
+        return self._motion_by
+
+    def submit(self, request: api.Request) -> api.Reply:
+        """The one way a front-end commands the robot: authority first, then the safety rules."""
+        name = api.command_name(request)
+        p = request.principal
+        try:
+            result = self._dispatch(request)
+        except AuthorityRefused as exc:
+            self.safety.counters.rejected += 1
+            self._event(
+                "rejected",
+                {"command": name, "reason": exc.reason, "rule": exc.rule, "by": p.describe(), "state": self.state.value},
+            )
+            return api.Reply(False, name, self.state, {}, exc.reason, exc.rule)
+        except CommandRejected as exc:
+            return api.Reply(False, name, self.state, {}, exc.reason, "safety")
+        return api.Reply(True, name, self.state, result)
+
+    def _owner_name(self, p: Principal) -> str | None:
+        """The name the safety supervisor's lease shows: a Zenoh owner's own name, else the key."""
+        if p.anonymous:
+            return None
+        return p.ident if p.front in (Front.ZENOH, Front.LOCAL) else p.key
+
+    def _dispatch(self, r: api.Request) -> dict[str, Any]:
+        auth, p = self.authority, r.principal
+        owner = self.motion_owner()
+        running_key = owner.key if owner is not None else None
+        if isinstance(r, api.Estop):
+            return self.estop(r.source, principal=p)
+        if isinstance(r, api.Stop):
+            return self.stop(r.cause, principal=p)
+        if isinstance(r, api.Disarm):
+            return self.disarm()
+        if isinstance(r, api.Arm):
+            auth.check_live("arm", p)
+            return self.arm()
+        if isinstance(r, api.Reset):
+            auth.check_reset(p, self.safety.estop_latched)
+            return self.reset(principal=p)
+        if isinstance(r, api.OdometryReset):
+            auth.check_live("odometry_reset", p)
+            return self.odometry_reset()
+        if isinstance(r, api.Teleop):
+            auth.check_motion("teleop", p, running_key)
+            res = self.teleop(
+                r.v_m_s,
+                r.omega_rad_s,
+                owner=self._owner_name(p),
+                lease=r.lease,
+                source=r.source if r.source != "teleop" else p.front.value,
+                latch_on_timeout=r.latch_on_timeout,
+                timeout_s=r.timeout_s,
+            )
+            if owner is None:
+                self._motion_by = p
+            return res
+        if isinstance(r, api.StartTrajectory):
+            auth.check_motion("start_trajectory", p, running_key)
+            res = self.start_trajectory(r.spec, owner=self._owner_name(p))
+            self._motion_by = p
+            return res
+        if isinstance(r, api.Heartbeat):
+            return self.heartbeat(self._owner_name(p) or "", r.lease)
+        if isinstance(r, api.Release):
+            return self.release(r.lease)
+        if isinstance(r, api.OwnerLost):
+            if owner is not None and owner.key is not None and owner.key != p.key:
+                return {"stopped": False, "state": self.state.value}
+            return self.owner_lost(self._owner_name(p) or "", r.lease)
+        raise CommandRejected(f"unknown request {type(r).__name__}")
+
+    # ================================================================= in-process API
 
     def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
         """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
@@ -128,23 +214,29 @@ class CommandAPI(ServiceCore):
         self._schedule_check()
         return res
 
-    def stop(self) -> dict[str, Any]:
-        res = self.safety.stop("operator stop")
+    def stop(self, cause: str = "operator stop", *, principal: Principal = LOCAL) -> dict[str, Any]:
+        """Zero velocity, latched until an explicit arm (a stream that keeps publishing is refused)."""
+        res = self.safety.stop(cause, by=principal.describe())
         self._write_zero()
         return res
 
-    def estop(self, source: str = "local") -> dict[str, Any]:
+    def estop(self, source: str = "local", *, principal: Principal = LOCAL) -> dict[str, Any]:
         """E_STOP on the wire first (synchronously), then latch. Works in every state."""
         self._write_estop()
-        res = self.safety.estop(source)
+        self.authority.on_estop(principal, source, self.clock())
+        res = self.safety.estop(source, by=principal.describe())
         self._traj = None
         return res
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self, *, principal: Principal = LOCAL) -> dict[str, Any]:
         res = self.safety.reset()
+        rec = self.authority.on_reset(principal, self.clock())
         self._traj = None
         self._write_zero()
         self._send_enable(False)
+        self._event("reset", {"by": rec["by"], "latched_by": rec["latched_by"], "latch_source": rec["latch_source"]})
+        res["by"] = rec["by"]
+        res["latched_by"] = rec["latched_by"]
         return res
 
     def odometry_reset(self) -> dict[str, Any]:
@@ -196,6 +288,10 @@ class CommandAPI(ServiceCore):
             "pid": os.getpid(),
             "safety": self.safety.status(),
             "owner": self.safety.owner_status(),
+            "authority": {
+                **self.authority.status(),
+                "motion_by": None if (mb := self.motion_owner()) is None else mb.as_dict(),
+            },
             "battery_v": None if st is None else st.battery_v,
             "failure": self.failure,
             "loop": {

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from p3dx_rt.authority import Authority, Principal, ResetPolicy
 from p3dx_rt.collision import CollisionGuard
 from p3dx_rt.config import ServiceConfig
 from p3dx_rt.loopstats import LoopStats
@@ -146,6 +147,8 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
             stop_on_bumper=config.safety.stop_on_bumper,
             collision=self.collision,
         )
+        self.authority = Authority(ResetPolicy(config.safety.reset_by))
+        self._motion_by: Principal | None = None
         self.stats = LoopStats(
             warn_s=config.warn_s,
             error_s=config.error_s,

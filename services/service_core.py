@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from p3dx_rt.authority import Authority, Principal
     from p3dx_rt.collision import CollisionGuard
     from p3dx_rt.config import ServiceConfig
     from p3dx_rt.loopstats import LoopStats, TickStats
@@ -35,6 +36,8 @@ class ServiceCore:
         T: float
         notifier: Any
         safety: SafetySupervisor
+        authority: Authority
+        _motion_by: Principal | None
         collision: CollisionGuard
         stats: LoopStats
         scheduler: TickScheduler | None
@@ -83,7 +86,7 @@ class ServiceCore:
 
         @property
         def state(self) -> ServiceState: ...
-        def estop(self, source: str = "local") -> dict[str, Any]: ...
+        def estop(self, source: str = "local", *, principal: Principal = ...) -> dict[str, Any]: ...
         def fail(self, why: str, exc: BaseException | None = None) -> None: ...
         def _event(self, kind: str, payload: dict[str, Any]) -> None: ...
         def _publish(self, kind: str, payload: dict[str, Any]) -> None: ...

@@ -280,7 +280,8 @@ async def test_odometry_reset_only_at_rest_and_not_while_moving(pty_robot) -> No
         await wait_for(lambda: svc.latest.seq > n0 + 2, timeout=2)
         st = svc.latest
         assert abs(st.x) < 2e-3 and abs(st.y) < 2e-3 and abs(st.theta) < 2e-3  # later SIPs in the new frame
-        # and the frame holds while driving: a straight line from here goes along +x
+        # and the frame holds while driving: a straight line from here goes along +x (the stop latched: re-arm)
+        svc.arm()
         lease = svc.teleop(0.15, 0.0, owner="op")["lease"]
         for _ in range(6):
             await asyncio.sleep(0.15)

@@ -1,0 +1,152 @@
+"""The one command seam: typed requests in, typed replies out, every one naming its principal.
+
+Every front-end (the Zenoh JSON bridge, the ROS 2 node, the fleet e-stop, and whatever comes later:
+replay, calibration) builds a request with the `Principal` it could verify and calls
+`ServiceAPI.submit`. The service consults its `Authority` (p3dx_rt/authority.py) and its safety
+supervisor for every request, so the rules live in one place and no front-end can forget one.
+
+A refused request raises nothing across the seam: the `Reply` says `ok=False`, which rule refused
+it, and the reason in words an operator can act on. Nothing changes on a refusal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+from p3dx_rt.authority import LOCAL, Front, Principal, anonymous
+from p3dx_rt.safety import ServiceState
+
+__all__ = [
+    "Principal",
+    "Front",
+    "LOCAL",
+    "anonymous",
+    "Arm",
+    "Disarm",
+    "Stop",
+    "Estop",
+    "Reset",
+    "Teleop",
+    "StartTrajectory",
+    "Heartbeat",
+    "Release",
+    "OwnerLost",
+    "OdometryReset",
+    "Request",
+    "Reply",
+    "ServiceAPI",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class _Req:
+    principal: Principal = LOCAL
+
+
+@dataclass(frozen=True, slots=True)
+class Arm(_Req):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Disarm(_Req):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Stop(_Req):
+    cause: str = "operator stop"
+
+
+@dataclass(frozen=True, slots=True)
+class Estop(_Req):
+    source: str = "local"
+
+
+@dataclass(frozen=True, slots=True)
+class Reset(_Req):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryReset(_Req):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Teleop(_Req):
+    v_m_s: float = 0.0
+    omega_rad_s: float = 0.0
+    lease: str | None = None
+    source: str = "teleop"
+    latch_on_timeout: bool = True
+    timeout_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class StartTrajectory(_Req):
+    spec: Any = None  # a spec dict / model, or a PreparedTrajectory built off the loop
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat(_Req):
+    lease: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Release(_Req):
+    lease: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class OwnerLost(_Req):
+    """A front-end saw the principal's session token vanish."""
+
+    lease: str | None = None
+
+
+Request = Arm | Disarm | Stop | Estop | Reset | OdometryReset | Teleop | StartTrajectory | Heartbeat | Release | OwnerLost
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """What the service answers. `result` is the command's own data (JSON-able)."""
+
+    ok: bool
+    command: str
+    state: ServiceState
+    result: dict[str, Any] = field(default_factory=dict)
+    reason: str = ""
+    rule: str | None = None  # which rule refused it (None when ok)
+
+    @property
+    def lease(self) -> str | None:
+        v = self.result.get("lease")
+        return v if isinstance(v, str) else None
+
+
+@runtime_checkable
+class ServiceAPI(Protocol):
+    """The only way anything outside the service commands the robot."""
+
+    @property
+    def state(self) -> ServiceState: ...
+
+    def submit(self, request: Request) -> Reply: ...
+
+    def status(self) -> dict[str, Any]: ...
+
+    def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]: ...
+
+
+def command_name(request: Request) -> str:
+    """The wire name of a request type (`StartTrajectory` -> `start_trajectory`)."""
+    out = []
+    for i, ch in enumerate(type(request).__name__):
+        if ch.isupper() and i:
+            out.append("_")
+        out.append(ch.lower())
+    return "".join(out)
+
