@@ -80,9 +80,13 @@ class _Payload(BaseModel):
 
 
 class SimpleCommand(_Payload):
-    """`cmd/arm`, `cmd/disarm`, `cmd/stop`, `cmd/reset`, `cmd/odometry_reset`: nothing but who asks."""
+    """`cmd/arm`, `cmd/disarm`, `cmd/stop`, `cmd/reset`, `cmd/odometry_reset`: nothing but who asks.
+
+    arm, reset and odometry_reset need `owner` and `tag` of a live token `clients/<owner>/<tag>`.
+    """
 
     owner: OwnerId | None = None
+    tag: SessionTag | None = Field(None, description="the sender's session tag (its live owner token)")
 
 
 class ReleaseCommand(_Payload):
@@ -97,6 +101,11 @@ class EstopCommand(_Payload):
     """`cmd/estop`. As a put, *any* payload engages the e-stop; this only names the source."""
 
     source: Annotated[str, Field(max_length=64)] = "zenoh"
+    owner: OwnerId | None = Field(None, description="who sends it (with tag: a live token names the latcher)")
+    tag: SessionTag | None = None
+    fleet: Annotated[str, Field(pattern=r"^[0-9a-f]{8,32}$")] | None = Field(
+        None, description="id of a fleet e-stop (one put to every robot); latched robots hold it as a token"
+    )
 
 
 class TeleopCommand(_Payload):
@@ -397,6 +406,7 @@ def parse_payload(model: type[M], data: bytes | bytearray | memoryview | str, *,
         raise PayloadError(f"payload too large: {len(data)} bytes > {limit} allowed for {model.__name__}")
     if not data.strip():
         raise PayloadError(f"empty payload; expected a JSON {model.__name__} object")
+    _refuse_duplicate_keys(data, model.__name__)
     try:
         # strict all the way down: the nested trajectory models are lax on their own ("1.0" -> 1.0)
         return model.model_validate_json(data, strict=True)
@@ -409,6 +419,38 @@ def parse_payload(model: type[M], data: bytes | bytearray | memoryview | str, *,
                 e["input"] = r.get("input")
         clean = [{k: sanitize(v) for k, v in e.items()} for e in errors]
         raise PayloadError(f"invalid {model.__name__}: {_describe(errors)}", clean) from None
+
+
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def _refuse_duplicate_keys(data: bytes, name: str) -> None:
+    """A key given twice is refused: "last one wins" let `owner` "mallory" then "alice" run as alice.
+
+    Malformed JSON passes through here and is refused by the model's own parser with its message.
+    """
+    try:
+        json.loads(data, object_pairs_hook=_unique_pairs)
+    except _DuplicateKey as exc:
+        raise PayloadError(
+            f"invalid {name}: duplicate key {exc.key[:64]!r} in a JSON object; give each key once "
+            "(the payload was refused as a whole, nothing was done)",
+            [{"type": "duplicate_key", "loc": [exc.key[:64]], "msg": "duplicate key"}],
+        ) from None
+    except (ValueError, RecursionError):
+        return
 
 
 def encode(model: BaseModel) -> bytes:

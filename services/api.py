@@ -107,7 +107,9 @@ class OwnerLost(_Req):
     lease: str | None = None
 
 
-Request = Arm | Disarm | Stop | Estop | Reset | OdometryReset | Teleop | StartTrajectory | Heartbeat | Release | OwnerLost
+Request = (
+    Arm | Disarm | Stop | Estop | Reset | OdometryReset | Teleop | StartTrajectory | Heartbeat | Release | OwnerLost
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,4 +151,3 @@ def command_name(request: Request) -> str:
             out.append("_")
         out.append(ch.lower())
     return "".join(out)
-

@@ -49,7 +49,13 @@ class CommandAPI(ServiceCore):
             self.safety.counters.rejected += 1
             self._event(
                 "rejected",
-                {"command": name, "reason": exc.reason, "rule": exc.rule, "by": p.describe(), "state": self.state.value},
+                {
+                    "command": name,
+                    "reason": exc.reason,
+                    "rule": exc.rule,
+                    "by": p.describe(),
+                    "state": self.state.value,
+                },
             )
             return api.Reply(False, name, self.state, {}, exc.reason, exc.rule)
         except CommandRejected as exc:

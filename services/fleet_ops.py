@@ -11,16 +11,94 @@ the robots alive on the mesh (liveliness `p3dx/*/alive`) are expected to show ES
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["FLEET_ESTOP_KEY", "FleetEstopResult", "fleet_estop", "alive_robots"]
+import zenoh
+
+from p3dx_rt.authority import Front, anonymous
+from p3dx_rt.services import api
+from p3dx_rt.services.zenoh_outbound import BridgeParts
+
+log = logging.getLogger("p3dx_rt.zenoh")
+
+__all__ = ["FLEET_ESTOP_KEY", "FLEET_ESTOP_TOKENS", "FleetEstopResult", "FleetLatch", "fleet_estop", "alive_robots"]
 
 #: every service honours a put here (documented in docs/zenoh.md)
 FLEET_ESTOP_KEY = "p3dx/*/cmd/estop"
+#: liveliness tokens `p3dx/<robot>/fleet_estop/<fleet id>`: held by every robot a fleet e-stop latched
+FLEET_ESTOP_TOKENS = "p3dx/*/fleet_estop/*"
+
+
+class FleetLatch(BridgeParts):
+    """The bridge's part that makes a fleet e-stop a state: every robot it latched holds the
+    liveliness token `p3dx/<robot>/fleet_estop/<fleet id>` until it is reset; a service that starts
+    (or whose session reconnects) and sees such a token of a fleet id it has not seen latches too.
+
+    Why tokens: they live exactly as long as a latched robot's session, need no router storage,
+    and survive the operator's client exiting; a robot that is reset drops its token.
+    """
+
+    # ------------------------------------------------------------------ the fleet e-stop as a state
+    def _query_fleet(self) -> None:
+        """Blocking, before `start()`: the fleet e-stops in force (tokens other robots hold)."""
+        s = self.session
+        if s is None:
+            return
+        try:
+            for r in s.liveliness().get(f"{FLEET_ESTOP_TOKENS}", timeout=self.duplicate_check_s):
+                if r.ok is not None:
+                    self._fleet_found.append(str(r.ok.key_expr))
+        except Exception:  # noqa: BLE001 - no answer: the liveliness subscriber still sees them
+            log.exception("fleet e-stop query failed")
+
+    def _z_on_fleet_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with contextlib.suppress(RuntimeError):
+                self.loop.call_soon_threadsafe(self._fleet_token_seen, str(sample.key_expr))
+
+    def _fleet_token_seen(self, key: str) -> None:
+        """Loop: a robot holds a fleet e-stop token. One we have not seen latches this robot too."""
+        parts = key.split("/")
+        if len(parts) != 4 or self._closed:
+            return
+        rid, fid = parts[1], parts[3]
+        if fid in self._fleet_seen:
+            return
+        self._fleet_seen.add(fid)
+        if rid == self.robot_id and fid in self._fleet_tokens:
+            return
+        source = f"fleet e-stop {fid} in force (held by robot {rid!r}); reset this robot to clear it here"
+        self.counters["fleet_latched"] = self.counters.get("fleet_latched", 0) + 1
+        try:
+            self._submit(api.Estop(anonymous(Front.FLEET, detail=key), source))
+        except Exception:  # noqa: BLE001 - the service latches before it could raise
+            log.exception("estop from a fleet token failed")
+        self._hold_fleet_estop(fid, source)
+
+    def _hold_fleet_estop(self, fid: str, source: str) -> None:
+        """While latched by fleet e-stop `fid`, hold the token that tells late joiners it is in force."""
+        self._fleet_seen.add(fid)
+        if fid in self._fleet_tokens or self.session is None or self._closed:
+            return
+        try:
+            self._fleet_tokens[fid] = self.session.liveliness().declare_token(f"{self.prefix}/fleet_estop/{fid}")
+        except Exception:  # noqa: BLE001
+            log.exception("cannot declare the fleet e-stop token")
+            return
+        self._bridge_event("fleet_estop", source, {"fleet": fid})
+
+    def _release_fleet_tokens(self) -> None:
+        for tok in self._fleet_tokens.values():
+            with contextlib.suppress(Exception):
+                tok.undeclare()
+        self._fleet_tokens.clear()
 
 
 @dataclass
@@ -32,6 +110,7 @@ class FleetEstopResult:
     unconfirmed: list[str] = field(default_factory=list)
     sent_at: float = 0.0
     bound_s: float = 0.0
+    fleet_id: str = ""
 
     @property
     def ok(self) -> bool:
@@ -43,6 +122,7 @@ class FleetEstopResult:
             "confirmed_s": self.confirmed,
             "unconfirmed": self.unconfirmed,
             "bound_s": self.bound_s,
+            "fleet_id": self.fleet_id,
             "ok": self.ok,
         }
 
@@ -70,9 +150,8 @@ def fleet_estop(
 
     The put goes out first, before any discovery, so nothing delays the stop itself.
     """
-    import zenoh
-
     confirmed: dict[str, float] = {}
+    fleet_id = ""
     lock = threading.Lock()
     t_sent = [0.0]
 
@@ -90,7 +169,8 @@ def fleet_estop(
 
     sub = session.declare_subscriber("p3dx/*/state", on_state)
     try:
-        payload = json.dumps({"schema_version": schema_version, "source": source}).encode()
+        fleet_id = secrets.token_hex(8)  # every robot holds a token named by it while latched
+        payload = json.dumps({"schema_version": schema_version, "source": source[:64], "fleet": fleet_id}).encode()
         t_sent[0] = time.monotonic()
         session.put(
             FLEET_ESTOP_KEY,
@@ -118,6 +198,7 @@ def fleet_estop(
     with lock:
         got = dict(confirmed)
     return FleetEstopResult(
+        fleet_id=fleet_id,
         robots=robots,
         confirmed={r: got[r] for r in sorted(got)},
         unconfirmed=[r for r in robots if r not in got],

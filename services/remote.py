@@ -183,13 +183,21 @@ class RemoteRobot:
         return replies[0].body if replies and replies[0].ok else None
 
     def simple(self, name: str) -> Reply | None:
-        return self.command(name, owner=self.owner)
+        """arm, disarm, stop, reset, odometry_reset. Sent with this session's owner token (declared
+        here if it is not yet): the service accepts arm and reset only from a live principal."""
+        self.declare_token()
+        return self.command(name, owner=self.owner, tag=self.tag)
 
     def estop(self, source: str = "client") -> None:
-        """A put (lowest latency; any payload engages it), highest priority, never dropped."""
+        """A put (lowest latency; any payload engages it), highest priority, never dropped.
+
+        It names this client (owner and tag); with the owner token live the service records it as
+        the principal that latched the e-stop, which by default is the one that may reset it."""
         self.session.put(
             self.keys.cmd("estop"),
-            json.dumps({"schema_version": SCHEMA_VERSION, "source": source[:64]}).encode(),
+            json.dumps(
+                {"schema_version": SCHEMA_VERSION, "source": source[:64], "owner": self.owner, "tag": self.tag}
+            ).encode(),
             encoding="application/json",
             priority=zenoh.Priority.REAL_TIME,
             express=True,

@@ -48,9 +48,19 @@ from typing import Any
 import zenoh
 
 from p3dx_rt import schemas as S
-from p3dx_rt.safety import CommandRejected
-from p3dx_rt.services.zenoh_inbound import Inbox, Limits, TokenBucket, Worker
-from p3dx_rt.services.zenoh_outbound import Outbound, odom_payload, telemetry_payload
+from p3dx_rt.services.fleet_ops import FLEET_ESTOP_TOKENS, FleetLatch
+from p3dx_rt.services.zenoh_inbound import (
+    _ID,
+    COMMANDS,
+    QUERY_ONLY,
+    CommandPath,
+    Inbox,
+    Limits,
+    TokenBucket,
+    Worker,
+    _max_bytes,
+)
+from p3dx_rt.services.zenoh_outbound import BridgeOutput, Outbound, _state_name, odom_payload, telemetry_payload
 
 __all__ = [
     "ZenohBridge",
@@ -65,20 +75,6 @@ __all__ = [
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
-COMMANDS = (
-    "trajectory",
-    "start",
-    "teleop",
-    "arm",
-    "disarm",
-    "stop",
-    "estop",
-    "reset",
-    "heartbeat",
-    "release",
-    "odometry_reset",
-)
-_SIMPLE = {"arm", "disarm", "stop", "reset", "odometry_reset"}
 #: the robot's own flags in the status reply (from the latest SIP)
 _ROBOT_FIELDS = (
     "battery_v",
@@ -89,33 +85,18 @@ _ROBOT_FIELDS = (
     "bumpers_rear",
     "estop_pressed",
 )
-#: carry or return a lease: refused as puts (a put would show the lease to every subscriber)
-QUERY_ONLY = {"trajectory", "start", "teleop", "heartbeat", "release"}
-_MODELS: dict[str, type[S._Payload]] = {
-    "trajectory": S.TrajectoryCommand,
-    "start": S.TrajectoryCommand,
-    "teleop": S.TeleopCommand,
-    "heartbeat": S.HeartbeatCommand,
-    "release": S.ReleaseCommand,
-    "estop": S.EstopCommand,
-}
 _JSON = zenoh.Encoding("application/json")
-_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 def key_prefix(robot_id: str) -> str:
     return f"p3dx/{robot_id}"
 
 
-def _max_bytes(command: str) -> int:
-    return _MODELS.get(command, S.SimpleCommand).max_bytes
-
-
 class DuplicateRobot(RuntimeError):
     """Another live service already serves this robot id; the message names it."""
 
 
-class ZenohBridge:
+class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
     """Binds one `RobotService` to one Zenoh session under `p3dx/<robot_id>/`.
 
     Create on the service's event loop (it captures the running loop), then `start()`; or use
@@ -130,7 +111,6 @@ class ZenohBridge:
         *,
         loop: asyncio.AbstractEventLoop | None = None,
         owns_session: bool = False,
-        require_owner: bool = True,
         owner_confirm_timeout_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
         limits: Limits | None = None,
@@ -144,7 +124,6 @@ class ZenohBridge:
         self.prefix = key_prefix(robot_id)
         self.loop = loop or asyncio.get_running_loop()
         self.owns_session = owns_session
-        self.require_owner = require_owner
         self.owner_confirm_timeout_s = owner_confirm_timeout_s
         self.duplicate_check_s = duplicate_check_s
         self.clock = clock
@@ -193,6 +172,9 @@ class ZenohBridge:
         self._started = False
         self._last_state: str | None = None
         self._open_task: asyncio.Task[None] | None = None
+        self._fleet_found: list[str] = []  # fleet e-stop tokens seen before start()
+        self._fleet_seen: set[str] = set()  # fleet e-stop ids this robot has latched (or reset) already
+        self._fleet_tokens: dict[str, Any] = {}  # fid -> the token this robot holds while latched by it
 
     @property
     def owners(self) -> set[str]:
@@ -256,6 +238,7 @@ class ZenohBridge:
             s.declare_queryable(f"{p}/cmd/**", self._z_on_query),
             s.declare_queryable(f"{p}/status", self._z_on_status),
             s.liveliness().declare_subscriber(f"{p}/clients/**", self._z_on_client, history=True),
+            s.liveliness().declare_subscriber(FLEET_ESTOP_TOKENS, self._z_on_fleet_token, history=True),
             s.liveliness().declare_token(f"{p}/alive"),
         ]
         svc = self.service
@@ -284,6 +267,9 @@ class ZenohBridge:
                     "reason": "zenoh interface up",
                 },
             )
+        for key in self._fleet_found:  # a fleet e-stop in force: come up latched, saying why
+            self._fleet_token_seen(key)
+        self._fleet_found.clear()
         log.info("zenoh interface up under %s/", p)
         return self
 
@@ -330,6 +316,7 @@ class ZenohBridge:
                 pass
         self._entities.clear()
         self._pubs.clear()
+        self._release_fleet_tokens()
         if self.owns_session and self.session is not None:
             try:
                 self.session.close()
@@ -373,6 +360,7 @@ class ZenohBridge:
             except DuplicateRobot as exc:
                 self._die(str(exc))
                 return
+            await asyncio.to_thread(self._query_fleet)
             self.start()
             return
 
@@ -395,7 +383,7 @@ class ZenohBridge:
         self._estop_pending = True
         pl = sample.payload
         data = pl.to_bytes() if len(pl) <= 256 else b"<oversize>"
-        self.loop.call_soon_threadsafe(self._estop_put, data)
+        self.loop.call_soon_threadsafe(self._estop_put, data, str(sample.key_expr))
         self._interrupt_step()  # queued first: the loop runs it as soon as the aborted step returns
 
     def _interrupt_step(self) -> None:
@@ -452,262 +440,6 @@ class ZenohBridge:
         alive = sample.kind == zenoh.SampleKind.PUT
         self.loop.call_soon_threadsafe(self._handle_client, rest, alive)
 
-    # ------------------------------------------------------------------ loop: commands
-    def _count(self, name: str) -> None:
-        self.counters[name] = self.counters.get(name, 0) + 1
-
-    def _estop_put(self, data: bytes) -> None:
-        """Any put on cmd/estop: engage first, look at the payload afterwards."""
-        self._estop_pending = False
-        self.counters["estop_puts"] += 1
-        try:
-            self.service.estop(_estop_source("zenoh put", data))
-        except Exception:  # noqa: BLE001 - the service latches before it could raise
-            log.exception("estop from a Zenoh put failed")
-
-    def _estop_query(self, query: zenoh.Query, data: bytes) -> None:
-        try:
-            self._ok(query, "estop", self.service.estop(_estop_source("zenoh query", data)))
-        except CommandRejected as exc:
-            self._reply_err(query, "estop", exc)
-
-    def _command_of(self, key: str) -> str:
-        return key[len(self.prefix) + len("/cmd/") :] if key.startswith(self.prefix + "/cmd/") else ""
-
-    def _handle(self, key: str, item: Any) -> None:
-        """One inbox item, on the loop."""
-        if key == "leak":
-            self._revoke_exposed(*item)
-            return
-        query, command, data = item
-        if command == "status":
-            self._handle_status(query)
-            return
-        try:
-            bucket = self._buckets.get(command)
-            if bucket is None:
-                bucket = self._buckets[command] = TokenBucket(*self.limits.default_rate, clock=self.clock)
-            if not bucket.take():
-                self.counters["rate_limited"] += 1
-                raise S.PayloadError(
-                    f"rate limited: cmd/{command} arrives faster than "
-                    f"{self.limits.rate.get(command, self.limits.default_rate)[0]:g}/s"
-                )
-            self._execute(command, data, query)
-        except (S.PayloadError, CommandRejected) as exc:
-            self._refused(command, exc, query)
-
-    def _refused(self, command: str, exc: Exception, query: zenoh.Query | None) -> None:
-        self._rejected(command, exc, via="query" if query is not None else "put")
-        if query is not None:
-            self._reply_err(query, command, exc)
-
-    def _owner_ok(self, command: str, owner: str) -> None:
-        key = (command, owner)
-        b = self._owner_buckets.get(key)
-        if b is None:
-            rate = self.limits.owner_rate.get(command)
-            if rate is None:
-                return
-            b = self._owner_buckets[key] = TokenBucket(*rate, clock=self.clock)
-            while len(self._owner_buckets) > 256:
-                self._owner_buckets.popitem(last=False)
-        if not b.take():
-            self.counters["rate_limited"] += 1
-            raise S.PayloadError(f"rate limited: cmd/{command} from owner {owner!r}")
-
-    def _execute(self, command: str, data: bytes, query: zenoh.Query | None) -> None:
-        """Validate and run one command on the loop. Raises PayloadError / CommandRejected;
-        on success replies (queries) itself, possibly later (worker, owner confirmation)."""
-        svc = self.service
-        if command in QUERY_ONLY and query is None:
-            raise S.PayloadError(f"cmd/{command} must be a query (it carries or returns the lease)")
-        if command in _SIMPLE:
-            S.parse_payload(S.SimpleCommand, data)
-            fn = getattr(svc, command, None)
-            if fn is None:
-                raise S.PayloadError(f"cmd/{command} is not supported by this service")
-            self._ok(query, command, fn())
-            return
-        if command == "heartbeat":
-            hb = S.parse_payload(S.HeartbeatCommand, data)
-            self._owner_ok(command, hb.owner)
-            self._ok(query, command, svc.heartbeat(hb.owner, hb.lease))
-            return
-        if command == "release":
-            rc = S.parse_payload(S.ReleaseCommand, data)
-            self.bound.pop(rc.lease, None)
-            self._ok(query, command, svc.release(rc.lease))
-            return
-        if command == "teleop":
-            tc = S.parse_payload(S.TeleopCommand, data)
-            self._owner_ok(command, tc.owner)
-            if tc.lease is not None:
-                self._ok(query, command, svc.teleop(tc.v_m_s, tc.omega_rad_s, owner=tc.owner, lease=tc.lease))
-                return
-            self._with_owner(
-                command, tc.owner, tc.tag, query, lambda: svc.teleop(tc.v_m_s, tc.omega_rad_s, owner=tc.owner)
-            )
-            return
-        if command in ("trajectory", "start"):
-            self._prepare(command, data, query)
-            return
-        raise S.PayloadError(f"unknown command {command!r}; known: {', '.join(COMMANDS)}")
-
-    def _prepare(self, command: str, data: bytes, query: zenoh.Query | None) -> None:
-        """Parse and build on the worker; start (state, start distance, commit) back on the loop."""
-        limits = getattr(getattr(self.service, "safety", None), "limits", None)
-
-        def job() -> tuple[S.TrajectoryCommand, Any]:
-            tr = S.parse_payload(S.TrajectoryCommand, data)
-            with self._build_lock:  # parsing is ~1 ms; building a long path is ~100 ms: bounded apart
-                if not self._build_bucket.take():
-                    self.counters["rate_limited"] += 1
-                    raise S.PayloadError(
-                        f"rate limited: trajectories are built at most {self.limits.build_rate[0]:g}/s"
-                    )
-            return tr, _prepare_spec(tr.trajectory, limits)
-
-        def done(res: Any, err: BaseException | None) -> None:
-            if err is not None:
-                if isinstance(err, (S.PayloadError, CommandRejected)):
-                    self._refused(command, err, query)
-                else:
-                    self._refused(command, CommandRejected(f"invalid trajectory: {err}"), query)
-                return
-            tr, prepared = res
-            try:
-                if tr.owner is not None:
-                    self._owner_ok(command, tr.owner)
-                self._with_owner(
-                    command, tr.owner, tr.tag, query, lambda: self.service.start_trajectory(prepared, owner=tr.owner)
-                )
-            except (S.PayloadError, CommandRejected) as exc:
-                self._refused(command, exc, query)
-
-        if not self._worker.submit(job, done):
-            self.counters["worker_busy"] += 1
-            raise S.PayloadError("busy: another trajectory is being prepared, try again")
-
-    def _with_owner(
-        self,
-        command: str,
-        owner: str | None,
-        tag: str | None,
-        query: zenoh.Query | None,
-        run: Callable[[], dict[str, Any]],
-    ) -> None:
-        """Motion from rest needs a live owner token of the sending session, and the name must not
-        be held by another live session. The lease in the result is bound to that token."""
-        if owner is None:
-            if self.require_owner:
-                raise S.PayloadError(
-                    f"{command} needs an owner and the tag of its liveliness token "
-                    f"{self.prefix}/clients/<owner>/<tag> (the dead-man)"
-                )
-            self._ok(query, command, run())
-            return
-        tag = tag or ""
-        held = self.tokens.get(owner, set()) - {tag}
-        if held and self.require_owner:
-            self.counters["claims_refused"] += 1
-            reason = (
-                f"owner name {owner!r} is held by another live session (token "
-                f"{self.prefix}/clients/{owner}/{sorted(held)[0]}); pick another --owner"
-            )
-            self._bridge_event("claim_refused", reason, {"owner": owner, "command": command})
-            raise CommandRejected(reason)
-        if tag in self.tokens.get(owner, set()) or not self.require_owner:
-            self._commit(command, owner, tag, query, run)
-            return
-        task = asyncio.ensure_future(self._confirm_owner_then(command, owner, tag, query, run))
-        self._pending.add(task)  # a task nobody references can be collected before it runs
-        task.add_done_callback(self._pending.discard)
-
-    def _commit(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[], dict[str, Any]]
-    ) -> None:
-        res = run()
-        lease = res.get("lease") if isinstance(res, dict) else None
-        if isinstance(lease, str):
-            self.bound = {lease: (owner, tag)}  # one motion at a time: older leases are void
-        self._ok(query, command, res)
-
-    async def _confirm_owner_then(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[], dict[str, Any]]
-    ) -> None:
-        key = f"{self.prefix}/clients/{owner}" + (f"/{tag}" if tag else "")
-        live = await asyncio.to_thread(self._query_token, key)
-        try:
-            if not live and tag not in self.tokens.get(owner, set()):
-                raise S.PayloadError(
-                    f"owner {owner!r} has no liveliness token {key}; declare it before commanding (it is the dead-man)"
-                )
-            self.tokens.setdefault(owner, set()).add(tag)
-            self._commit(command, owner, tag, query, run)
-        except (S.PayloadError, CommandRejected) as exc:
-            self._refused(command, exc, query)
-
-    def _query_token(self, key: str) -> bool:
-        session = self.session
-        if session is None or self._closed:
-            return False
-        try:
-            return any(r.ok is not None for r in session.liveliness().get(key, timeout=self.owner_confirm_timeout_s))
-        except Exception:  # noqa: BLE001
-            return False
-
-    def _revoke_exposed(self, command: str, data: bytes) -> None:
-        """A lease-carrying command arrived as a put: every subscriber saw it. Revoke it."""
-        try:
-            d = json.loads(data)
-        except ValueError:
-            d = None
-        lease = d.get("lease") if isinstance(d, dict) else None
-        if isinstance(lease, str) and lease in self.bound:
-            owner, _ = self.bound.pop(lease)
-            self.counters["leases_exposed"] += 1
-            self._lost(
-                owner,
-                lease,
-                f"lease of {owner!r} was sent in a put on cmd/{command} (visible to any "
-                "subscriber): revoked, robot stopped",
-            )
-        if self._event_bucket.take():
-            self._bridge_event(
-                "rejected",
-                f"cmd/{command} must be a query (it carries or returns the lease)",
-                {"command": command, "via": "put"},
-            )
-
-    def _lost(self, owner: str, lease: str | None, message: str) -> None:
-        self.counters["owners_lost"] += 1
-        try:
-            res = self.service.owner_lost(owner, lease)
-        except Exception:  # noqa: BLE001 - must not kill the callback chain
-            log.exception("owner_lost(%r) failed", owner)
-            return
-        if isinstance(res, dict) and res.get("stopped"):
-            self._bridge_event("owner_lost", message, {"owner": owner})
-
-    def _handle_client(self, rest: str, alive: bool) -> None:
-        owner, _, tag = rest.partition("/")
-        if not _ID.fullmatch(owner) or (tag and not re.fullmatch(r"[0-9a-f]{8,32}", tag)):
-            return  # such a token can own nothing (commands validate owner ids and tags)
-        if alive:
-            tags = self.tokens.setdefault(owner, set())
-            if len(tags) < 16:
-                tags.add(tag)
-            return
-        tags = self.tokens.get(owner, set())
-        tags.discard(tag)
-        if not tags:
-            self.tokens.pop(owner, None)
-        leases = [lease for lease, (o, t) in self.bound.items() if o == owner and t == tag]
-        for lease in leases:
-            self.bound.pop(lease, None)
-            self._lost(owner, lease, f"commanding client {owner!r} disappeared: robot stopped")
-
     def _handle_status(self, query: zenoh.Query) -> None:
         try:
             st = self.service.status()
@@ -735,144 +467,6 @@ class ZenohBridge:
         rob["age_s"] = max(0.0, self.clock() - st.t)
         return rob
 
-    # ------------------------------------------------------------------ replies
-    def _ok(self, query: zenoh.Query | None, command: str, result: Any) -> None:
-        self.counters["commands_ok"] += 1
-        if query is None:
-            return
-        data = {
-            "command": command,
-            "state": _state_name(self.service.state),
-            "result": result if isinstance(result, dict) else {"value": result},
-        }
-        self._out.submit(
-            "replies", lambda: self._reply_model(query, f"{self.prefix}/cmd/{command}", S.CommandResult, data)
-        )
-
-    def _reply_model(self, query: zenoh.Query, key: str, model: type[S._Outbound], data: dict[str, Any]) -> None:
-        """Reply on our concrete key (the query's may be a wildcard such as p3dx/*/status)."""
-        try:
-            try:
-                payload = model.model_validate(S.sanitize(data)).to_json()
-            except ValueError as exc:  # our own data broke the schema: say so rather than time out
-                err = S.CommandError(command=key.rsplit("/", 1)[-1][:32], reason=f"reply not encodable: {exc}"[:2000])
-                query.reply_err(err.to_json(), encoding=_JSON)
-                return
-            query.reply(key, payload, encoding=_JSON)
-        finally:
-            query.drop()
-
-    def _reply_err(self, query: zenoh.Query, command: str, exc: Exception) -> None:
-        reason = getattr(exc, "reason", str(exc))
-        errors = getattr(exc, "errors", [])
-        body = S.CommandError(command=command[:32] or "?", reason=reason[:2000], errors=S.sanitize(errors)).to_json()
-
-        def send() -> None:
-            try:
-                query.reply_err(body, encoding=_JSON)
-            finally:
-                query.drop()
-
-        self._out.submit("replies", send)
-
-    def _rejected(self, command: str, exc: Exception, via: str) -> None:
-        """Count a refusal; payload errors are published here (the service publishes its own)."""
-        self.counters["commands_rejected"] += 1
-        if isinstance(exc, S.PayloadError):
-            self.counters["payload_errors"] += 1
-            if self._event_bucket.take():
-                self._bridge_event(
-                    "rejected", exc.reason, {"command": command[:64], "via": via, "reason": exc.reason[:500]}
-                )
-
-    # ------------------------------------------------------------------ outbound
-    def _counters(self) -> dict[str, int]:
-        return {**self.counters, **self._out.counters(), "inbox_pending": self._inbox.pending()}
-
-    def _publish(
-        self, name: str, model: type[S._Outbound], data: dict[str, Any] | Callable[[], dict[str, Any]]
-    ) -> None:
-        """Validate, serialise and put on the outbound lane; `data` may be a builder run there too."""
-        pub = self._pubs.get(name)
-        if pub is None or self._closed:
-            return
-
-        def send() -> None:
-            fields = data() if callable(data) else data
-            pub.put(model.model_validate(S.sanitize(fields)).to_json())
-            self.counters["published"] += 1
-
-        self._out.submit("telemetry" if name in ("telemetry", "odom") else "reliable", send)
-
-    def _bridge_event(self, kind: str, message: str, data: dict[str, Any]) -> None:
-        self._publish(
-            "events",
-            S.Event,
-            {"robot_id": self.robot_id, "t": self.clock(), "kind": kind, "message": message[:2000], "data": data},
-        )
-
-    # the service's dicts are built fresh for each tick / SIP and never changed: the lane may read them
-    def _on_telemetry(self, d: dict[str, Any]) -> None:
-        self._publish("telemetry", S.Telemetry, lambda: telemetry_payload(self.robot_id, d))
-
-    def _on_odom(self, d: dict[str, Any]) -> None:
-        self._publish("odom", S.Odom, lambda: odom_payload(self.robot_id, d))
-
-    def _on_state(self, d: dict[str, Any]) -> None:
-        new = _state_name(d.get("to") or d.get("state"))
-        if new is None:
-            return
-        prev = _state_name(d.get("from") or d.get("previous")) or self._last_state
-        self._last_state = new
-        if new != "RUNNING":
-            self.bound.clear()  # the motion ended: its lease is void
-        self._publish(
-            "state",
-            S.StateChange,
-            {
-                "robot_id": self.robot_id,
-                "t": _num(d.get("t"), self.clock()),
-                "state": new,
-                "previous": prev,
-                "reason": str(d.get("reason", ""))[:500] or None,
-            },
-        )
-
-    def _on_event(self, d: dict[str, Any]) -> None:
-        kind = str(d.get("kind", "event"))[:64]
-        rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
-        message = str(rest.pop("reason", rest.pop("message", "")))[:2000]
-        self._publish(
-            "events",
-            S.Event,
-            {
-                "robot_id": self.robot_id,
-                "t": _num(d.get("t"), self.clock()),
-                "kind": kind,
-                "message": message,
-                "data": rest,
-            },
-        )
-
-
-def _estop_source(via: str, data: bytes) -> str:
-    """Name the e-stop's source from its payload (at most 256 bytes: bounded cost, µs)."""
-    if not data.strip() or len(data) > 256:
-        return via if not data.strip() else f"{via} (unparsed payload)"
-    try:
-        return f"{via} ({S.parse_payload(S.EstopCommand, data).source})"
-    except S.PayloadError:
-        return f"{via} (unparsed payload)"
-
-
-def _prepare_spec(spec: Any, limits: Any) -> Any:
-    """Parse + build + feasibility, off the loop (the service's `prepare_trajectory` if it has one)."""
-    try:
-        from p3dx_rt.services.robot_service import prepare_trajectory
-    except ImportError:
-        return spec
-    return prepare_trajectory(spec, limits)
-
 
 def _close_opened(fut: asyncio.Future[Any]) -> None:
     if not fut.cancelled() and fut.exception() is None:
@@ -885,13 +479,6 @@ def _num(v: Any, default: float | None = None) -> float | None:
     import math
 
     return float(v) if math.isfinite(v) else default
-
-
-def _state_name(v: Any) -> str | None:
-    if v is None:
-        return None
-    name = str(getattr(v, "value", v))
-    return name if name in S.STATE_NAMES else None
 
 
 # ---------------------------------------------------------------------- entry points
@@ -912,6 +499,7 @@ def attach_zenoh(
         bridge = ZenohBridge(service, session_or_config, robot_id, **kw)
         if check_duplicate:
             bridge.check_duplicate()
+        bridge._query_fleet()
         return bridge.start()
     if session_or_config is None:
         cfg = zc.service_config()
@@ -924,6 +512,7 @@ def attach_zenoh(
         bridge = ZenohBridge(service, session, robot_id, owns_session=True, **kw)
         if check_duplicate:
             bridge.check_duplicate()
+        bridge._query_fleet()
         return bridge.start()
     except Exception:
         session.close()

@@ -41,6 +41,9 @@ async def wait_for(pred, timeout: float = 5.0, step: float = 0.01) -> None:
         await asyncio.sleep(step)
 
 
+PRINCIPAL_CMDS = ("cmd/arm", "cmd/reset", "cmd/odometry_reset")
+
+
 class Client:
     """A commanding client: its own session, owner token, and helpers that never block the loop."""
 
@@ -79,6 +82,10 @@ class Client:
 
     async def query(self, suffix: str, body: dict | bytes | None = None) -> tuple[bool, dict]:
         if isinstance(body, dict) and suffix in ("cmd/trajectory", "cmd/teleop") and body.get("owner") == self.owner:
+            body = {"tag": self.tag, **body}
+        if isinstance(body, dict) and suffix in PRINCIPAL_CMDS and "owner" not in body and self.token is not None:
+            body = {"owner": self.owner, "tag": self.tag, **body}  # arm / reset need a live principal
+        elif isinstance(body, dict) and suffix in PRINCIPAL_CMDS and body.get("owner") == self.owner:
             body = {"tag": self.tag, **body}
         payload = json.dumps(body).encode() if isinstance(body, dict) else body
         replies = await asyncio.to_thread(self._get, suffix, payload)

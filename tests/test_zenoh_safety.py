@@ -105,9 +105,11 @@ async def test_a_second_claim_on_a_live_owner_name_is_refused_and_names_it(svc_e
     svc, robot, ep, name, bridge = svc_ep
     with remotes(ep, name, "carol", "carol") as (first, second):
         first.declare_token()
+        await asyncio.sleep(0.2)
+        await asyncio.to_thread(first.simple, "arm")  # arm too needs the name uncontested
+        assert svc.state is S.READY
         second.declare_token()
         await asyncio.sleep(0.3)
-        await asyncio.to_thread(first.simple, "arm")
         rep = await asyncio.to_thread(second.start_trajectory, CIRCLE)
         assert rep is not None and not rep.ok and "carol" in rep.reason and "another live session" in rep.reason
         assert svc.state is S.READY and bridge.counters["claims_refused"] == 1
