@@ -337,7 +337,16 @@ class CommandAPI(ServiceCore):
             },
             "listener_errors": self.listener_errors,
             "config": self.config.summary(),
+            **{name: _part(fn) for name, fn in self.status_parts.items()},
         }
+
+
+def _part(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """A front-end's own part of the status (its refusals); its failure must not break status."""
+    try:
+        return fn()
+    except Exception as exc:  # noqa: BLE001
+        return {"error": repr(exc)}
 
 
 def _loop_kind(loop: Any) -> str | None:

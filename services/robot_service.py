@@ -149,6 +149,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         )
         self.authority = Authority(ResetPolicy(config.safety.reset_by))
         self._motion_by: Principal | None = None
+        self.status_parts: dict[str, Callable[[], dict[str, Any]]] = {}  # front-ends' parts of status()
         self.stats = LoopStats(
             warn_s=config.warn_s,
             error_s=config.error_s,

@@ -38,6 +38,7 @@ class ServiceCore:
         safety: SafetySupervisor
         authority: Authority
         _motion_by: Principal | None
+        status_parts: dict[str, Callable[[], dict[str, Any]]]
         collision: CollisionGuard
         stats: LoopStats
         scheduler: TickScheduler | None

@@ -52,13 +52,38 @@ class RosPeer:
             "MP",
             "",
             "teleop",
-            "/cmd_vel",
+            next(r.fq_name for r in node.resolved if r.ep.name == "cmd_vel"),
             "geometry_msgs/msg/Twist",
             self.codec.type_hash("geometry_msgs/msg/Twist"),
             W.DEFAULT_QOS,
         )
         self.seq = W.Sequencer(W.gid_of(tok))
         self.cmd_pub = self.session.declare_publisher(self.key("cmd_vel", "geometry_msgs/msg/Twist"))
+        # the graph token that makes this publisher a live principal (what rmw_zenoh declares)
+        self.tokens = [self.session.liveliness().declare_token(tok)] if node.rmw else []
+        self.client_gids: dict[str, bytes] = {}
+        self.live_calls = True  # False: calls with a GID no live client token backs (anonymous)
+
+    def client_gid(self, name: str) -> bytes:
+        """A service client entity of this peer for `name`: its token is declared once, its GID returned."""
+        if name not in self.client_gids:
+            r = next(r for r in self.node.resolved if r.ep.name == name)
+            tok = W.entity_token(
+                0,
+                str(self.session.info.zid()),
+                0,
+                10 + len(self.client_gids),
+                "SC",
+                "",
+                "teleop",
+                r.fq_name,
+                r.ep.type_name,
+                r.type_hash,
+                W.DEFAULT_QOS,
+            )
+            self.tokens.append(self.session.liveliness().declare_token(tok))
+            self.client_gids[name] = W.gid_of(tok)
+        return self.client_gids[name]
 
     def key(self, name: str, type_name: str | None = None) -> str:
         return next(k for (n, t), k in self.keys.items() if n == name and (type_name is None or t == type_name))
@@ -98,7 +123,8 @@ class RosPeer:
             self.codec.msg(f"{self._srv_type(name)}_Request", structure_needs_at_least_one_member=0),
             f"{self._srv_type(name)}_Request",
         )
-        att = W.Attachment(seq, time.time_ns(), b"\x42" * 16).encode()
+        gid = self.client_gid(name) if self.live_calls else b"\x42" * 16
+        att = W.Attachment(seq, time.time_ns(), gid).encode()
         out = []
         for r in self.session.get(self.key(name), payload=req, attachment=att, timeout=3.0):
             assert r.ok is not None, r.err
@@ -144,6 +170,8 @@ async def make_rig(ep: str, session: zenoh.Session, stack: list, **ros2: Any) ->
     stack.append((name, server, svc, task, node, peer))
     # the client's cmd_vel puts reach the node once its publisher sees the node's subscriber
     await wait_for(lambda: peer.cmd_pub.matching_status.matching, timeout=5)
+    if node.rmw:  # ... and its publisher is a live principal once the node has seen its graph token
+        await wait_for(lambda: peer.seq.gid in node.peers, timeout=5)
     return Rig(svc, server.robot, node, peer)
 
 
@@ -181,7 +209,7 @@ async def test_cmd_vel_drives_odom_follows_and_silence_stops(rig: Rig) -> None:
     p.subscribe("tf")
     resp, att = await p.call("enable_motors", seq=11)
     assert rig.svc.state is S.READY
-    assert att is not None and att.sequence_number == 11 and att.gid == b"\x42" * 16
+    assert att is not None and att.sequence_number == 11 and att.gid == p.client_gid("enable_motors")
     await stream(p, 0.2, 0.0, 2.0)
     assert rig.svc.state is S.RUNNING
     assert rig.svc.status()["owner"]["source"] == "ros2"

@@ -5,6 +5,7 @@ under a driving robot, and the mesh's ACL (a viewer cannot send the fleet e-stop
 from __future__ import annotations
 
 import json
+import secrets
 import shutil
 import signal
 import subprocess
@@ -55,8 +56,21 @@ def status(s: zenoh.Session, rid: str) -> dict:
     return {}
 
 
+_TOKENS: dict[tuple[str, str], tuple[str, object]] = {}
+
+
+def _principal(s: zenoh.Session, rid: str) -> dict:
+    """The operator's owner token for `rid` on this session (arm and reset need a live principal)."""
+    k = (str(s.zid()), rid)
+    if k not in _TOKENS:
+        tag = secrets.token_hex(8)
+        _TOKENS[k] = (tag, s.liveliness().declare_token(f"p3dx/{rid}/clients/op/{tag}"))
+    return {"owner": "op", "tag": _TOKENS[k][0]}
+
+
 def query(s: zenoh.Session, rid: str, cmd: str, payload: dict | None = None) -> dict:
-    body = json.dumps({"schema_version": 1, **(payload or {})}).encode()
+    who = _principal(s, rid) if cmd in ("arm", "reset", "odometry_reset") else {}
+    body = json.dumps({"schema_version": 1, **who, **(payload or {})}).encode()
     for r in s.get(f"p3dx/{rid}/cmd/{cmd}", payload=body, timeout=2.0):
         if r.ok is not None:
             return json.loads(r.ok.payload.to_bytes())

@@ -137,7 +137,15 @@ def statuses(s: Snapshot) -> list[tuple[int, str, str, dict[str, Any]]]:
     out.append((lvl, "service", state, vals))
 
     c = s.counters
-    refused = c.get("cmd_vel_refused_busy", 0) + c.get("cmd_vel_refused_unarmed", 0)
+    refused = sum(
+        c.get(k, 0)
+        for k in (
+            "cmd_vel_refused_busy",
+            "cmd_vel_refused_unarmed",
+            "cmd_vel_refused_second_publisher",
+            "cmd_vel_no_token",
+        )
+    )
     invalid = c.get("cmd_vel_invalid", 0)
     lvl = WARN if refused or invalid else OK
     keys = (
@@ -145,6 +153,9 @@ def statuses(s: Snapshot) -> list[tuple[int, str, str, dict[str, Any]]]:
         "cmd_vel_accepted",
         "cmd_vel_refused_busy",
         "cmd_vel_refused_unarmed",
+        "cmd_vel_refused_second_publisher",
+        "cmd_vel_no_token",
+        "cmd_vel_owner_lost",
         "cmd_vel_invalid",
         "cmd_vel_coalesced",
         "cmd_vel_idle_zero",

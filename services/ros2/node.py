@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import math
 import queue
@@ -21,7 +22,8 @@ from typing import Any
 
 import zenoh
 
-from p3dx_rt.safety import CommandRejected
+from p3dx_rt.authority import Front, Principal, anonymous
+from p3dx_rt.services import api
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.config import Ros2Config
@@ -36,7 +38,10 @@ MAX_CMD_BYTES = 4096
 ABSURD_V_M_S = 5.0
 ABSURD_W_RAD_S = 10.0
 MAX_PENDING_QUERIES = 32
-OWNER = "ros2"
+#: senders whose cmd_vel waits for the loop at once (newest sample each); more are dropped, counted
+MAX_PENDING_SENDERS = 8
+#: zenoh-bridge-ros2dds carries no sender identity: the bridge itself is the one principal
+ROS2DDS = Principal(Front.ROS2, "ros2dds-bridge", True, "zenoh-bridge-ros2dds: DDS senders are not visible")
 
 
 class _Output(threading.Thread):
@@ -112,10 +117,15 @@ class Ros2Node:
         self.counters: dict[str, int] = collections.defaultdict(int)
         self.last_refusal = ""
         self.lease: str | None = None
+        self.lease_by: Principal | None = None  # the node whose publisher the lease was handed to
+        self.lease_gid: bytes | None = None  # ... and that publisher's GID (its token going ends it)
         self.tf_static_latched = False
         self._lock = threading.Lock()
-        self._pending: tuple[float, float] | None = None
+        self._pending: dict[bytes | None, tuple[float, float]] = {}
         self._scheduled = False
+        #: live rmw_zenoh entities that may command this node: GID -> (kind, endpoint name, token)
+        self.peers: dict[bytes, tuple[str, str, str, str]] = {}
+        self._wanted: dict[tuple[str, str], str] = {}  # (kind, mangled fq name) -> endpoint name
         self._queries = 0
         self._pubs: dict[str, tuple[Any, W.Sequencer]] = {}
         self._entities: list[Any] = []
@@ -148,6 +158,20 @@ class Ros2Node:
                 self._entities.append(s.declare_queryable(r.key, self._z_query_cb(r), complete=True))
             if r.token is not None:
                 self._entities.append(s.liveliness().declare_token(r.token))
+        if self.rmw:
+            for r in self.resolved:
+                if r.ep.kind == "sub":
+                    self._wanted["MP", W.mangle(r.fq_name)] = r.ep.name
+                elif r.ep.kind not in ("pub", "sub"):
+                    self._wanted["SC", W.mangle(r.fq_name)] = r.ep.name
+            self._entities.append(
+                s.liveliness().declare_subscriber(
+                    f"{W.ADMIN_SPACE}/{self.cfg.domain_id}/**", self._z_on_graph, history=True
+                )
+            )
+        parts = getattr(self.service, "status_parts", None)
+        if isinstance(parts, dict):
+            parts["ros2"] = self._status_part  # refusals visible in `status` as well as /diagnostics
         for topic, listener in (("odom", self._on_odom), ("state", self._on_state)):
             unsub = self.service.add_listener(topic, listener)
             if callable(unsub):
@@ -255,7 +279,53 @@ class Ros2Node:
     def _on_state(self, d: dict[str, Any]) -> None:
         new = str(d.get("to") or d.get("state") or "")
         if new != "RUNNING":
-            self.lease = None
+            self.lease, self.lease_by, self.lease_gid = None, None, None
+
+    # ------------------------------------------------------------------ the ROS graph: who is live
+    def _z_on_graph(self, sample: zenoh.Sample) -> None:
+        """Zenoh thread: an rmw_zenoh entity token came or went. Only publishers of our cmd_vel and
+        clients of our services matter; their GID (XXH3 of the token) is what attachments carry."""
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        if len(parts) < 13:
+            return
+        name = self._wanted.get((parts[5], parts[9]))
+        if name is None:
+            return
+        gid = W.gid_of(key)
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._lock:
+                if len(self.peers) < 4096:
+                    # the principal is the node (session zid / node id): its estop and reset_estop
+                    # clients are two entities of one operator
+                    self.peers[gid] = (parts[5], name, f"{parts[2]}/{parts[3]}", f"node {parts[8][:64]}")
+            return
+        with self._lock:
+            self.peers.pop(gid, None)
+        with contextlib.suppress(RuntimeError):  # the loop is closing
+            self.loop.call_soon_threadsafe(self._peer_gone, gid, key)
+
+    def _principal(self, att: bytes | None, kind: str, name: str) -> Principal:
+        """The sender of a cmd_vel sample or a service call, from the GID in its attachment."""
+        if not self.rmw:
+            return ROS2DDS
+        a = W.Attachment.decode(att)
+        if a is None:
+            return anonymous(Front.ROS2, detail="no rmw_zenoh attachment")
+        with self._lock:
+            peer = self.peers.get(a.gid)
+        if peer is None or peer[0] != kind or peer[1] != name:
+            return anonymous(Front.ROS2, claimed=a.gid.hex(), detail=f"no live {kind} token for {name}")
+        return Principal(Front.ROS2, peer[2], True, peer[3])
+
+    def _peer_gone(self, gid: bytes, key: str) -> None:
+        """Loop: the cmd_vel owner's publisher left the graph: stop (latched, as for a Zenoh owner)."""
+        by = self.lease_by
+        if by is None or gid != self.lease_gid:
+            return
+        self._count("cmd_vel_owner_lost")
+        self.service.submit(api.OwnerLost(by, self.lease))
+        self.lease, self.lease_by, self.lease_gid = None, None, None
 
     def _slow_tick(self) -> None:
         """1 Hz on the loop: snapshot what diagnostics need; the output thread does the rest."""
@@ -280,6 +350,17 @@ class Ros2Node:
                 self._put("tf_static", b.tf_static(t_ns))
 
         self._out.submit(job)
+
+    def _status_part(self) -> dict[str, Any]:
+        by = self.lease_by
+        with self._lock:
+            peers = sum(1 for k, *_ in self.peers.values() if k == "MP")
+        return {
+            "counters": self._counters(),
+            "last_refusal": self.last_refusal,
+            "cmd_vel_owner": None if by is None else by.as_dict(),
+            "live_cmd_vel_publishers": peers,
+        }
 
     def _counters(self) -> dict[str, int]:
         with self._lock:
@@ -309,11 +390,18 @@ class Ros2Node:
                 self.counters["cmd_vel_invalid"] += 1
                 self.last_refusal = str(exc)[:200]
             return
+        att = sample.attachment.to_bytes() if sample.attachment is not None else None
+        a = W.Attachment.decode(att) if self.rmw else None
+        sender = a.gid if a is not None else None
         with self._lock:
             self.counters["cmd_vel_received"] += 1
-            self._pending = (v, w)
-            if self._scheduled:
+            if sender not in self._pending and len(self._pending) >= MAX_PENDING_SENDERS:
+                self.counters["cmd_vel_dropped_senders"] += 1
+                return
+            if sender in self._pending:
                 self.counters["cmd_vel_coalesced"] += 1
+            self._pending[sender] = (v, w)  # coalesced per sender: a flooder cannot hide the owner's samples
+            if self._scheduled:
                 return
             self._scheduled = True
         try:
@@ -324,39 +412,58 @@ class Ros2Node:
     # ------------------------------------------------------------------ loop: cmd_vel
     def _apply_cmd_vel(self) -> None:
         with self._lock:
-            pending, self._pending, self._scheduled = self._pending, None, False
-        if pending is None or self._closed:
+            pending, self._pending, self._scheduled = self._pending, {}, False
+        if self._closed:
             return
-        v, w = pending
+        for sender, (v, w) in pending.items():
+            att = None if sender is None else W.Attachment(0, 0, sender).encode()
+            self._one_cmd_vel(self._principal(att, "MP", "cmd_vel"), v, w, sender)
+
+    def _one_cmd_vel(self, p: Principal, v: float, w: float, gid: bytes | None = None) -> None:
+        """One sender's newest setpoint through the seam. A put no live publisher token backs
+        moves nothing; the first live publisher after arming owns the stream until it is gone or
+        silent past the timeout; a second one is refused (counted)."""
         svc = self.service
         state = str(getattr(svc.state, "value", svc.state))
+        if p.anonymous:
+            self._refuse("cmd_vel_no_token", f"cmd_vel from {p.describe()} ({p.detail}): moves nothing")
+            return
+        mine = self.lease_by is not None and self.lease_by.key == p.key and gid == self.lease_gid
         zero = v == 0.0 and w == 0.0
-        if zero and not (state == "RUNNING" and self.lease is not None):
+        if zero and not (state == "RUNNING" and mine):
             self._count("cmd_vel_idle_zero")  # nav2 streams zeros while idle: not a reason to take the robot
             return
-        try:
-            if state == "IDLE" and self.cfg.auto_enable:
-                svc.arm()
+        if state == "IDLE" and self.cfg.auto_enable:
+            rep = svc.submit(api.Arm(p))
+            if rep.ok:
                 self._count("auto_enabled")
-            lease = self.lease if state == "RUNNING" else None
-            res = svc.teleop(
+                state = "READY"
+        rep = svc.submit(
+            api.Teleop(
+                p,
                 v,
                 w,
-                owner=OWNER,
-                lease=lease,
+                lease=self.lease if mine else None,
                 source="ros2",
                 latch_on_timeout=False,
                 timeout_s=self.cfg.cmd_vel_timeout_s,
             )
-        except CommandRejected as exc:
-            armed = state in ("READY", "RUNNING")
-            self._count("cmd_vel_refused_busy" if armed else "cmd_vel_refused_unarmed")
-            with self._lock:
-                self.last_refusal = str(getattr(exc, "reason", exc))[:200]
+        )
+        if not rep.ok:
+            if rep.rule == "not_owner":
+                key = "cmd_vel_refused_second_publisher"
+            else:
+                key = "cmd_vel_refused_busy" if state in ("READY", "RUNNING") else "cmd_vel_refused_unarmed"
+            self._refuse(key, rep.reason)
             return
-        if isinstance(res, dict) and res.get("lease"):
-            self.lease = res["lease"]
+        if rep.lease:
+            self.lease, self.lease_by, self.lease_gid = rep.lease, p, gid
         self._count("cmd_vel_accepted")
+
+    def _refuse(self, counter: str, reason: str) -> None:
+        with self._lock:
+            self.counters[counter] += 1
+            self.last_refusal = reason[:200]
 
     def _count(self, key: str) -> None:
         with self._lock:
@@ -383,23 +490,29 @@ class Ros2Node:
         with self._lock:
             self._queries -= 1
         name, svc = r.ep.name, self.service
+        p = self._principal(att, "SC", name)
+        req: api.Request | None = None
+        if name == "enable_motors":
+            req = api.Arm(p)
+        elif name == "disable_motors":
+            req = api.Disarm(p)
+        elif name == "estop":
+            req = api.Estop(p, "ros2 estop service")
+        elif name == "reset_estop":
+            req = api.Reset(p)
         ok, message = True, ""
-        try:
-            if name == "enable_motors":
-                svc.arm()
-            elif name == "disable_motors":
-                svc.disarm()
+        if req is not None:
+            rep = svc.submit(req)
+            ok = rep.ok
+            if not rep.ok:
+                message = rep.reason[:500]
+                self._count("service_calls_refused")
+                with self._lock:
+                    self.last_refusal = f"{name}: {message}"[:200]
             elif name == "estop":
-                svc.estop("ros2 estop service")
                 message = "e-stop engaged"
             elif name == "reset_estop":
-                svc.reset()
                 message = "e-stop reset; motors disabled (call enable_motors)"
-        except CommandRejected as exc:
-            ok, message = False, str(getattr(exc, "reason", exc))[:500]
-            self._count("service_calls_refused")
-            with self._lock:
-                self.last_refusal = f"{name}: {message}"[:200]
         self._count(f"service_{name}")
         resp_type = r.ep.type_name + "_Response"
         req_att = W.Attachment.decode(att)
