@@ -12,6 +12,12 @@ and the e-stop. Here every stage is bounded and drops (counted) instead of growi
 4. trajectory commands are parsed and built on one worker thread (`Worker`) with a queue of one.
 
 The e-stop never enters any of this: it has its own subscriber that hops straight to the loop.
+
+`CommandPath` is the bridge's part on the loop: it finds each command's principal (the owner name
+whose liveliness token of that tag is live), parses the payload and calls the service's seam.
+
+Size: the inbound half of one bridge, from the Zenoh thread's size check to the seam; splitting
+the queues from the path they feed would leave each half unreadable on its own.
 """
 
 from __future__ import annotations
@@ -323,7 +329,7 @@ class CommandPath(BridgeParts):
         so the principal is the owner name whose liveliness token `clients/<owner>/<tag>` is live.
         """
         if owner is not None and tag is not None and tag in self.tokens.get(owner, set()):
-            return Principal(Front.ZENOH, owner, True, f"token {self.prefix}/clients/{owner}/{tag}")
+            return Principal(Front.ZENOH, owner, True, f"session tag {tag}")
         return anonymous(Front.ZENOH, claimed=owner)
 
     def _bound_principal(self, lease: str | None) -> Principal | None:
@@ -331,7 +337,7 @@ class CommandPath(BridgeParts):
         if lease is None or lease not in self.bound:
             return None
         owner, tag = self.bound[lease]
-        return Principal(Front.ZENOH, owner, True, f"token {self.prefix}/clients/{owner}/{tag}")
+        return Principal(Front.ZENOH, owner, True, f"session tag {tag}")
 
     def _submit(self, request: api.Request) -> dict[str, Any]:
         """Through the seam; a refusal becomes the CommandRejected the reply path expects."""

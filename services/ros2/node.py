@@ -5,6 +5,14 @@ the bytes, then hops to the service's loop with `call_soon_threadsafe`; cmd_vel 
 the newest sample, so a flood costs one pending callback, not a queue. Service calls happen on
 the loop. Building messages, CDR, `put` and `reply` run on this node's own output thread, behind
 a bounded queue (telemetry is dropped and counted when it is full); never on the loop.
+
+Authority: every cmd_vel sample and service call goes through the service's seam (`submit`) with a
+principal: the ROS node whose live rmw_zenoh entity token (publisher `MP` of our cmd_vel, client
+`SC` of our service) hashes to the GID in the attachment. No such token: anonymous, moves nothing.
+
+Size: one class, the binding of one service to one ROS graph; its parts share the output thread,
+the graph view (who is live) and the cmd_vel owner. Messages, wire format, topics and diagnostics
+already live beside it.
 """
 
 from __future__ import annotations
