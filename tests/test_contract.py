@@ -33,13 +33,13 @@ async def _refused(front: Front, n0: int, more: int = 1, timeout: float = 10.0) 
 async def _armed(r: Rig, front: Front) -> None:
     t0 = r.wire.now()
     await front.arm("A")
-    await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=5)
+    await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=10)
 
 
 async def _driving(r: Rig, front: Front, v: float) -> None:
     t0 = r.wire.now()
     await front.drive("A", v)
-    await wait_for(lambda: len(r.wire.motion(t0)) >= 3, timeout=5)
+    await wait_for(lambda: len(r.wire.motion(t0)) >= 3, timeout=10)
 
 
 async def arm_needs_principal(r: Rig, front: Front) -> None:

@@ -296,6 +296,9 @@ class _RosNode:
         self.seq = W.Sequencer(W.gid_of(tok) if live else secrets.token_bytes(16))
         self.pub = self.session.declare_publisher(cmd.key)
         self.gids: dict[str, bytes] = {}
+        for i, name in enumerate(("enable_motors", "disable_motors", "estop", "reset_estop")):
+            tok = self._token("SC", self.res[name], 10 + i)  # clients declared up front, as a node does
+            self.gids[name] = W.gid_of(tok) if live else secrets.token_bytes(16)
 
     def _token(self, kind: str, r: Any, eid: int) -> str:
         tok = W.entity_token(
@@ -323,9 +326,6 @@ class _RosNode:
 
     def call(self, name: str) -> tuple[bool, str]:
         r = self.res[name]
-        if name not in self.gids:
-            tok = self._token("SC", r, 10 + len(self.gids))
-            self.gids[name] = W.gid_of(tok) if self.live else secrets.token_bytes(16)
         req_t = f"{r.ep.type_name}_Request"
         req = self.codec.serialize(self.codec.msg(req_t, structure_needs_at_least_one_member=0), req_t)
         att = W.Attachment(1, time.time_ns(), self.gids[name]).encode()
@@ -361,7 +361,8 @@ class Ros2Front(Front):
             self.op.declare_token()
 
         await asyncio.to_thread(open_all)
-        await wait_for(lambda: all(self.n[w].seq.gid in node.peers for w in ("A", "B")), timeout=5)
+        live = [g for w in ("A", "B") for g in (self.n[w].seq.gid, *self.n[w].gids.values())]
+        await wait_for(lambda: all(g in node.peers for g in live), timeout=5)
         await wait_for(lambda: all(n.pub.matching_status.matching for n in self.n.values()), timeout=5)
         await wait_for(lambda: "op" in self.rig.bridge.owners, timeout=5)
 
