@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import secrets
 import tempfile
 import threading
 import time
@@ -45,8 +46,21 @@ def _status(s: Any, rid: str = "*") -> dict[str, dict[str, Any]]:
     return out
 
 
+_TOKENS: dict[tuple[str, str], tuple[str, Any]] = {}
+
+
+def _principal(s: Any, rid: str) -> dict[str, Any]:
+    """This session's owner token for `rid` (arm and reset need a live principal)."""
+    k = (str(s.zid()), rid)
+    if k not in _TOKENS:
+        tag = secrets.token_hex(8)
+        _TOKENS[k] = (tag, s.liveliness().declare_token(f"p3dx/{rid}/clients/bench-op/{tag}"))
+    return {"owner": "bench-op", "tag": _TOKENS[k][0]}
+
+
 def _query(s: Any, rid: str, cmd: str, body: dict[str, Any] | None = None) -> tuple[float, dict[str, Any]]:
-    payload = json.dumps({"schema_version": 1, **(body or {})}).encode()
+    who = _principal(s, rid) if cmd in ("arm", "reset") else {}
+    payload = json.dumps({"schema_version": 1, **who, **(body or {})}).encode()
     t0 = time.monotonic()
     for r in s.get(f"p3dx/{rid}/cmd/{cmd}", payload=payload, timeout=3.0):
         dt = time.monotonic() - t0

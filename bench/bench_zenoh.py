@@ -85,7 +85,11 @@ class Link:
                 return
 
     def q(self, name: str, body: bytes | None = None) -> tuple[bool, dict[str, Any]]:
-        if body is not None and name in ("cmd/trajectory", "cmd/teleop"):
+        if body is not None and name in ("cmd/arm", "cmd/reset"):  # they need a live principal
+            d = json.loads(body)
+            d.setdefault("owner", self.owner)
+            body = json.dumps(d).encode()
+        if body is not None and name in ("cmd/trajectory", "cmd/teleop", "cmd/arm", "cmd/reset"):
             d = json.loads(body)
             if d.get("owner") == self.owner:
                 d.setdefault("tag", self.tag)
@@ -556,8 +560,10 @@ def fleet_step(n: int, run_s: float, tmp: Path) -> dict[str, Any]:
                     "running": 0,
                     "not_idle_after_start": sorted({d["state"] for d in st.values()} - {"IDLE"}),
                 }
+            tag = os.urandom(8).hex()
             for rid in ids:
                 tokens.append(s.liveliness().declare_token(f"p3dx/{rid}/clients/bench"))
+                tokens.append(s.liveliness().declare_token(f"p3dx/{rid}/clients/bench/{tag}"))
 
             def hb() -> None:
                 while not stop_hb.wait(0.2):
@@ -567,7 +573,7 @@ def fleet_step(n: int, run_s: float, tmp: Path) -> dict[str, Any]:
             threading.Thread(target=hb, daemon=True).start()
             time.sleep(0.2)
             for rid in ids:
-                for _ in s.get(f"p3dx/{rid}/cmd/arm", payload=cmd(), timeout=3.0):
+                for _ in s.get(f"p3dx/{rid}/cmd/arm", payload=cmd(owner="bench", tag=tag), timeout=3.0):
                     pass
                 for _ in s.get(
                     f"p3dx/{rid}/cmd/trajectory", payload=cmd(owner="bench", trajectory=CIRCLE), timeout=3.0
