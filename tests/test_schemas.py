@@ -243,3 +243,26 @@ def test_all_schemas_cover_every_key_and_are_json():
         assert schemas[key].get("additionalProperties") is False
     assert "schema_version" in schemas["telemetry"]["properties"]
     json.loads(S.dumps_schemas())
+
+
+@pytest.mark.parametrize(
+    ("model", "raw", "key"),
+    [
+        (S.TeleopCommand, b'{"schema_version":1,"owner":"mallory","owner":"alice","v_m_s":0,"omega_rad_s":0}', "owner"),
+        (S.SimpleCommand, b'{"schema_version":1,"schema_version":1}', "schema_version"),
+        (
+            S.TrajectoryCommand,
+            b'{"schema_version":1,"owner":"a","trajectory":{"type":"circle","radius":1.0,"radius":50.0}}',
+            "radius",
+        ),
+    ],
+)
+def test_duplicate_keys_are_refused_with_the_key_named(model, raw, key) -> None:
+    with pytest.raises(S.PayloadError, match=f"duplicate key '{key}'") as ei:
+        S.parse_payload(model, raw)
+    assert ei.value.errors and ei.value.errors[0]["type"] == "duplicate_key"
+
+
+def test_malformed_json_keeps_the_parsers_own_message() -> None:
+    with pytest.raises(S.PayloadError, match="Invalid JSON"):
+        S.parse_payload(S.SimpleCommand, b'{"schema_version": 1,')
