@@ -24,6 +24,7 @@ from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake_robot as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.robot_service import RobotService
+from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
 from p3dx_rt.services.sdnotify import SdNotifier
@@ -36,7 +37,8 @@ CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "om
 class RosPeer:
     """What an rmw_zenoh node on an operator laptop does on the wire, without ROS."""
 
-    def __init__(self, endpoint: str, node: Ros2Node) -> None:
+    def __init__(self, endpoint: str, node: Ros2Node, nid: int = 0, live: bool = True) -> None:
+        self.session_endpoint = endpoint
         self.session = open_client(endpoint)
         self.node = node
         self.codec = W.Codec(node.cfg.distro)
@@ -47,7 +49,7 @@ class RosPeer:
         tok = W.entity_token(
             0,
             str(self.session.info.zid()),
-            0,
+            nid,
             1,
             "MP",
             "",
@@ -60,7 +62,7 @@ class RosPeer:
         self.seq = W.Sequencer(W.gid_of(tok))
         self.cmd_pub = self.session.declare_publisher(self.key("cmd_vel", "geometry_msgs/msg/Twist"))
         # the graph token that makes this publisher a live principal (what rmw_zenoh declares)
-        self.tokens = [self.session.liveliness().declare_token(tok)] if node.rmw else []
+        self.tokens = [self.session.liveliness().declare_token(tok)] if node.rmw and live else []
         self.client_gids: dict[str, bytes] = {}
         self.live_calls = True  # False: calls with a GID no live client token backs (anonymous)
 
@@ -347,3 +349,64 @@ async def test_ros2dds_mapping_plain_cdr_no_attachment(net) -> None:
     got = p.got("odom")
     assert got and all(att is None for _, _, att in got)
     p.codec.deserialize(got[-1][1], "nav_msgs/msg/Odometry")
+
+
+async def test_a_second_publisher_is_refused_counted_and_the_owners_token_going_stops(rig: Rig) -> None:
+    p = rig.peer
+    await p.call("enable_motors")
+    owner = asyncio.create_task(stream(p, 0.15, 0.0, 30.0))  # the owner streams throughout
+    await wait_for(lambda: rig.svc.state is S.RUNNING, timeout=3)
+    # a second live ROS node publishes on the same cmd_vel: refused, counted, visible
+    other = RosPeer(rig.peer.session_endpoint, rig.node, nid=5)
+    try:
+        await wait_for(lambda: other.seq.gid in rig.node.peers, timeout=5)
+        t1 = time.monotonic()
+        await stream(other, 0.6, 0.0, 0.5)
+        assert rig.node.counters["cmd_vel_refused_second_publisher"] >= 3
+        assert not [a for t, a in rig.vel(since=rig.robot.clock() - (time.monotonic() - t1)) if a and a > 300]
+        st = rig.svc.status()
+        assert st["ros2"]["counters"]["cmd_vel_refused_second_publisher"] >= 3
+        assert st["authority"]["refusals"]["not_owner"] >= 3
+        snap = diag.Snapshot.take(st, None, time.monotonic(), [], rig.node._counters(), rig.node.last_refusal, None)
+        ros = next(s for s in diag.statuses(snap) if s[1] == "ros2 interface")
+        assert ros[0] == diag.WARN and ros[3]["cmd_vel_refused_second_publisher"] >= 3
+    finally:
+        other.close()
+    # the owner's publisher leaves the graph (its token goes) while it was streaming: VEL 0, latched
+    t_gone = rig.robot.clock()
+    for tok in p.tokens[:1]:
+        tok.undeclare()
+    try:
+        await wait_for(lambda: any(a == 0 for t, a in rig.vel(since=t_gone)), timeout=1.0)
+        assert rig.node.counters["cmd_vel_owner_lost"] == 1
+        assert "owner" in (rig.svc.safety.stop_latch or "")
+        # its samples keep coming, now from no live publisher: they move nothing
+        n0 = rig.node.counters["cmd_vel_no_token"]
+        await wait_for(lambda: rig.node.counters["cmd_vel_no_token"] >= n0 + 3, timeout=3)
+        assert not [a for t, a in rig.vel(since=t_gone + 0.3) if a]
+    finally:
+        owner.cancel()
+
+
+async def test_a_put_without_a_graph_token_moves_nothing(rig: Rig) -> None:
+    await rig.peer.call("enable_motors")
+    ghost = RosPeer(rig.peer.session_endpoint, rig.node, nid=6, live=False)
+    try:
+        t0 = rig.robot.clock()
+        await stream(ghost, 0.3, 0.0, 0.5)
+        assert rig.node.counters["cmd_vel_no_token"] >= 3 and rig.svc.state is S.READY
+        assert not [a for _, a in rig.vel(since=t0) if a]
+        # nor does a service call whose GID no live client token backs
+        ghost.live_calls = False
+        resp, _ = await ghost.call("reset_estop")
+        assert not resp.success and "anonymous" in resp.message
+    finally:
+        ghost.close()
+
+
+async def test_an_anonymous_enable_motors_is_refused(rig: Rig) -> None:
+    t0 = rig.robot.clock()
+    rig.peer.live_calls = False
+    await rig.peer.call("enable_motors")  # std_srvs/Empty: the refusal shows in the counters
+    assert rig.node.counters["service_calls_refused"] == 1 and "arm refused" in rig.node.last_refusal
+    assert not [c for t, c in list(rig.robot.received_commands) if t >= t0 and c.cmd == Cmd.ENABLE and c.int_arg]
