@@ -4,7 +4,6 @@ in-process fake robot, checked on the ARCOS commands the robot received."""
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 
 import pytest
