@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
+from p3dx_rt.collision import Reason
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services import api
 from p3dx_rt.services.service_core import ServiceCore
@@ -170,6 +171,9 @@ class CommandAPI(ServiceCore):
                     f"({st.x:.2f}, {st.y:.2f})); the limit is {sup.limits.max_start_distance_m:.2f} m "
                     "(safety.max_start_distance_m)",
                 )
+        blocked = self._first_segment_blocked(prep.built)
+        if blocked is not None:
+            raise sup.reject("start_trajectory", blocked)
         if self._controller is None:
             self._controller, self._mapper = self._controller_factory(self.config)
         self._reset_motion()
@@ -187,6 +191,39 @@ class CommandAPI(ServiceCore):
             }
         )
         return res
+
+    def _first_segment_blocked(self, built: Any) -> str | None:
+        """Why the collision guard would hold the trajectory at its start (None: it would not).
+
+        Refused here, the operator learns the obstacle at once instead of from a tracking error
+        a second later while the guard holds the robot still.
+        """
+        guard, st = self.collision, self.latest
+        if st is None or not guard.config.enabled:
+            return None
+        which = 0
+        for t in (0.05, 0.2, 0.5, 1.0):
+            try:
+                r = built.sample(t)
+            except Exception:  # noqa: BLE001 - a sampler that cannot say is not refused here
+                return None
+            v = r.vx * math.cos(st.theta) + r.vy * math.sin(st.theta)
+            if abs(v) > 1e-3:
+                which = 1 if v > 0 else -1
+                break
+        if which == 0:
+            return None
+        gs = guard.evaluate(self.clock())
+        d = gs.front if which > 0 else gs.rear
+        if d.limit_m_s >= _BLOCKED_M_S or d.reason not in (Reason.OBSTACLE, Reason.SLOW_ZONE):
+            return None
+        side = "front" if which > 0 else "rear"
+        near = "" if gs.nearest_sonar is None else f"; nearest echo {gs.nearest_m:.2f} m on sonar {gs.nearest_sonar}"
+        return (
+            f"the collision guard blocks the trajectory's first segment ({side}: obstacle {d.free_m:.2f} m from "
+            f"the {side} face, sonar {d.sonar}, allowed speed {d.limit_m_s:.2f} m/s{near}); clear the path or "
+            "start the trajectory where it can move"
+        )
 
     def teleop(
         self,
@@ -339,6 +376,10 @@ class CommandAPI(ServiceCore):
             "config": self.config.summary(),
             **{name: _part(fn) for name, fn in self.status_parts.items()},
         }
+
+
+#: a first segment allowed less than this (m/s) counts as blocked at the start
+_BLOCKED_M_S = 0.02
 
 
 def _part(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:

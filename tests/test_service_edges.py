@@ -290,3 +290,31 @@ async def test_odometry_reset_only_at_rest_and_not_while_moving(pty_robot) -> No
         assert st.x > 0.05 and abs(st.y) < 0.02, (st.x, st.y)
     finally:
         await r.close()
+
+
+async def test_a_trajectory_whose_first_segment_the_guard_blocks_is_refused_at_start_naming_the_obstacle(
+    tmp_path: Path,
+) -> None:
+    wall_x = 0.177 + 0.2  # 0.2 m ahead of the front face: inside the clearance and the slow zone
+    (tmp_path / "world.txt").write_text(f"line {wall_x * 1000:.0f} -3000 {wall_x * 1000:.0f} 3000\n")
+    robot = FakeRobot(FakeRobotConfig(seed=3, map_path=str(tmp_path / "world.txt"), sonar_model="p3dx"))
+    server = FakeRobotServer(robot)
+    host, port = await server.serve_tcp("127.0.0.1", 0)
+    r = await start_service(service_config(f"tcp://{host}:{port}", safety={"collision": {"clearance_m": 0.25}}))
+    svc = r.svc
+    try:
+        svc.arm()
+        await wait_for(lambda: svc.collision.readings >= 16, timeout=5)  # a full ring read
+        t0 = robot.clock()
+        line = {"type": "line", "start_x": 0.0, "start_y": 0.0, "heading": 0.0, "length": 2.0, "speed": 0.3}
+        with pytest.raises(CommandRejected, match=r"collision guard blocks the trajectory's first segment \(front"):
+            svc.start_trajectory(line, owner="op")
+        assert svc.state is S.READY
+        assert not [c for t, c in list(robot.received_commands) if t >= t0 and c.cmd == Cmd.VEL and c.int_arg]
+        # backwards, away from the wall, the same start is not blocked
+        back = {**line, "heading": math.pi, "length": 0.3, "speed": 0.1}
+        svc.start_trajectory(back, owner="op")
+        assert svc.state is S.RUNNING
+    finally:
+        await r.close()
+        await server.aclose()
