@@ -694,8 +694,35 @@ class SafetySupervisor:
                     f"{math.degrees(heading_rad):.1f} deg (bound "
                     f"{math.degrees(lim.tracking_heading_rad):.1f}) for "
                     f"{now - self._track_bad_since:.2f} s"
-                ),
+                )
+                + self._guard_detail(),
+                cause={"kind": "tracking", **self._guard_cause()},
             )
+
+    def _guard_cause(self) -> dict[str, Any]:
+        """What the collision guard was doing when a stop happened (empty: it was not limiting)."""
+        g = self.collision
+        st = g.state if g is not None else None
+        if st is None or not st.limited:
+            return {}
+        d = st.front if st.front.limit_m_s <= st.rear.limit_m_s else st.rear
+        return {
+            "guard": {
+                "side": "front" if d is st.front else "rear",
+                "reason": d.reason,
+                "free_m": None if math.isinf(d.free_m) else d.free_m,
+                "sonar": d.sonar,
+                "nearest_m": None if math.isinf(st.nearest_m) else st.nearest_m,
+                "nearest_sonar": st.nearest_sonar,
+            }
+        }
+
+    def _guard_detail(self) -> str:
+        g = self._guard_cause().get("guard")
+        if not g:
+            return ""
+        free = "unknown" if g["free_m"] is None else f"{g['free_m']:.2f} m"
+        return f"; the collision guard held it ({g['side']}: {g['reason']}, free {free}, sonar {g['sonar']})"
 
     def on_deadline_escalation(self, misses: int) -> bool:
         """N consecutive misses: a safe stop (FAULT) if the robot is being moved; returns whether it faulted.

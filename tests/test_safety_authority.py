@@ -167,3 +167,47 @@ async def test_reset_by_operator_lets_another_live_principal_reset(svc_robot) ->
     await wait_for(svc.safety.at_rest, timeout=5)
     assert not svc.submit(api.Reset(MALLORY)).ok
     assert svc.submit(api.Reset(BOB)).ok and svc.state is S.IDLE
+
+
+# ---------------------------------------------------------------------- every stop names its cause
+def _running_sup():
+    from support.clock import VirtualClock
+
+    from p3dx_rt.safety import SafetySupervisor
+
+    clock = VirtualClock()
+    events: list[tuple[str, dict]] = []
+    sup = SafetySupervisor(clock=clock, on_event=lambda k, d: events.append((k, d)))
+    sup.on_connecting()
+    sup.on_connected()
+    sup.on_robot_state(clock.t, v=0.0, omega=0.0, stall=False, bumpers=0, battery_v=12.5)
+    sup.arm()
+    sup.teleop(0.2, 0.0, "op")
+    return sup, clock, events
+
+
+@pytest.mark.parametrize(
+    ("cause", "kind"),
+    [("bumper", "bumper"), ("stall", "stall"), ("silence", "dead_man"), ("owner", "owner_lost"), ("stop", "operator")],
+)
+def test_every_stop_names_its_cause_in_the_event_and_in_status(cause: str, kind: str) -> None:
+    sup, clock, events = _running_sup()
+    clock.t += 0.1
+    if cause == "bumper":
+        sup.on_robot_state(clock.t, v=0.2, omega=0.0, stall=False, bumpers=0x0100, battery_v=12.5)
+    elif cause == "stall":
+        sup.on_robot_state(clock.t, v=0.2, omega=0.0, stall=True, bumpers=0, battery_v=12.5)
+    elif cause == "silence":
+        for _ in range(8):  # SIPs keep coming; the setpoints do not
+            clock.t += 0.1
+            sup.on_robot_state(clock.t, v=0.2, omega=0.0, stall=False, bumpers=0, battery_v=12.5)
+            sup.check(clock.t)
+    elif cause == "owner":
+        sup.owner_lost("op")
+    else:
+        sup.stop(by="zenoh 'bob'")
+    stop = [d for k, d in events if k == "stop"][-1]
+    assert stop["cause"]["kind"] == kind and stop["latched"]
+    assert sup.status()["last_stop"]["cause"]["kind"] == kind
+    if cause == "stop":
+        assert stop["by"] == "zenoh 'bob'" and sup.status()["last_stop"]["by"] == "zenoh 'bob'"
