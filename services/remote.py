@@ -191,8 +191,10 @@ class RemoteRobot:
     def estop(self, source: str = "client") -> None:
         """A put (lowest latency; any payload engages it), highest priority, never dropped.
 
-        It names this client (owner and tag); with the owner token live the service records it as
-        the principal that latched the e-stop, which by default is the one that may reset it."""
+        It names this client (owner and tag) and declares its owner token first (a local
+        declaration, queued ahead of the put on the same link), so the service records this
+        owner as the principal that latched the e-stop: by default the one that may reset it."""
+        self.declare_token()
         self.session.put(
             self.keys.cmd("estop"),
             json.dumps(

@@ -131,6 +131,7 @@ async def fleet_reset_by_operator(r: Rig, front: Front) -> None:
 
 async def fleet_late_joiner(r: Rig, front: Front) -> None:
     await _latched_at_rest(r, front)
+    await asyncio.to_thread(front.operator_exits)  # the fleet state outlives the client that sent it
     t_join = time.monotonic()
     async with rig("late", ep=r.ep) as late:
         # it came up latched: E_STOP on its own link, and an operator's arm does not reach the motors

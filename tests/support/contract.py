@@ -406,7 +406,7 @@ class FleetFront(Front):
         ep, rid = self.rig.ep, self.rig.name
 
         def open_all() -> None:
-            self.fleet = zenoh.open(zc.client_config([ep]))
+            self.fleet: Any = zenoh.open(zc.client_config([ep]))
             self.r = RemoteRobot(zenoh.open(zc.client_config([ep])), rid, owner="op", owns_session=True)
             self.r.declare_token()
             self.anon = zenoh.open(zc.client_config([ep]))
@@ -414,9 +414,15 @@ class FleetFront(Front):
         await asyncio.to_thread(open_all)
         await wait_for(lambda: "op" in self.rig.bridge.owners, timeout=5)
 
+    def operator_exits(self) -> None:
+        """The session that sent the fleet e-stop closes (its process exited)."""
+        if self.fleet is not None:
+            self.fleet.close()
+            self.fleet = None
+
     def close(self) -> None:
         super().close()
-        self.fleet.close()
+        self.operator_exits()
         self.r.close()
         self.anon.close()
 
