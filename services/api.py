@@ -11,7 +11,7 @@ it, and the reason in words an operator can act on. Nothing changes on a refusal
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -36,6 +36,8 @@ __all__ = [
     "OdometryReset",
     "Request",
     "Reply",
+    "StateChange",
+    "ServiceEvent",
     "ServiceAPI",
 ]
 
@@ -129,9 +131,54 @@ class Reply:
         return v if isinstance(v, str) else None
 
 
+@dataclass(frozen=True, slots=True)
+class StateChange:
+    """A transition of the service's state machine."""
+
+    t: float
+    new: ServiceState
+    old: ServiceState | None
+    reason: str
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> StateChange | None:
+        try:
+            new = ServiceState(str(d.get("to") or d.get("state")))
+        except ValueError:
+            return None
+        old_v = d.get("from") or d.get("previous")
+        try:
+            old = ServiceState(str(old_v)) if old_v is not None else None
+        except ValueError:
+            old = None
+        t = d.get("t")
+        return cls(float(t) if isinstance(t, (int, float)) else 0.0, new, old, str(d.get("reason", "")))
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceEvent:
+    """Something the owner and the log must know: a stop and its cause, an e-stop and who sent it,
+    a refusal and its rule, a reset and who did it, a fault, a warning."""
+
+    kind: str
+    t: float
+    message: str
+    data: Mapping[str, Any]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ServiceEvent:
+        rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
+        message = str(rest.pop("reason", rest.pop("message", "")))
+        t = d.get("t")
+        return cls(str(d.get("kind", "event")), float(t) if isinstance(t, (int, float)) else 0.0, message, rest)
+
+
 @runtime_checkable
 class ServiceAPI(Protocol):
-    """The only way anything outside the service commands the robot."""
+    """The only way anything outside the service commands the robot, and how it learns what happened.
+
+    Telemetry and odometry stay plain per-tick dicts (`add_listener`): they are data, not commands.
+    """
 
     @property
     def state(self) -> ServiceState: ...
@@ -139,6 +186,10 @@ class ServiceAPI(Protocol):
     def submit(self, request: Request) -> Reply: ...
 
     def status(self) -> dict[str, Any]: ...
+
+    def subscribe_state(self, callback: Callable[[StateChange], None]) -> Callable[[], None]: ...
+
+    def subscribe_events(self, callback: Callable[[ServiceEvent], None]) -> Callable[[], None]: ...
 
     def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]: ...
 

@@ -126,6 +126,20 @@ class CommandAPI(ServiceCore):
         self._listeners[kind].append(callback)
         return lambda: self._listeners[kind].remove(callback) if callback in self._listeners[kind] else None
 
+    def subscribe_state(self, callback: Callable[[api.StateChange], None]) -> Callable[[], None]:
+        """Typed state changes (the seam's side of the `state` listener)."""
+
+        def on(d: dict[str, Any]) -> None:
+            sc = api.StateChange.from_dict(d)
+            if sc is not None:
+                callback(sc)
+
+        return self.add_listener("state", on)
+
+    def subscribe_events(self, callback: Callable[[api.ServiceEvent], None]) -> Callable[[], None]:
+        """Typed events: stops with their cause, e-stops and resets with who, refusals with the rule."""
+        return self.add_listener("event", lambda d: callback(api.ServiceEvent.from_dict(d)))
+
     def request_shutdown(self) -> None:
         """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
         self._shutdown.set()

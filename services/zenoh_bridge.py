@@ -242,8 +242,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
             s.liveliness().declare_token(f"{p}/alive"),
         ]
         svc = self.service
-        for kind, cb in (("state", self._on_state), ("event", self._on_event)):
-            unsub = svc.add_listener(kind, cb)
+        for unsub in (svc.subscribe_state(self._on_state), svc.subscribe_events(self._on_event)):
             if callable(unsub):
                 self._unlisten.append(unsub)
         # telemetry and odom cost the loop every tick / SIP: listen only while someone subscribes

@@ -243,11 +243,10 @@ class BridgeOutput(BridgeParts):
     def _on_odom(self, d: dict[str, Any]) -> None:
         self._publish("odom", S.Odom, lambda: odom_payload(self.robot_id, d))
 
-    def _on_state(self, d: dict[str, Any]) -> None:
-        new = _state_name(d.get("to") or d.get("state"))
-        if new is None:
-            return
-        prev = _state_name(d.get("from") or d.get("previous")) or self._last_state
+    def _on_state(self, sc: Any) -> None:
+        """A typed `StateChange` from the seam: publish it; a motion's end voids its lease."""
+        new = sc.new.value
+        prev = sc.old.value if sc.old is not None else self._last_state
         self._last_state = new
         if new != "RUNNING":
             self.bound.clear()  # the motion ended: its lease is void
@@ -258,26 +257,24 @@ class BridgeOutput(BridgeParts):
             S.StateChange,
             {
                 "robot_id": self.robot_id,
-                "t": _num(d.get("t"), self.clock()),
+                "t": _num(sc.t, self.clock()),
                 "state": new,
                 "previous": prev,
-                "reason": str(d.get("reason", ""))[:500] or None,
+                "reason": sc.reason[:500] or None,
             },
         )
 
-    def _on_event(self, d: dict[str, Any]) -> None:
-        kind = str(d.get("kind", "event"))[:64]
-        rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
-        message = str(rest.pop("reason", rest.pop("message", "")))[:2000]
+    def _on_event(self, ev: Any) -> None:
+        """A typed `ServiceEvent` from the seam, published on `events`."""
         self._publish(
             "events",
             S.Event,
             {
                 "robot_id": self.robot_id,
-                "t": _num(d.get("t"), self.clock()),
-                "kind": kind,
-                "message": message,
-                "data": rest,
+                "t": _num(ev.t, self.clock()),
+                "kind": ev.kind[:64],
+                "message": ev.message[:2000],
+                "data": dict(ev.data),
             },
         )
 

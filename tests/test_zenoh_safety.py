@@ -22,6 +22,7 @@ from support.zenoh_service import CLI, client_argv, first_zero_after, remotes, z
 
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.api import ServiceEvent
 from p3dx_rt.services.remote import RemoteRobot
 from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.router import RouterProcess
@@ -342,13 +343,15 @@ async def test_a_subscriber_that_blocks_does_not_stall_telemetry_and_state_still
         burst = time.monotonic()
         for _ in range(2000):  # ~4 MB of events on the reliable lane: more than the slow reader's buffers
             bridge._on_event(
-                {
-                    "kind": "rejected",
-                    "t": svc.clock(),
-                    "state": svc.state.value,
-                    "command": "arm",
-                    "reason": "burst " + "x" * 1900,
-                }
+                ServiceEvent.from_dict(
+                    {
+                        "kind": "rejected",
+                        "t": svc.clock(),
+                        "state": svc.state.value,
+                        "command": "arm",
+                        "reason": "burst " + "x" * 1900,
+                    }
+                )
             )
         svc.arm()
         t_arm = time.monotonic()

@@ -180,8 +180,7 @@ class Ros2Node:
         parts = getattr(self.service, "status_parts", None)
         if isinstance(parts, dict):
             parts["ros2"] = self._status_part  # refusals visible in `status` as well as /diagnostics
-        for topic, listener in (("odom", self._on_odom), ("state", self._on_state)):
-            unsub = self.service.add_listener(topic, listener)
+        for unsub in (self.service.add_listener("odom", self._on_odom), self.service.subscribe_state(self._on_state)):
             if callable(unsub):
                 self._unlisten.append(unsub)
         t_ns = self.wall_ns()
@@ -284,9 +283,8 @@ class Ros2Node:
 
         self._out.submit(job)
 
-    def _on_state(self, d: dict[str, Any]) -> None:
-        new = str(d.get("to") or d.get("state") or "")
-        if new != "RUNNING":
+    def _on_state(self, sc: api.StateChange) -> None:
+        if sc.new.value != "RUNNING":
             self.lease, self.lease_by, self.lease_gid = None, None, None
 
     # ------------------------------------------------------------------ the ROS graph: who is live
