@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import secrets
 import threading
 import time
@@ -34,6 +35,11 @@ __all__ = ["FLEET_ESTOP_KEY", "FLEET_ESTOP_TOKENS", "FleetEstopResult", "FleetLa
 FLEET_ESTOP_KEY = "p3dx/*/cmd/estop"
 #: liveliness tokens `p3dx/<robot>/fleet_estop/<fleet id>`: held by every robot a fleet e-stop latched
 FLEET_ESTOP_TOKENS = "p3dx/*/fleet_estop/*"
+
+
+_FID = re.compile(r"[0-9a-f]{8,64}")
+_MAX_HELD = 4  # fleet e-stop tokens one robot holds at once
+_MAX_FLEET_IDS = 1024
 
 
 class FleetLatch(BridgeParts):
@@ -71,7 +77,8 @@ class FleetLatch(BridgeParts):
         rid, fid = parts[1], parts[3]
         if fid in self._fleet_seen:
             return
-        self._fleet_seen.add(fid)
+        if len(self._fleet_seen) < _MAX_FLEET_IDS:
+            self._fleet_seen.add(fid)
         if rid == self.robot_id and fid in self._fleet_tokens:
             return
         source = f"fleet e-stop {fid} in force (held by robot {rid!r}); reset this robot to clear it here"
@@ -83,8 +90,14 @@ class FleetLatch(BridgeParts):
         self._hold_fleet_estop(fid, source)
 
     def _hold_fleet_estop(self, fid: str, source: str) -> None:
-        """While latched by fleet e-stop `fid`, hold the token that tells late joiners it is in force."""
-        self._fleet_seen.add(fid)
+        """While latched by fleet e-stop `fid`, hold the token that tells late joiners it is in force.
+
+        Bounded: a flood of forged fleet tokens latches the robot (fail-safe) but never makes it
+        declare more than a few tokens of its own, nor remember more than `_MAX_FLEET_IDS` ids."""
+        if len(self._fleet_seen) < _MAX_FLEET_IDS:
+            self._fleet_seen.add(fid)
+        if not _FID.fullmatch(fid) or len(self._fleet_tokens) >= _MAX_HELD:
+            return
         if fid in self._fleet_tokens or self.session is None or self._closed:
             return
         try:

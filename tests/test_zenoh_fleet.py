@@ -4,6 +4,7 @@ seen by one `p3dx-rt client fleet` and addressed one by one. Also the `run` -> b
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import subprocess
@@ -13,7 +14,10 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from support import wait_for
+from support.contract import rig
 
+from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.router import RouterProcess, free_port
 
@@ -120,3 +124,18 @@ def test_client_without_a_service_says_so(tmp_path):
     )
     assert out.returncode == 3
     assert "cannot open a Zenoh session" in out.stderr
+
+
+async def test_forged_fleet_tokens_latch_but_stay_bounded() -> None:
+    """A flood of forged fleet e-stop tokens: the robot latches (fail-safe), holds at most a few
+    tokens of its own and remembers a bounded number of fleet ids."""
+    async with rig("ff") as r:
+        s = await asyncio.to_thread(zenoh.open, zc.client_config([r.ep]))
+        try:
+            toks = [s.liveliness().declare_token(f"p3dx/forger/fleet_estop/{i:016x}") for i in range(50)]
+            toks.append(s.liveliness().declare_token("p3dx/forger/fleet_estop/NOT-HEX"))
+            await wait_for(lambda: any(c.cmd == Cmd.E_STOP for _, c in list(r.robot.received_commands)), timeout=5)
+            await wait_for(lambda: len(r.bridge._fleet_seen) >= 50, timeout=5)
+            assert len(r.bridge._fleet_tokens) <= 4
+        finally:
+            await asyncio.to_thread(s.close)
