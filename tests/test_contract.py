@@ -16,6 +16,7 @@ import zenoh
 from support import wait_for
 from support.contract import FRONTS, Front, Rig, rig
 
+from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.remote import RemoteRobot
@@ -40,6 +41,18 @@ async def _driving(r: Rig, front: Front, v: float) -> None:
     t0 = r.wire.now()
     await front.drive("A", v)
     await wait_for(lambda: len(r.wire.motion(t0)) >= 3, timeout=10)
+
+
+async def owner_gone_stops(r: Rig, front: Front) -> None:
+    await _armed(r, front)
+    await _driving(r, front, 0.2)
+    t_gone = r.wire.now()
+    await front.vanish("A")  # the stream's sender keeps publishing; only its identity went
+    await wait_for(lambda: r.wire.zero_after(t_gone), timeout=1.0)  # within the lease bound (1 s)
+    t_zero = next(t for t, c in list(r.robot.received_commands) if t >= t_gone and c.cmd == Cmd.VEL and c.int_arg == 0)
+    n0 = front.refusals()
+    await _refused(front, n0, more=5)
+    assert r.wire.motion(t_zero + 1e-6) == [], "the stream moved the robot after its owner's identity went"
 
 
 async def arm_needs_principal(r: Rig, front: Front) -> None:
@@ -156,6 +169,7 @@ async def fleet_late_joiner(r: Rig, front: Front) -> None:
 RULES = {
     f.__name__: f
     for f in (
+        owner_gone_stops,
         arm_needs_principal,
         anonymous_moves_nothing,
         owner_only,

@@ -174,6 +174,10 @@ class Front:
     async def reset(self, who: str) -> None:
         raise NotImplementedError
 
+    async def vanish(self, who: str) -> None:
+        """The principal's live identity goes (its process died): its token disappears."""
+        raise NotImplementedError
+
     def _stream(self, send: Callable[[], None], hz: float = 10.0) -> None:
         stop = threading.Event()
 
@@ -199,6 +203,7 @@ def register(cls: type[Front]) -> type[Front]:
 
 
 ALL_RULES = (
+    "owner_gone_stops",
     "arm_needs_principal",
     "anonymous_moves_nothing",
     "owner_only",
@@ -269,6 +274,9 @@ class ZenohFront(Front):
             await asyncio.to_thread(self.anon.put, f"p3dx/{self.rig.name}/cmd/estop", b"{}")
         else:
             await asyncio.to_thread(self.r[who].estop, "contract")
+
+    async def vanish(self, who: str) -> None:
+        await asyncio.to_thread(self.r[who].withdraw_token)
 
     async def reset(self, who: str) -> None:
         if who == "anon":
@@ -391,6 +399,10 @@ class Ros2Front(Front):
 
     async def reset(self, who: str) -> None:
         await asyncio.to_thread(self.n[who].call, "reset_estop")
+
+    async def vanish(self, who: str) -> None:
+        tok = self.n[who].tokens[0]  # the cmd_vel publisher's graph token (declared first)
+        await asyncio.to_thread(tok.undeclare)
 
 
 @register
