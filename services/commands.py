@@ -64,10 +64,12 @@ class CommandAPI(ServiceCore):
         return api.Reply(True, name, self.state, result)
 
     def _owner_name(self, p: Principal) -> str | None:
-        """The name the safety supervisor's lease shows: a Zenoh owner's own name, else the key."""
-        if p.anonymous:
+        """The name the safety supervisor's lease shows: a Zenoh owner's own name, else the key.
+
+        None for the in-process caller: its motion needs no lease (nobody remote holds it)."""
+        if p.anonymous or p.front is Front.LOCAL:
             return None
-        return p.ident if p.front in (Front.ZENOH, Front.LOCAL) else p.key
+        return p.ident if p.front is Front.ZENOH else p.key
 
     def _dispatch(self, r: api.Request) -> dict[str, Any]:
         auth, p = self.authority, r.principal

@@ -211,3 +211,12 @@ def test_every_stop_names_its_cause_in_the_event_and_in_status(cause: str, kind:
     assert sup.status()["last_stop"]["cause"]["kind"] == kind
     if cause == "stop":
         assert stop["by"] == "zenoh 'bob'" and sup.status()["last_stop"]["by"] == "zenoh 'bob'"
+
+
+async def test_the_local_caller_drives_without_a_lease_and_remote_principals_cannot_take_over(svc_robot) -> None:
+    svc, _ = svc_robot
+    assert svc.submit(api.Arm()).ok  # LOCAL by default
+    rep = svc.submit(api.Teleop(v_m_s=0.1))
+    assert rep.ok and rep.lease is None
+    rep = svc.submit(api.Teleop(ALICE, 0.3, 0.0))
+    assert not rep.ok and rep.rule == "not_owner"
