@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from support.zenoh_pair import ZenohPair
 
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.router import RouterProcess, free_port
@@ -277,3 +278,35 @@ def test_real_service_obeys_only_the_operator(usrpwd_router, tmp_path):
             if proc.poll() is None:
                 proc.kill()
             proc.stderr and proc.stderr.close()
+
+
+def test_a_sample_and_a_query_tell_the_receiver_nothing_verifiable_about_their_sender() -> None:
+    """What docs/zenoh.md ("What a principal is") rests on: zenoh 1.10 fills in no sender identity
+    for a put or a query (`source_info` is None unless the sender sets it, and then it is a claim;
+    queries carry no querier id). So the principal is a live owner token, not a zid."""
+    pair = ZenohPair()
+    robot, client = pair
+    got: list[object] = []
+    queried: list[object] = []
+    done = threading.Event()
+
+    def on_query(q: zenoh.Query) -> None:
+        queried.append(q.source_info)
+        q.reply("who/q", b"1")
+
+    try:
+        sub = robot.declare_subscriber("who/put", lambda s: (got.append(s.source_info), done.set()))
+        qbl = robot.declare_queryable("who/q", on_query)
+        pub = client.declare_publisher("who/put")
+        deadline = time.monotonic() + 5
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        client.put("who/put", b"x")
+        assert done.wait(5)
+        replies = list(client.get("who/q", timeout=3.0))
+        assert replies and replies[0].ok is not None
+        assert got == [None] and queried == [None]
+        sub.undeclare()
+        qbl.undeclare()
+    finally:
+        pair.close()
