@@ -10,7 +10,9 @@ by separate client sessions through the contract table's front-end adapters
    0.3 m/s; an operator's `stop` arrives from another Zenoh client; the stream keeps publishing for
    `hold` seconds after the robot is at rest. Counted: non-zero motion commands on the wire after
    the stop's VEL 0 (goal 0), time from the stop to VEL 0, stream samples refused.
-2. Late joiner: a fleet e-stop latches robot 1; robot 2's service starts (its bridge joins the same
+2. Owner gone: the stream's sender loses its live identity (Zenoh owner token withdrawn, ROS 2
+   publisher token undeclared) while its samples keep coming: time to VEL 0, motion after (goal 0).
+3. Late joiner: a fleet e-stop latches robot 1; robot 2's service starts (its bridge joins the same
    Zenoh network) while robot 1 holds the fleet state. Measured: time from the bridge's attach to
    E_STOP on robot 2's own link, and ENABLE 1 commands after an operator's arm (goal 0).
 
@@ -68,6 +70,32 @@ async def _stop_latch(front_name: str, hold_s: float) -> dict[str, Any]:
                 "stop_to_vel0_ms": (zero_at - t_stop) * 1000.0,
                 "refused_at_rest": fe.refusals() - n0,
             }
+        finally:
+            await asyncio.to_thread(fe.close)
+
+
+async def _owner_gone(front_name: str) -> dict[str, Any]:
+    from support import wait_for
+    from support.contract import FRONTS, rig
+
+    async with rig("bo") as r:
+        fe = FRONTS[front_name](r)
+        await fe.setup()
+        try:
+            t0 = r.wire.now()
+            await fe.arm("A")
+            await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=10)
+            await fe.drive("A", 0.3)
+            await wait_for(lambda: len(r.wire.motion(t0)) >= 5, timeout=10)
+            t_gone = r.wire.now()
+            await fe.vanish("A")
+            await wait_for(lambda: r.wire.zero_after(t_gone), timeout=3)
+            zero_at = next(
+                t for t, c in list(r.robot.received_commands) if t >= t_gone and c.cmd == Cmd.VEL and c.int_arg == 0
+            )
+            n0 = fe.refusals()
+            await wait_for(lambda: fe.refusals() >= n0 + 5, timeout=10)
+            return {"gone_to_vel0_ms": (zero_at - t_gone) * 1000.0, "motion_after": len(r.wire.motion(zero_at + 1e-6))}
         finally:
             await asyncio.to_thread(fe.close)
 
@@ -145,6 +173,26 @@ async def main_async(quick: bool) -> list[dict[str, Any]]:
                 min(r["refused_at_rest"] for r in rows),
                 "requests",
                 ">= 1",
+            )
+        )
+    for front in ("zenoh", "ros2"):
+        gone = [await _owner_gone(front) for _ in range(runs)]
+        figs.append(
+            figure(
+                f"owner gone ({front}): its token goes -> VEL 0 on the wire, max",
+                "owner gone",
+                round(max(g["gone_to_vel0_ms"] for g in gone), 2),
+                "ms",
+                "<= 1000",
+            )
+        )
+        figs.append(
+            figure(
+                f"owner gone ({front}): motion commands after, while its stream goes on",
+                "owner gone",
+                sum(g["motion_after"] for g in gone),
+                "commands",
+                "== 0",
             )
         )
     joins = [await _late_joiner() for _ in range(runs)]
