@@ -13,9 +13,13 @@ Key space (all under `p3dx/<robot_id>/`):
                engages the e-stop, whatever its payload.
     clients/<owner>/<tag>  liveliness tokens of commanding sessions (the fast dead-man)
 
+Every command goes through the service's one seam (`services/api.py`: a typed request naming its
+principal, `service.submit`); this bridge only finds the principal and parses the payload.
+
 Ownership: starting motion returns a lease (a 128-bit capability) in the query reply; heartbeats
-and later teleop setpoints must carry it. The owner token only ever *stops* the robot (when it
-vanishes); it never renews anything, because tokens are not authenticated (see docs/zenoh.md).
+and later teleop setpoints must carry it. The owner token is the sender's identity (arm, reset and
+motion need a live one) and the fast dead-man (it stops the robot when it vanishes); it never
+renews anything, because tokens are not authenticated (see docs/zenoh.md).
 
 Threading: Zenoh calls back on its own threads. A callback checks the size, then hands the bytes
 to a bounded per-key inbox (`zenoh_inbound`); the loop drains it a few items at a time. Trajectory
@@ -23,10 +27,10 @@ parsing and building run on one worker thread. Replies, state/events and telemet
 three bounded lanes (`zenoh_outbound`). The e-stop has its own subscriber and hops straight to the
 loop. Nothing here blocks the loop or grows without bound.
 
-Size: one class, the binding of one service to one session, whose methods share the owner/lease
-bookkeeping; the parts that stand alone already live beside it (`zenoh_inbound`: the bounded
-inboxes and rate limits; `zenoh_outbound`: the lanes; `p3dx_rt.schemas`: the payloads; `remote`:
-the client side and the key names).
+Size: one class, the binding of one service to one session, whose parts share the owner/lease
+bookkeeping; the parts live beside it (`zenoh_inbound`: the bounded inboxes, rate limits and the
+command path `CommandPath`; `zenoh_outbound`: the lanes and `BridgeOutput`; `fleet_ops`: the
+fleet e-stop state `FleetLatch`; `p3dx_rt.schemas`: the payloads; `remote`: the client side).
 """
 
 from __future__ import annotations
