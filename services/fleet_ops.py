@@ -29,7 +29,15 @@ from p3dx_rt.services.zenoh_outbound import BridgeParts
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
-__all__ = ["FLEET_ESTOP_KEY", "FLEET_ESTOP_TOKENS", "FleetEstopResult", "FleetLatch", "fleet_estop", "alive_robots"]
+__all__ = [
+    "FLEET_ESTOP_KEY",
+    "FLEET_ESTOP_TOKENS",
+    "FleetEstopResult",
+    "FleetLatch",
+    "fleet_estop",
+    "fleet_reset",
+    "alive_robots",
+]
 
 #: every service honours a put here (documented in docs/zenoh.md)
 FLEET_ESTOP_KEY = "p3dx/*/cmd/estop"
@@ -218,6 +226,26 @@ def fleet_estop(
         sent_at=t_sent[0],
         bound_s=bound_s,
     )
+
+
+def fleet_reset(session: Any, *, owner: str = "operator", timeout_s: float = 3.0) -> dict[str, str]:
+    """Reset every robot alive on the network as operator `owner` (a deliberate fleet reset).
+
+    Each reset is a query with this session's owner token for that robot (a live principal: the
+    services refuse anonymous resets), so it only clears what such a principal may clear: a fleet
+    e-stop, or an e-stop `owner` latched. Returns robot -> "ok" or the refusal's reason.
+    """
+    from p3dx_rt.services.remote import RemoteRobot
+
+    out: dict[str, str] = {}
+    for rid in alive_robots(session, timeout_s=min(0.5, timeout_s)):
+        r = RemoteRobot(session, rid, owner=owner, timeout=timeout_s)
+        try:
+            rep = r.simple("reset")
+            out[rid] = "no answer" if rep is None else ("ok" if rep.ok else rep.reason)
+        finally:
+            r.close()
+    return out
 
 
 def _status_of(session: Any, robots: list[str], timeout_s: float) -> list[tuple[str, dict[str, Any]]]:

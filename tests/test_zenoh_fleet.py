@@ -19,6 +19,7 @@ from support.contract import rig
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.fleet_ops import fleet_estop, fleet_reset
 from p3dx_rt.services.router import RouterProcess, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
@@ -139,3 +140,22 @@ async def test_forged_fleet_tokens_latch_but_stay_bounded() -> None:
             assert len(r.bridge._fleet_tokens) <= 4
         finally:
             await asyncio.to_thread(s.close)
+
+
+async def test_a_fleet_reset_by_an_operator_clears_every_latched_robot_and_none_re_latches() -> None:
+    async with rig("fa") as r1, rig("fb", ep=r1.ep) as r2:
+        op = await asyncio.to_thread(zenoh.open, zc.client_config([r1.ep]))
+        try:
+            await asyncio.to_thread(fleet_estop, op, source="test", bound_s=1.0)
+            for r in (r1, r2):
+                await wait_for(lambda r=r: any(c.cmd == Cmd.E_STOP for _, c in list(r.robot.received_commands)))
+                await r.at_rest()
+            t0 = (r1.wire.now(), r2.wire.now())
+            res = await asyncio.to_thread(fleet_reset, op, owner="lab-op")
+            assert res == {r1.name: "ok", r2.name: "ok"}, res
+            for r, t in zip((r1, r2), t0, strict=True):
+                assert r.wire.disables(t) >= 1  # the reset's motors-off on each robot's own link
+            await wait_for(lambda: not r1.bridge._fleet_tokens and not r2.bridge._fleet_tokens, timeout=3)
+            assert r1.wire.estops(t0[0]) == 0 and r2.wire.estops(t0[1]) == 0
+        finally:
+            await asyncio.to_thread(op.close)
