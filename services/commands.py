@@ -1,4 +1,9 @@
-"""The command API: synchronous methods on the loop that return a small dict or raise CommandRejected."""
+"""The command API: `submit(request) -> Reply` (the seam, `services/api.py`) and the in-process methods.
+
+Front-ends call only `submit`: it consults the authority rules (`p3dx_rt.authority`) with the
+request's principal, then the safety supervisor through the methods below, which in-process callers
+(tests, the service itself) may also call directly as the trusted local principal.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,10 @@ import secrets
 from collections.abc import Callable
 from typing import Any
 
+from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
+from p3dx_rt.collision import Reason
 from p3dx_rt.safety import CommandRejected, ServiceState
+from p3dx_rt.services import api
 from p3dx_rt.services.service_core import ServiceCore
 from p3dx_rt.services.telemetry import LISTENER_KINDS, _jsonable
 from p3dx_rt.services.trajectory_prep import _Trajectory, prepare_trajectory
@@ -21,10 +29,97 @@ S = ServiceState
 class CommandAPI(ServiceCore):
     """Mixin of `RobotService`: what operators (CLI, Zenoh bridge, tests) call."""
 
-    # ================================================================= public API
+    # ================================================================= the seam
     @property
     def state(self) -> ServiceState:
         return self.safety.state
+
+    def motion_owner(self) -> Principal | None:
+        """The principal driving the robot now (None when nothing runs)."""
+        if self.safety.state is not S.RUNNING or self.safety.motion is None:
+            self._motion_by = None
+        return self._motion_by
+
+    def submit(self, request: api.Request) -> api.Reply:
+        """The one way a front-end commands the robot: authority first, then the safety rules."""
+        name = api.command_name(request)
+        p = request.principal
+        try:
+            result = self._dispatch(request)
+        except AuthorityRefused as exc:
+            self.safety.counters.rejected += 1
+            self._event(
+                "rejected",
+                {
+                    "command": name,
+                    "reason": exc.reason,
+                    "rule": exc.rule,
+                    "by": p.describe(),
+                    "state": self.state.value,
+                },
+            )
+            return api.Reply(False, name, self.state, {}, exc.reason, exc.rule)
+        except CommandRejected as exc:
+            return api.Reply(False, name, self.state, {}, exc.reason, "safety")
+        return api.Reply(True, name, self.state, result)
+
+    def _owner_name(self, p: Principal) -> str | None:
+        """The name the safety supervisor's lease shows: a Zenoh owner's own name, else the key.
+
+        None for the in-process caller: its motion needs no lease (nobody remote holds it)."""
+        if p.anonymous or p.front is Front.LOCAL:
+            return None
+        return p.ident if p.front is Front.ZENOH else p.key
+
+    def _dispatch(self, r: api.Request) -> dict[str, Any]:
+        auth, p = self.authority, r.principal
+        owner = self.motion_owner()
+        running_key = owner.key if owner is not None else None
+        if isinstance(r, api.Estop):
+            return self.estop(r.source, principal=p)
+        if isinstance(r, api.Stop):
+            return self.stop(r.cause, principal=p)
+        if isinstance(r, api.Disarm):
+            return self.disarm()
+        if isinstance(r, api.Arm):
+            auth.check_live("arm", p)
+            return self.arm()
+        if isinstance(r, api.Reset):
+            auth.check_reset(p, self.safety.estop_latched)
+            return self.reset(principal=p)
+        if isinstance(r, api.OdometryReset):
+            auth.check_live("odometry_reset", p)
+            return self.odometry_reset()
+        if isinstance(r, api.Teleop):
+            auth.check_motion("teleop", p, running_key)
+            res = self.teleop(
+                r.v_m_s,
+                r.omega_rad_s,
+                owner=self._owner_name(p),
+                lease=r.lease,
+                source=r.source if r.source != "teleop" else p.front.value,
+                latch_on_timeout=r.latch_on_timeout,
+                timeout_s=r.timeout_s,
+            )
+            if owner is None:
+                self._motion_by = p
+            return res
+        if isinstance(r, api.StartTrajectory):
+            auth.check_motion("start_trajectory", p, running_key)
+            res = self.start_trajectory(r.spec, owner=self._owner_name(p))
+            self._motion_by = p
+            return res
+        if isinstance(r, api.Heartbeat):
+            return self.heartbeat(self._owner_name(p) or "", r.lease)
+        if isinstance(r, api.Release):
+            return self.release(r.lease)
+        if isinstance(r, api.OwnerLost):
+            if owner is not None and owner.key is not None and owner.key != p.key:
+                return {"stopped": False, "state": self.state.value}
+            return self.owner_lost(self._owner_name(p) or "", r.lease)
+        raise CommandRejected(f"unknown request {type(r).__name__}")
+
+    # ================================================================= in-process API
 
     def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
         """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
@@ -32,6 +127,20 @@ class CommandAPI(ServiceCore):
             raise ValueError(f"unknown listener kind {kind!r}; choose one of {LISTENER_KINDS}")
         self._listeners[kind].append(callback)
         return lambda: self._listeners[kind].remove(callback) if callback in self._listeners[kind] else None
+
+    def subscribe_state(self, callback: Callable[[api.StateChange], None]) -> Callable[[], None]:
+        """Typed state changes (the seam's side of the `state` listener)."""
+
+        def on(d: dict[str, Any]) -> None:
+            sc = api.StateChange.from_dict(d)
+            if sc is not None:
+                callback(sc)
+
+        return self.add_listener("state", on)
+
+    def subscribe_events(self, callback: Callable[[api.ServiceEvent], None]) -> Callable[[], None]:
+        """Typed events: stops with their cause, e-stops and resets with who, refusals with the rule."""
+        return self.add_listener("event", lambda d: callback(api.ServiceEvent.from_dict(d)))
 
     def request_shutdown(self) -> None:
         """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
@@ -78,6 +187,9 @@ class CommandAPI(ServiceCore):
                     f"({st.x:.2f}, {st.y:.2f})); the limit is {sup.limits.max_start_distance_m:.2f} m "
                     "(safety.max_start_distance_m)",
                 )
+        blocked = self._first_segment_blocked(prep.built)
+        if blocked is not None:
+            raise sup.reject("start_trajectory", blocked)
         if self._controller is None:
             self._controller, self._mapper = self._controller_factory(self.config)
         self._reset_motion()
@@ -97,6 +209,39 @@ class CommandAPI(ServiceCore):
             }
         )
         return res
+
+    def _first_segment_blocked(self, built: Any) -> str | None:
+        """Why the collision guard would hold the trajectory at its start (None: it would not).
+
+        Refused here, the operator learns the obstacle at once instead of from a tracking error
+        a second later while the guard holds the robot still.
+        """
+        guard, st = self.collision, self.latest
+        if st is None or not guard.config.enabled:
+            return None
+        which = 0
+        for t in (0.05, 0.2, 0.5, 1.0):
+            try:
+                r = built.sample(t)
+            except Exception:  # noqa: BLE001 - a sampler that cannot say is not refused here
+                return None
+            v = r.vx * math.cos(st.theta) + r.vy * math.sin(st.theta)
+            if abs(v) > 1e-3:
+                which = 1 if v > 0 else -1
+                break
+        if which == 0:
+            return None
+        gs = guard.evaluate(self.clock())
+        d = gs.front if which > 0 else gs.rear
+        if d.limit_m_s >= _BLOCKED_M_S or d.reason not in (Reason.OBSTACLE, Reason.SLOW_ZONE):
+            return None
+        side = "front" if which > 0 else "rear"
+        near = "" if gs.nearest_sonar is None else f"; nearest echo {gs.nearest_m:.2f} m on sonar {gs.nearest_sonar}"
+        return (
+            f"the collision guard blocks the trajectory's first segment ({side}: obstacle {d.free_m:.2f} m from "
+            f"the {side} face, sonar {d.sonar}, allowed speed {d.limit_m_s:.2f} m/s{near}); clear the path or "
+            "start the trajectory where it can move"
+        )
 
     def teleop(
         self,
@@ -130,23 +275,29 @@ class CommandAPI(ServiceCore):
         self._schedule_check()
         return res
 
-    def stop(self) -> dict[str, Any]:
-        res = self.safety.stop("operator stop")
+    def stop(self, cause: str = "operator stop", *, principal: Principal = LOCAL) -> dict[str, Any]:
+        """Zero velocity, latched until an explicit arm (a stream that keeps publishing is refused)."""
+        res = self.safety.stop(cause, by=principal.describe())
         self._write_zero()
         return res
 
-    def estop(self, source: str = "local") -> dict[str, Any]:
+    def estop(self, source: str = "local", *, principal: Principal = LOCAL) -> dict[str, Any]:
         """E_STOP on the wire first (synchronously), then latch. Works in every state."""
         self._write_estop()
-        res = self.safety.estop(source)
+        self.authority.on_estop(principal, source, self.clock())
+        res = self.safety.estop(source, by=principal.describe())
         self._traj = None
         return res
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self, *, principal: Principal = LOCAL) -> dict[str, Any]:
         res = self.safety.reset()
+        rec = self.authority.on_reset(principal, self.clock())
         self._traj = None
         self._write_zero()
         self._send_enable(False)
+        self._event("reset", {"by": rec["by"], "latched_by": rec["latched_by"], "latch_source": rec["latch_source"]})
+        res["by"] = rec["by"]
+        res["latched_by"] = rec["latched_by"]
         return res
 
     def odometry_reset(self) -> dict[str, Any]:
@@ -198,6 +349,10 @@ class CommandAPI(ServiceCore):
             "pid": os.getpid(),
             "safety": self.safety.status(),
             "owner": self.safety.owner_status(),
+            "authority": {
+                **self.authority.status(),
+                "motion_by": None if (mb := self.motion_owner()) is None else mb.as_dict(),
+            },
             "battery_v": None if st is None else st.battery_v,
             "failure": self.failure,
             "loop": {
@@ -237,7 +392,20 @@ class CommandAPI(ServiceCore):
             },
             "listener_errors": self.listener_errors,
             "config": self.config.summary(),
+            **{name: _part(fn) for name, fn in self.status_parts.items()},
         }
+
+
+#: a first segment allowed less than this (m/s) counts as blocked at the start
+_BLOCKED_M_S = 0.02
+
+
+def _part(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """A front-end's own part of the status (its refusals); its failure must not break status."""
+    try:
+        return fn()
+    except Exception as exc:  # noqa: BLE001
+        return {"error": repr(exc)}
 
 
 def _loop_kind(loop: Any) -> str | None:

@@ -24,6 +24,7 @@ from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake_robot as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.robot_service import RobotService
+from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
 from p3dx_rt.services.sdnotify import SdNotifier
@@ -36,7 +37,8 @@ CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "om
 class RosPeer:
     """What an rmw_zenoh node on an operator laptop does on the wire, without ROS."""
 
-    def __init__(self, endpoint: str, node: Ros2Node) -> None:
+    def __init__(self, endpoint: str, node: Ros2Node, nid: int = 0, live: bool = True) -> None:
+        self.session_endpoint = endpoint
         self.session = open_client(endpoint)
         self.node = node
         self.codec = W.Codec(node.cfg.distro)
@@ -47,18 +49,43 @@ class RosPeer:
         tok = W.entity_token(
             0,
             str(self.session.info.zid()),
-            0,
+            nid,
             1,
             "MP",
             "",
             "teleop",
-            "/cmd_vel",
+            next(r.fq_name for r in node.resolved if r.ep.name == "cmd_vel"),
             "geometry_msgs/msg/Twist",
             self.codec.type_hash("geometry_msgs/msg/Twist"),
             W.DEFAULT_QOS,
         )
         self.seq = W.Sequencer(W.gid_of(tok))
         self.cmd_pub = self.session.declare_publisher(self.key("cmd_vel", "geometry_msgs/msg/Twist"))
+        # the graph token that makes this publisher a live principal (what rmw_zenoh declares)
+        self.tokens = [self.session.liveliness().declare_token(tok)] if node.rmw and live else []
+        self.client_gids: dict[str, bytes] = {}
+        self.live_calls = True  # False: calls with a GID no live client token backs (anonymous)
+
+    def client_gid(self, name: str) -> bytes:
+        """A service client entity of this peer for `name`: its token is declared once, its GID returned."""
+        if name not in self.client_gids:
+            r = next(r for r in self.node.resolved if r.ep.name == name)
+            tok = W.entity_token(
+                0,
+                str(self.session.info.zid()),
+                0,
+                10 + len(self.client_gids),
+                "SC",
+                "",
+                "teleop",
+                r.fq_name,
+                r.ep.type_name,
+                r.type_hash,
+                W.DEFAULT_QOS,
+            )
+            self.tokens.append(self.session.liveliness().declare_token(tok))
+            self.client_gids[name] = W.gid_of(tok)
+        return self.client_gids[name]
 
     def key(self, name: str, type_name: str | None = None) -> str:
         return next(k for (n, t), k in self.keys.items() if n == name and (type_name is None or t == type_name))
@@ -98,7 +125,8 @@ class RosPeer:
             self.codec.msg(f"{self._srv_type(name)}_Request", structure_needs_at_least_one_member=0),
             f"{self._srv_type(name)}_Request",
         )
-        att = W.Attachment(seq, time.time_ns(), b"\x42" * 16).encode()
+        gid = self.client_gid(name) if self.live_calls else b"\x42" * 16
+        att = W.Attachment(seq, time.time_ns(), gid).encode()
         out = []
         for r in self.session.get(self.key(name), payload=req, attachment=att, timeout=3.0):
             assert r.ok is not None, r.err
@@ -144,6 +172,8 @@ async def make_rig(ep: str, session: zenoh.Session, stack: list, **ros2: Any) ->
     stack.append((name, server, svc, task, node, peer))
     # the client's cmd_vel puts reach the node once its publisher sees the node's subscriber
     await wait_for(lambda: peer.cmd_pub.matching_status.matching, timeout=5)
+    if node.rmw:  # ... and its publisher is a live principal once the node has seen its graph token
+        await wait_for(lambda: peer.seq.gid in node.peers, timeout=5)
     return Rig(svc, server.robot, node, peer)
 
 
@@ -181,7 +211,7 @@ async def test_cmd_vel_drives_odom_follows_and_silence_stops(rig: Rig) -> None:
     p.subscribe("tf")
     resp, att = await p.call("enable_motors", seq=11)
     assert rig.svc.state is S.READY
-    assert att is not None and att.sequence_number == 11 and att.gid == b"\x42" * 16
+    assert att is not None and att.sequence_number == 11 and att.gid == p.client_gid("enable_motors")
     await stream(p, 0.2, 0.0, 2.0)
     assert rig.svc.state is S.RUNNING
     assert rig.svc.status()["owner"]["source"] == "ros2"
@@ -319,3 +349,64 @@ async def test_ros2dds_mapping_plain_cdr_no_attachment(net) -> None:
     got = p.got("odom")
     assert got and all(att is None for _, _, att in got)
     p.codec.deserialize(got[-1][1], "nav_msgs/msg/Odometry")
+
+
+async def test_a_second_publisher_is_refused_counted_and_the_owners_token_going_stops(rig: Rig) -> None:
+    p = rig.peer
+    await p.call("enable_motors")
+    owner = asyncio.create_task(stream(p, 0.15, 0.0, 30.0))  # the owner streams throughout
+    await wait_for(lambda: rig.svc.state is S.RUNNING, timeout=3)
+    # a second live ROS node publishes on the same cmd_vel: refused, counted, visible
+    other = RosPeer(rig.peer.session_endpoint, rig.node, nid=5)
+    try:
+        await wait_for(lambda: other.seq.gid in rig.node.peers, timeout=5)
+        t1 = time.monotonic()
+        await stream(other, 0.6, 0.0, 0.5)
+        assert rig.node.counters["cmd_vel_refused_second_publisher"] >= 3
+        assert not [a for t, a in rig.vel(since=rig.robot.clock() - (time.monotonic() - t1)) if a and a > 300]
+        st = rig.svc.status()
+        assert st["ros2"]["counters"]["cmd_vel_refused_second_publisher"] >= 3
+        assert st["authority"]["refusals"]["not_owner"] >= 3
+        snap = diag.Snapshot.take(st, None, time.monotonic(), [], rig.node._counters(), rig.node.last_refusal, None)
+        ros = next(s for s in diag.statuses(snap) if s[1] == "ros2 interface")
+        assert ros[0] == diag.WARN and ros[3]["cmd_vel_refused_second_publisher"] >= 3
+    finally:
+        other.close()
+    # the owner's publisher leaves the graph (its token goes) while it was streaming: VEL 0, latched
+    t_gone = rig.robot.clock()
+    for tok in p.tokens[:1]:
+        tok.undeclare()
+    try:
+        await wait_for(lambda: any(a == 0 for t, a in rig.vel(since=t_gone)), timeout=1.0)
+        assert rig.node.counters["cmd_vel_owner_lost"] == 1
+        assert "owner" in (rig.svc.safety.stop_latch or "")
+        # its samples keep coming, now from no live publisher: they move nothing
+        n0 = rig.node.counters["cmd_vel_no_token"]
+        await wait_for(lambda: rig.node.counters["cmd_vel_no_token"] >= n0 + 3, timeout=3)
+        assert not [a for t, a in rig.vel(since=t_gone + 0.3) if a]
+    finally:
+        owner.cancel()
+
+
+async def test_a_put_without_a_graph_token_moves_nothing(rig: Rig) -> None:
+    await rig.peer.call("enable_motors")
+    ghost = RosPeer(rig.peer.session_endpoint, rig.node, nid=6, live=False)
+    try:
+        t0 = rig.robot.clock()
+        await stream(ghost, 0.3, 0.0, 0.5)
+        assert rig.node.counters["cmd_vel_no_token"] >= 3 and rig.svc.state is S.READY
+        assert not [a for _, a in rig.vel(since=t0) if a]
+        # nor does a service call whose GID no live client token backs
+        ghost.live_calls = False
+        resp, _ = await ghost.call("reset_estop")
+        assert not resp.success and "anonymous" in resp.message
+    finally:
+        ghost.close()
+
+
+async def test_an_anonymous_enable_motors_is_refused(rig: Rig) -> None:
+    t0 = rig.robot.clock()
+    rig.peer.live_calls = False
+    await rig.peer.call("enable_motors")  # std_srvs/Empty: the refusal shows in the counters
+    assert rig.node.counters["service_calls_refused"] == 1 and "arm refused" in rig.node.last_refusal
+    assert not [c for t, c in list(rig.robot.received_commands) if t >= t0 and c.cmd == Cmd.ENABLE and c.int_arg]
