@@ -35,8 +35,6 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from p3dx_rt.params import P3DX_SONARS_MM_DEG
-
 __all__ = [
     "CollisionConfig",
     "CollisionGuard",
@@ -46,24 +44,32 @@ __all__ = [
     "Reason",
 ]
 
-#: P3-DX sonar ring in base_link (x m forward, y m left, heading rad), sonar numbers 0..15.
-#: Numbers from the P3-DX parameter table (shared/arcos-protocol.md section 9), in mm and degrees.
-_RING_MM_DEG: tuple[tuple[float, float, float], ...] = P3DX_SONARS_MM_DEG
-P3DX_SONAR_RING: tuple[tuple[float, float, float], ...] = tuple(
-    (x / 1000.0, y / 1000.0, math.radians(h)) for x, y, h in _RING_MM_DEG
+from p3dx_rt.collision_geometry import (
+    _ARC_SAMPLES,
+    _CARVE_TOL_M,
+    _INF,
+    _MEMO_SIZE,
+    _MIN_VALID_RANGE_M,
+    _ROTATE_IN_PLACE_M_S,
+    P3DX_SONAR_RING,
+    _free_distance,
+    _Geometry,
+    _rotate_gap,
+    _stop_speed,
+    _wrap,
 )
 
-_INF = math.inf
-#: |v| below this (m/s) is a rotation in place.
-_ROTATE_IN_PLACE_M_S = 1e-3
-#: Readings below this (m) mean "something at the transducer": the direction is blocked outright.
-_MIN_VALID_RANGE_M = 0.02
-#: Arc samples when neighbouring cones carve free space out of a reading's arc.
-_ARC_SAMPLES = 13
-#: Entries of the per-(sonar, range) cache of free distances before it starts over.
-_MEMO_SIZE = 4096
-#: A point counts as seen empty by a neighbour only this much inside its range (m).
-_CARVE_TOL_M = 0.02
+
+#: Points each side of an echo's axis when asking whether the body's motion took it out of view.
+_HOLD_SAMPLES = 3
+#: The part of the held arc (a fraction of the half-angle each side of the axis) that must stay in view.
+
+
+#: A held echo's point counts as still in the cone this far (rad) outside the nominal half-angle.
+_HOLD_ANGLE_TOL = math.radians(2.0)
+#: A reading farther than what a held echo predicts by more than max(this, fraction x range) is lost.
+_HOLD_TOL_M = 0.1
+_HOLD_TOL_FRACTION = 0.1
 
 
 class Reason:
@@ -106,6 +112,13 @@ class CollisionConfig(BaseModel):
     )
     beam_half_angle_deg: float = Field(15.0, ge=0, le=45.0, description="sonar cone half-width assumed")
     max_range_m: float = Field(5.0, gt=0.2, le=10.0, description="readings at or above this mean 'nothing in range'")
+    hold_s: float = Field(
+        2.0,
+        ge=0,
+        le=10.0,
+        description="a near echo seen this recently is not erased by a farther or lost reading of the same sonar "
+        "unless the robot's own motion took it out of that sonar's cone (0 = no hold)",
+    )
     side_clearance_m: float = Field(
         0.1,
         ge=0,
@@ -176,88 +189,6 @@ class GuardState:
     nearest_xy: tuple[float, float] | None  # that echo's centre point in base_link
 
 
-class _Geometry:
-    """Precomputed per-sonar constants in the forward and the mirrored (backward) frame."""
-
-    def __init__(self, cfg: CollisionConfig, ring: tuple[tuple[float, float, float], ...]) -> None:
-        self.ring = ring
-        self.n = len(ring)
-        self.b = math.radians(cfg.beam_half_angle_deg)
-        self.W = cfg.half_width_m + cfg.side_clearance_m
-        self.F = cfg.front_extent_m
-        self.R = cfg.rear_extent_m
-        self.r_sweep = max(math.hypot(self.F, cfg.half_width_m), math.hypot(self.R, cfg.half_width_m))
-        self.max_range = cfg.max_range_m
-        # (sx, sy, heading) in the frame whose +x is the direction of travel
-        self.fwd = ring
-        self.rev = tuple((-x, y, _wrap(math.pi - h)) for x, y, h in ring)
-        self.neighbours = tuple(
-            tuple(j for j in range(self.n) if j != i and abs(_wrap(ring[i][2] - ring[j][2])) < 2 * self.b)
-            for i in range(self.n)
-        )
-        self.front_set = tuple(i for i in range(self.n) if self._sees_corridor(self.fwd[i], self.F))
-        self.rear_set = tuple(i for i in range(self.n) if self._sees_corridor(self.rev[i], self.R))
-
-    def _sees_corridor(self, pose: tuple[float, float, float], face: float) -> bool:
-        """Whether any part of this sonar's cone (any range) lies in the corridor ahead of `face`."""
-        return any(
-            _free_distance(pose, r, self.b, self.W, face) < _INF
-            for r in (0.03 * k for k in range(1, int(self.max_range / 0.03) + 1))
-        )
-
-
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
-def _free_distance(pose: tuple[float, float, float], r: float, b: float, W: float, face: float) -> float:
-    """Worst-case distance from the body face to the echo on the arc, inside the corridor; inf if none.
-
-    The arc is {s + r u(a) : |a - h| <= b}; the corridor is |y| <= W, x >= face (the frame's +x is
-    the direction of travel). Only angles |a| < 90 deg can reach x >= face, and on those x = sx +
-    r cos a falls with |a|, so the minimum is at the feasible end farthest from the axis.
-    """
-    sx, sy, h = pose
-    if abs(h) - b >= math.pi / 2:
-        return _INF
-    if r < _MIN_VALID_RANGE_M:
-        # something at the transducer: blocking if the sonar looks into the corridor at all
-        return 0.0 if abs(sy) <= W else _INF
-    lo_s, hi_s = (-W - sy) / r, (W - sy) / r
-    if lo_s > 1.0 or hi_s < -1.0:
-        return _INF
-    c0 = (face - sx) / r
-    if c0 > 1.0:
-        return _INF
-    a_reach = math.acos(c0) if c0 > -1.0 else math.pi
-    lo = max(h - b, math.asin(max(-1.0, lo_s)), -a_reach)
-    hi = min(h + b, math.asin(min(1.0, hi_s)), a_reach)
-    if lo > hi:
-        return _INF
-    return max(0.0, sx + r * math.cos(max(abs(lo), abs(hi))) - face)
-
-
-def _rotate_gap(pose: tuple[float, float, float], r: float, b: float, r_sweep: float) -> float:
-    """Distance from the nearest point of the echo arc to the circle the body's corners sweep."""
-    sx, sy, h = pose
-    ds = math.hypot(sx, sy)
-    phi = math.atan2(sy, sx)
-    if abs(_wrap(h - phi - math.pi)) <= b:
-        worst = math.pi  # the cone looks back across the centre
-    else:  # otherwise |a - phi| is largest at an end of the arc
-        worst = max(abs(_wrap(h - b - phi)), abs(_wrap(h + b - phi)))
-    d2 = ds * ds + r * r + 2.0 * r * ds * math.cos(worst)
-    return math.sqrt(max(0.0, d2)) - r_sweep
-
-
-def _stop_speed(s: float, decel: float, t_react: float) -> float:
-    """Largest v with v t_react + v^2 / (2 decel) <= s."""
-    if s <= 0.0:
-        return 0.0
-    at = decel * t_react
-    return math.sqrt(at * at + 2.0 * decel * s) - at
-
-
 class CollisionGuard:
     """Holds the latest reading of each sonar and turns them into per-direction speed caps.
 
@@ -301,6 +232,8 @@ class CollisionGuard:
         self._fwd = [_INF] * n
         self._rev = [_INF] * n
         self._gap = [_INF] * n
+        self._near = [False] * n  # the stored reading is an echo (below max range), which a hold may keep
+        self._lost_t = [-_INF] * n  # when this sonar last lost an echo (a reading the hold refused)
         self._wx = [0.0] * n  # each reading's cone apex and heading in the odometry frame
         self._wy = [0.0] * n
         self._wh = [0.0] * n
@@ -311,6 +244,7 @@ class CollisionGuard:
         self._v = 0.0
         self.sonar_on = True
         self.ignored_readings = 0
+        self.held_readings = 0  # farther / lost readings that did not erase a recent near echo
         self.readings = 0
         self.limited_commands = 0
         self.blocked_rotations = 0
@@ -356,8 +290,10 @@ class CollisionGuard:
         g = self.geo
         b, W, F, R, rs = g.b, g.W, g.F, g.R, g.r_sweep
         horizon = self._carve_horizon
+        hold = self.config.hold_s
         c, s = math.cos(theta), math.sin(theta)
         fresh: dict[int, None] = {}
+        held: dict[int, None] = {}
         for item in readings:
             try:
                 i, r = int(item[0]), float(item[1])
@@ -369,6 +305,12 @@ class CollisionGuard:
                 continue
             r = min(r, g.max_range)
             self.readings += 1
+            if self._near[i] and t - self._t[i] < hold and r > self._range[i] and self._holds(i, r, x, y, theta):
+                self.held_readings += 1
+                self._lost_t[i] = t
+                held[i] = None
+                continue
+            self._near[i] = r < g.max_range
             self._t[i], self._px[i], self._py[i], self._pth[i], self._pc[i], self._ps[i] = t, x, y, theta, c, s
             self._range[i] = r
             sx, sy, h = g.ring[i]
@@ -394,8 +336,19 @@ class CollisionGuard:
             if (fwd < horizon or rev < horizon) and r >= _MIN_VALID_RANGE_M:
                 fwd, rev = self._carve(i, fwd, rev)
             self._fwd[i], self._rev[i] = fwd, rev
+        # a kept echo is carved again by its neighbours' newer readings (never made nearer): what they
+        # see empty now, it cannot be in (a door jamb the robot is passing)
+        for i in held:
+            if i in fresh or self._range[i] < _MIN_VALID_RANGE_M:
+                continue
+            r = self._range[i]
+            fwd0 = _free_distance(g.fwd[i], r, b, W, F)
+            rev0 = _free_distance(g.rev[i], r, b, W, R)
+            if fwd0 < horizon or rev0 < horizon:
+                fwd, rev = self._carve(i, fwd0, rev0, t)
+                self._fwd[i], self._rev[i] = max(self._fwd[i], fwd), max(self._rev[i], rev)
 
-    def _carve(self, i: int, fwd: float, rev: float) -> tuple[float, float]:
+    def _carve(self, i: int, fwd: float, rev: float, t_ref: float | None = None) -> tuple[float, float]:
         """Re-do the worst case on the arc without the parts a neighbouring cone saw to be empty.
 
         Neighbouring cones overlap by ~10 deg: where cone j (read within max_age_s, placed by
@@ -414,7 +367,8 @@ class CollisionGuard:
                     a = h + _wrap(a - h)
                     if abs(a - h) <= b:
                         angles.append(a)
-        nbrs = [j for j in g.neighbours[i] if abs(self._t[i] - self._t[j]) <= cfg.max_age_s]
+        t0 = self._t[i] if t_ref is None else t_ref
+        nbrs = [j for j in g.neighbours[i] if abs(t0 - self._t[j]) <= cfg.max_age_s]
         wx0, wy0, c0, s0 = self._px[i], self._py[i], self._pc[i], self._ps[i]
         slack = r * (b / (_ARC_SAMPLES - 1)) + 1e-3  # half a sample step of arc length
         best_f = best_r = _INF
@@ -444,10 +398,38 @@ class CollisionGuard:
         # never less cautious than a sample can justify, never more than the plain worst case needs
         return (max(fwd, best_f) if fwd < _INF else _INF), (max(rev, best_r) if rev < _INF else _INF)
 
+    def _holds(self, i: int, r: float, x: float, y: float, theta: float) -> bool:
+        """Whether reading `r` of sonar `i` at pose (x, y, theta) leaves its stored near echo standing.
+
+        The stored echo lies somewhere on its arc, fixed in the odometry frame. If the robot's motion
+        took every point of that arc out of the sonar's cone now (turned away, drove past), a farther
+        reading is what the sonar should see, and it replaces the echo. Otherwise the echo may still
+        be there: a reading farther than the farthest of its points the cone still covers (plus the
+        tolerance) is a lost echo, not free space.
+        """
+        g = self.geo
+        b = g.b
+        if abs(_wrap(theta - self._pth[i])) > self._max_turn:
+            return False
+        sx, sy, h = g.ring[i]
+        c, s = math.cos(theta), math.sin(theta)
+        ax, ay, ah = x + sx * c - sy * s, y + sx * s + sy * c, theta + h
+        r0, wx, wy, wh = self._range[i], self._wx[i], self._wy[i], self._wh[i]
+        far = -1.0
+        for k in range(-_HOLD_SAMPLES, _HOLD_SAMPLES + 1):
+            a = wh + b * k / _HOLD_SAMPLES
+            dx, dy = wx + r0 * math.cos(a) - ax, wy + r0 * math.sin(a) - ay
+            d = math.hypot(dx, dy)
+            if d < g.max_range and abs(_wrap(math.atan2(dy, dx) - ah)) <= b + _HOLD_ANGLE_TOL:
+                far = max(far, d)
+        return far >= 0.0 and r > far + max(_HOLD_TOL_M, _HOLD_TOL_FRACTION * far)
+
     def forget(self) -> None:
         """Drop every reading (link lost / reconnect): everything is unknown until read again."""
         n = self.geo.n
         self._t = [-_INF] * n
+        self._near = [False] * n
+        self._lost_t = [-_INF] * n
         self._sip_t = None
 
     # ------------------------------------------------------------------ the rule
@@ -469,12 +451,18 @@ class CollisionGuard:
         x, y, th = self._x, self._y, self._th
         # travel toward the obstacles since the last SIP (speed reported then, signed per direction)
         extra = max(0.0, which * self._v) * max(0.0, now - self._sip_t)
-        max_age, max_turn = cfg.max_age_s, self._max_turn
+        max_age, max_turn, hold = cfg.max_age_s, self._max_turn, cfg.hold_s
         free = _INF
         who: int | None = None
         unknown: list[int] = []
         for i in idx:
-            if now - self._t[i] > max_age or abs(_wrap(th - self._pth[i])) > max_turn:
+            if abs(_wrap(th - self._pth[i])) > max_turn:
+                unknown.append(i)
+                continue
+            age = now - self._t[i]
+            if self._near[i] and max_age < age <= hold and self._lost_t[i] >= self._t[i]:
+                pass  # an echo the hold kept (its sonar lost it since) counts, placed by odometry, until the hold ends
+            elif age > max_age:
                 unknown.append(i)
                 continue
             d = dist[i]
@@ -601,6 +589,8 @@ class CollisionGuard:
             "sonar_on": self.sonar_on,
             "readings": self.readings,
             "ignored_readings": self.ignored_readings,
+            "held_readings": self.held_readings,
+            "hold_s": cfg.hold_s,
             "limited_commands": self.limited_commands,
             "blocked_rotations": self.blocked_rotations,
         }

@@ -161,9 +161,9 @@ def test_wall_ahead_cap_stops_before_the_clearance(distance: float) -> None:
 
 
 def test_cap_is_the_stop_curve_and_the_slow_zone() -> None:
-    g = guard(period_s=0.1)
     caps = []
     for d in (0.3, 0.5, 0.7, 1.0, 1.5):
+        g = guard(period_s=0.1)  # one guard per wall: a farther reading would not erase the nearer one
         g.observe(1.0, 0, 0, 0, 0, readings(wall(d, 90)))
         st = g.evaluate(1.0)
         caps.append((st.front.limit_m_s, st.front.reason))
@@ -316,6 +316,7 @@ def test_rotation_in_place_refused_only_with_a_side_obstacle_inside_the_clearanc
     assert g.limit(1.1, 0.0, -1.0) == (0.0, 0.0)
     assert not g.state.rotate_ok and g.blocked_rotations == 2
     far_side = [(-1.0, 0.136 + 0.4, 1.0, 0.136 + 0.4)]
+    g = guard()  # (a farther reading at the same pose would be taken for a lost echo: see the hold tests)
     g.observe(1.2, 0, 0, 0, 0, readings(far_side))
     assert g.limit(1.2, 0.0, 1.0) == (0.0, 1.0)
     # a corridor 0.9 m wide (0.45 m to each wall): rotation in place is fine
@@ -380,12 +381,17 @@ def test_bad_readings_are_ignored_and_counted() -> None:
     assert g.limit(1.0, math.inf, 0.0) == (0.0, 0.0)
 
 
-def test_a_flood_of_repeated_readings_costs_one_update_and_the_last_one_wins() -> None:
+def test_a_flood_of_repeated_readings_costs_one_update_and_the_nearest_recent_one_stands() -> None:
     g = guard()
     g.observe(1.0, 0, 0, 0, 0, readings([]))
-    g.observe(1.1, 0, 0, 0, 0, [(3, 0.3)] * 126 + [(3, 4.0)])  # 127: the most a SIP can carry
+    g.observe(1.1, 0, 0, 0, 0, [(3, 4.0)] * 126 + [(3, 0.3)])  # 127: the most a SIP can carry
     assert g.readings == 16 + 127
-    assert g.limit(1.1, 0.5, 0.0) == (0.5, 0.0)  # 4.0 m ahead, not 0.3
+    assert g.limit(1.1, 0.5, 0.0)[0] < 0.08  # the last one (0.3 m ahead) wins over the farther ones
+    g = guard()
+    g.observe(1.0, 0, 0, 0, 0, readings([]))
+    g.observe(1.1, 0, 0, 0, 0, [(3, 0.3)] * 126 + [(3, 4.0)])
+    assert g.limit(1.1, 0.5, 0.0)[0] < 0.08  # ... and a farther one after it is a lost echo, not free space
+    assert g.held_readings == 1
 
 
 def test_guard_telemetry_passes_the_zenoh_schema() -> None:
@@ -476,7 +482,7 @@ def running(g: CollisionGuard) -> tuple[SafetySupervisor, VirtualClock]:
 
 
 def test_gate_applies_the_guard_before_the_limiter() -> None:
-    g = guard()
+    g = guard(hold_s=0)  # no hold: the wall's removal releases the guard at once
     sup, clock = running(g)
     g.observe(clock.t, 0, 0, 0, 0, readings(wall(0.5, 90)))
     v, _ = sup.gate(0.5, 0.0, 0.1)
