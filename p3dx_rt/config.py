@@ -2,19 +2,26 @@
 
 Precedence (highest first): explicit overrides (CLI flags) > environment `P3DX_RT_*` (nested with
 `__`, e.g. `P3DX_RT_LOOP__PERIOD_S=0.1`) > the TOML file > defaults. Unknown keys are errors, so a
-typo in the file is caught at start instead of silently using a default.
+typo in the file is caught at start instead of silently using a default. A boolean from the
+environment is `true` or `false` (any case) and nothing else: `0`, `yes` or `off` would let a typo
+switch a safety rule. Every loaded config knows where each value came from (`origins()`) and what
+the environment changed (`env_changes()`), so `config check` and `status` can show it.
 """
 
 from __future__ import annotations
 
 import contextvars
+import json
 import math
+import os
 import tomllib
+import typing
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from p3dx_rt.collision import CollisionConfig
@@ -34,6 +41,8 @@ __all__ = [
     "load_config",
     "example_toml",
     "DEFAULT_CONFIG_PATH",
+    "EnvChange",
+    "effective_toml",
 ]
 
 DEFAULT_CONFIG_PATH = Path("/etc/p3dx-rt/config.toml")
@@ -149,6 +158,20 @@ class SafetyConfig(_Section):
 
 
 _toml_data: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("p3dx_rt_toml_data")
+_read_env: contextvars.ContextVar[bool] = contextvars.ContextVar("p3dx_rt_read_env", default=True)
+
+
+@dataclass(frozen=True, slots=True)
+class EnvChange:
+    """One value a `P3DX_RT_*` variable changed: what file + defaults gave, and what it is now."""
+
+    variable: str
+    setting: str  # dotted, e.g. safety.collision.enabled
+    old: Any
+    new: Any
+
+    def describe(self) -> str:
+        return f"{self.variable}: {self.setting} {_toml_value(self.old)} -> {_toml_value(self.new)}"
 
 
 class _TomlDictSource(PydanticBaseSettingsSource):
@@ -205,7 +228,51 @@ class ServiceConfig(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
+        if not _read_env.get():
+            return (init_settings, _TomlDictSource(settings_cls))
         return (init_settings, env_settings, _TomlDictSource(settings_cls))
+
+    _origins: dict[str, str] = PrivateAttr(default_factory=dict)
+    _env_changes: tuple[EnvChange, ...] = PrivateAttr(default=())
+
+    def __eq__(self, other: object) -> bool:
+        # the value only: where it came from (private attributes) does not make two configs differ
+        return type(other) is type(self) and self.__dict__ == other.__dict__
+
+    __hash__ = None  # type: ignore[assignment]  # (mutable dict fields: never hashable)
+
+    # -------------------------------------------------------------- provenance
+    def origins(self) -> dict[str, str]:
+        """Every setting (dotted) -> "default", "file", "environment" or "override" (a CLI flag)."""
+        return {k: self._origins.get(k, "default") for k in _leaves(type(self))}
+
+    def env_changes(self) -> tuple[EnvChange, ...]:
+        """The values the environment changed, with what they would be without it."""
+        return self._env_changes
+
+    def warnings(self) -> list[str]:
+        """What an operator must hear at start: safety rules switched off, and by what."""
+        out = []
+        col = self.safety.collision
+        switches = [("enabled", "the sonar collision guard is OFF: nothing stops the robot before an obstacle")]
+        if col.enabled:
+            switches += [
+                ("front", "the collision guard does not watch forward motion (safety.collision.front = false)"),
+                ("rear", "the collision guard does not watch backward motion (safety.collision.rear = false)"),
+            ]
+        for key, text in switches:
+            if not getattr(col, key):
+                setting = f"safety.collision.{key}"
+                out.append(f"{text} (set by {self._describe_origin(setting)}); set it true to guard the robot")
+        return out
+
+    def _describe_origin(self, setting: str) -> str:
+        origin = self._origins.get(setting, "default")
+        if origin == "environment":
+            return _env_name(setting)
+        if origin == "file":
+            return f"the config file ({setting})"
+        return f"{origin} ({setting})"
 
     # -------------------------------------------------------------- derived
     @property
@@ -246,8 +313,17 @@ class ServiceConfig(BaseSettings):
         )
 
     def summary(self) -> dict[str, Any]:
-        """The JSON-safe view published in status."""
-        return self.model_dump(mode="json")
+        """The JSON-safe view published in status: the values, then `origins` (every setting that is
+        not a default -> file / environment / override), `environment` (what P3DX_RT_* changed:
+        variable, setting, old, new) and `warnings` (safety rules switched off)."""
+        d = self.model_dump(mode="json")
+        d["origins"] = {k: v for k, v in self.origins().items() if v != "default"}
+        d["environment"] = [
+            {"variable": c.variable, "setting": c.setting, "old": _jsonable(c.old), "new": _jsonable(c.new)}
+            for c in self._env_changes
+        ]
+        d["warnings"] = self.warnings()
+        return d
 
 
 def _format_validation(err: ValidationError, source: str) -> str:
@@ -287,16 +363,215 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
         except OSError as e:
             raise ConfigError(f"{p}: cannot read: {e}") from None
     problems = _strict_types(ServiceConfig, data, "")
-    if problems:
-        raise ConfigError("\n".join([f"invalid configuration ({source}):", *problems]))
+    env = _our_env(os.environ)
+    env_problems = _env_bool_problems(env)
+    if problems or env_problems:
+        lines = [f"invalid configuration ({source}):", *problems]
+        if env_problems:
+            lines += ["invalid environment override:", *env_problems]
+        raise ConfigError("\n".join(lines))
     clean = {k: v for k, v in overrides.items() if v is not None}
     token = _toml_data.set(data)
     try:
-        return ServiceConfig(**clean)
+        cfg = ServiceConfig(**clean)
     except ValidationError as e:
         raise ConfigError(_format_validation(e, source)) from None
     finally:
         _toml_data.reset(token)
+    from_env = _env_settings(env)
+    origins = {k: "file" for k in _flatten(data)}
+    origins.update({k: "environment" for k in from_env})
+    origins.update({k: "override" for k in _flatten(clean)})
+    cfg._origins = origins
+    changed = [k for k in from_env if origins.get(k) == "environment"]
+    if changed:
+        cfg._env_changes = _env_changes(cfg, data, clean, changed, from_env)
+    return cfg
+
+
+def _env_changes(
+    cfg: ServiceConfig, data: dict[str, Any], clean: dict[str, Any], changed: list[str], from_env: dict[str, str]
+) -> tuple[EnvChange, ...]:
+    """What each environment-set value would be from the file and defaults alone."""
+    token, no_env = _toml_data.set(data), _read_env.set(False)
+    try:
+        base: ServiceConfig | None = ServiceConfig(**clean)
+    except ValidationError:
+        base = None  # the file alone does not validate: the environment completes it
+    finally:
+        _toml_data.reset(token)
+        _read_env.reset(no_env)
+    out = []
+    for k in changed:
+        new = _get(cfg, k)
+        old = _get(base, k) if base is not None else "(invalid without the environment)"
+        if old != new:
+            out.append(EnvChange(from_env[k], k, old, new))
+    return tuple(out)
+
+
+def _get(cfg: BaseModel, dotted: str) -> Any:
+    obj: Any = cfg
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out += _flatten(v, f"{prefix}{k}.")
+        else:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def _section(ann: Any) -> type[BaseModel] | None:
+    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+
+
+def _leaves(model: type[BaseModel], prefix: str = "") -> dict[str, Any]:
+    """Every setting (dotted path) of `model` -> its annotation."""
+    out: dict[str, Any] = {}
+    for name, field in model.model_fields.items():
+        sub = _section(field.annotation)
+        if sub is not None:
+            out.update(_leaves(sub, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = field.annotation
+    return out
+
+
+def _sections(model: type[BaseModel], prefix: str = "") -> dict[str, type[BaseModel]]:
+    out: dict[str, type[BaseModel]] = {}
+    for name, field in model.model_fields.items():
+        sub = _section(field.annotation)
+        if sub is not None:
+            out[f"{prefix}{name}"] = sub
+            out.update(_sections(sub, f"{prefix}{name}."))
+    return out
+
+
+def _env_name(setting: str) -> str:
+    return ENV_PREFIX + setting.upper().replace(".", "__")
+
+
+def _our_env(environ: Mapping[str, str]) -> dict[str, str]:
+    """The P3DX_RT_* variables (upper-cased names) that name a setting or a section."""
+    known = {_env_name(k) for k in _leaves(ServiceConfig)} | {_env_name(k) for k in _sections(ServiceConfig)}
+    return {k.upper(): v for k, v in environ.items() if k.upper() in known}
+
+
+def _setting_of(variable: str) -> str:
+    return variable[len(ENV_PREFIX) :].lower().replace("__", ".")
+
+
+def _env_settings(env: Mapping[str, str]) -> dict[str, str]:
+    """Settings (dotted) the environment sets -> the variable that sets them (a section's JSON counts)."""
+    out: dict[str, str] = {}
+    sections = _sections(ServiceConfig)
+    for var, value in sorted(env.items(), key=lambda kv: -kv[0].count("__")):
+        setting = _setting_of(var)
+        if setting in sections:
+            try:
+                parsed = json.loads(value)
+            except ValueError:
+                continue
+            if isinstance(parsed, dict):
+                for k in _flatten(parsed, setting + "."):
+                    out.setdefault(k, var)
+        else:
+            out[setting] = var
+    return out
+
+
+def _is_bool(ann: Any) -> bool:
+    args = set(typing.get_args(ann)) or {ann}
+    args.discard(type(None))
+    return args == {bool}
+
+
+def _env_bool_problems(env: Mapping[str, str]) -> list[str]:
+    """Booleans from the environment: only true / false, so that `0`, `yes` or `off` never guess."""
+    leaves = _leaves(ServiceConfig)
+    sections = _sections(ServiceConfig)
+    out = []
+
+    def refuse(var: str, setting: str, got: Any) -> None:
+        out.append(
+            f"  {var}: {setting} takes true or false (any case), got {got!r}; "
+            "0/1, yes/no and on/off are refused so that a typo cannot switch a rule: write true or false"
+        )
+
+    for var, value in sorted(env.items()):
+        setting = _setting_of(var)
+        if setting in sections:
+            try:
+                parsed = json.loads(value)
+            except ValueError:
+                continue  # pydantic names the bad JSON
+            stack: list[tuple[str, Any]] = [(setting, parsed)]
+            while stack:
+                where, node = stack.pop()
+                if isinstance(node, dict):
+                    stack += [(f"{where}.{k}", v) for k, v in node.items()]
+                elif _is_bool(leaves.get(where)) and not (
+                    isinstance(node, bool) or (isinstance(node, str) and node.strip().lower() in ("true", "false"))
+                ):
+                    refuse(var, where, node)
+        elif _is_bool(leaves.get(setting)) and value.strip().lower() not in ("true", "false"):
+            refuse(var, setting, value)
+    return out
+
+
+def _jsonable(v: Any) -> Any:
+    return str(v) if isinstance(v, Path) else v
+
+
+def _toml_value(v: Any) -> str:
+    """A value as it would be written in the TOML file."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if v is None:
+        return "(unset)"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    return json.dumps(str(v))
+
+
+def effective_toml(cfg: ServiceConfig) -> str:
+    """The effective configuration as TOML, each line marked with where its value came from
+    unless it is the default; environment changes name the variable and the value it replaced."""
+    origins = cfg.origins()
+    changes = {c.setting: c for c in cfg.env_changes()}
+    lines: list[str] = []
+
+    def emit(model: BaseModel, prefix: str) -> None:
+        subs = []
+        for name in type(model).model_fields:
+            value = getattr(model, name)
+            if isinstance(value, BaseModel):
+                subs.append((name, value))
+                continue
+            setting = prefix + name
+            origin = origins.get(setting, "default")
+            text = f"{name} = {_toml_value(value)}" if value is not None else f"# {name} = (unset)"
+            note = ""
+            if origin == "environment":
+                c = changes.get(setting)
+                var = _env_name(setting)
+                note = f"  # environment: {var}" + (f" (was {_toml_value(c.old)})" if c is not None else "")
+            elif origin != "default":
+                note = f"  # {origin}"
+            lines.append(text + note)
+        for name, sub in subs:
+            lines.append("")
+            lines.append(f"[{prefix}{name}]")
+            emit(sub, f"{prefix}{name}.")
+
+    emit(cfg, "")
+    return "\n".join(lines) + "\n"
 
 
 def env_names(model: type[BaseModel] = None, prefix: str = ENV_PREFIX) -> list[str]:  # type: ignore[assignment]

@@ -197,6 +197,8 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
         self._loop = asyncio.get_running_loop()
         self._worker = Worker(self._loop)
+        for warning in self.config.warnings():
+            log.warning("%s", warning)
         lc = self.config.loop
         if lc.controller_thread and lc.inline_step:
             self._guard = StepGuard.create()  # None off the main thread: the worker then runs every step
