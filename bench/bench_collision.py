@@ -117,9 +117,11 @@ def _write_map(segs: list[Seg], folder: Path, n: int) -> str:
     return str(p)
 
 
-def _robot_config(map_path: str, seed: int) -> FakeRobotConfig:
+def _robot_config(map_path: str, seed: int, dropout: float = 0.0) -> FakeRobotConfig:
     names = {f.name for f in dataclasses.fields(FakeRobotConfig)}
     kw: dict[str, Any] = {"map_path": map_path, "seed": seed}
+    if dropout:
+        kw["sonar_dropout"] = dropout
     if "sonar_model" in names:  # the ring's firing order and cone model, where the fake has them
         kw["sonar_model"] = "p3dx"
     return FakeRobotConfig(**kw)
@@ -188,7 +190,7 @@ class ClosedLoop:
                     self._send(C.rvel(q.omega_deg_s))
 
 
-def approach(n: int, rng: random.Random, folder: Path) -> dict[str, Any]:
+def approach(n: int, rng: random.Random, folder: Path, dropout: float = 0.0) -> dict[str, Any]:
     kind = rng.choice(("wall", "wall", "box", "corridor_end", "jamb"))
     speed = rng.uniform(0.2, 0.75)
     angle = rng.uniform(30.0, 90.0) * rng.choice((1, -1))
@@ -196,7 +198,7 @@ def approach(n: int, rng: random.Random, folder: Path) -> dict[str, Any]:
     # far enough to reach the speed (fake accel 0.3 m/s^2) and then brake
     gap = speed * speed / 0.6 + speed * speed / 0.6 + 0.6 + rng.uniform(0.0, 0.8)
     segs = world(kind, gap, angle % 180.0, rng)
-    loop = ClosedLoop(_robot_config(_write_map(segs, folder, n), n), period, CollisionConfig())
+    loop = ClosedLoop(_robot_config(_write_map(segs, folder, n), n, dropout), period, CollisionConfig())
     robot = loop.robot
     min_clear = true_clearance(robot.true_pose, segs)
     top = 0.0
@@ -260,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--n", type=int, default=60)
     ap.add_argument("--seed", type=int, default=12)
+    ap.add_argument(
+        "--dropout", type=float, default=0.0, help="fake sonar dropout probability (results: collision_dropoutNN)"
+    )
     args = ap.parse_args(argv)
     n = 12 if args.quick else args.n
     rng = random.Random(args.seed)
@@ -267,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as d:
         for k in range(n):
-            r = approach(k, rng, Path(d))
+            r = approach(k, rng, Path(d), args.dropout)
             runs.append(r)
             print(
                 f"[{k + 1:3d}/{n}] {r['kind']:12s} v={r['speed_m_s']:.2f} angle={r['angle_deg']:+6.1f} "
@@ -303,10 +308,11 @@ def main(argv: list[str] | None = None) -> int:
             else "centre ray, all 16 per SIP"
         )
         path = write_results(
-            "collision",
+            "collision" if not args.dropout else f"collision_dropout{round(args.dropout * 100):02d}",
             figs,
             {
                 "configured_clearance_m": cfg.clearance_m,
+                "sonar_dropout": args.dropout,
                 "fake_sonar": sonar,
                 "wall_s": round(wall_s, 1),
                 "cost_detail_us": cost,

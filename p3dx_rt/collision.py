@@ -59,7 +59,6 @@ from p3dx_rt.collision_geometry import (
     _wrap,
 )
 
-
 #: Points each side of an echo's axis when asking whether the body's motion took it out of view.
 _HOLD_SAMPLES = 3
 #: The part of the held arc (a fraction of the half-angle each side of the axis) that must stay in view.

@@ -73,7 +73,10 @@ def test_what_the_environment_changed_is_recorded_with_old_and_new(tmp_path: Pat
     monkeypatch.setenv("P3DX_RT_ROBOT_ID", "p3dx")  # the default again: set, but changes nothing
     c = load_config(f)
     got = {ch.variable: (ch.setting, ch.old, ch.new) for ch in c.env_changes()}
-    assert got == {GUARD: ("safety.collision.enabled", True, False), "P3DX_RT_LOOP__PERIOD_S": ("loop.period_s", 0.2, 0.1)}
+    assert got == {
+        GUARD: ("safety.collision.enabled", True, False),
+        "P3DX_RT_LOOP__PERIOD_S": ("loop.period_s", 0.2, 0.1),
+    }
     o = c.origins()
     assert o["loop.period_s"] == "environment" and o["safety.collision.clearance_m"] == "file"
     assert o["limits.max_speed_m_s"] == "default" and o["robot_id"] == "environment"
