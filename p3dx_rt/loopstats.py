@@ -104,6 +104,8 @@ class LoopStats:
         self.consecutive_misses = 0
         self.max_consecutive_misses = 0
         self.escalations = 0
+        self.late_starts = 0  # steps skipped: their tick began with the budget already spent
+        self.stale_deferred = 0  # stale-state verdicts that waited for queued input to be read
         self.last: TickStats | None = None
         self._escalated_this_streak = False
 
@@ -163,6 +165,8 @@ class LoopStats:
             "consecutive_misses": self.consecutive_misses,
             "max_consecutive_misses": self.max_consecutive_misses,
             "escalations": self.escalations,
+            "late_starts": self.late_starts,
+            "stale_deferred": self.stale_deferred,
             "budget": {"warn_s": self.warn_s, "error_s": self.error_s, "escalate_after": self.escalate_after},
             **{f: self.series[f].summary() for f in self.FIELDS},
         }

@@ -1,6 +1,11 @@
 """The tick: phase-locked to SIPs, run inside the SIP callback on the normal path; the safety timer.
 
-See docs/service.md (hot path) for the path of one SIP and what each step costs.
+See docs/service.md (hot path) for the path of one SIP and what each step costs. Two rules keep a
+stall of the loop (a blocking call on it, a paused process) shorter than the missed-deadline rule
+from faulting the service: the stale-state verdict waits one turn of the loop's I/O, so SIPs that
+queued during the stall are read before anyone calls them missing; and a step that would start with
+less than `STEP_FLOOR_S` of its budget left is skipped as a deadline miss, not run and aborted (an
+abort counts the controller as hung and quarantines it).
 """
 
 from __future__ import annotations
@@ -24,8 +29,17 @@ log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
 
 
+#: A step with less of its budget left than this is not started: it could only be aborted.
+STEP_FLOOR_S = 0.001
+#: A stale-state verdict waits this long for the loop to read what is queued in its transports.
+IO_TURN_S = 0.002
+
+
 class TickLoop(ServiceCore):
     """Mixin of `RobotService`: the tick task, one tick, the controller step (inline or worker)."""
+
+    # (last SIP time, instant) of a stale verdict waiting for one I/O turn
+    _stale_wait: tuple[float, float] | None = None
 
     # ================================================================= safety timer
     def _next_check(self) -> float:
@@ -51,8 +65,42 @@ class TickLoop(ServiceCore):
     def _run_check(self) -> None:
         self._check_timer = None
         self._check_at = math.inf
-        self.safety.check(self.clock())
+        self._check(self.clock())
         self._schedule_check()
+
+    def _check(self, now: float) -> bool:
+        """`safety.check(now)`, with the stale-state verdict held for one I/O turn; False while held."""
+        sup = self.safety
+        if not self._stale_waiting(now):
+            sup.check(now)
+            return True
+        last = sup.last_sip_t
+        assert last is not None
+        # every other timeout as of the last instant the state was not yet stale
+        sup.check(min(now, last + sup.timeouts.stale_state_s))
+        return False
+
+    def _stale_waiting(self, now: float) -> bool:
+        """Whether the stale rule would fire at `now` but the transports have not been read since.
+
+        A timer or a window's end can run before the reader callbacks of the same wake-up (uvloop
+        runs timers first; a SIGCONT or a long callback lets both fall due together). The verdict
+        waits `IO_TURN_S`, in which the loop reads what is queued; a link that is really silent
+        faults that much later. Its own timer is the check timer: the stale deadline has passed,
+        so `_schedule_check` arms it at once.
+        """
+        sup = self.safety
+        last = sup.last_sip_t
+        if not sup.linked or last is None or now - last <= sup.timeouts.stale_state_s:
+            return False
+        if sup.state in (S.FAULT, S.ESTOP):
+            return False
+        wait = self._stale_wait
+        if wait is not None and wait[0] == last:
+            return now < wait[1]
+        self._stale_wait = (last, now + IO_TURN_S)
+        self.stats.stale_deferred += 1
+        return True
 
     # ================================================================= the tick
     async def _tick_task(self) -> None:
@@ -201,7 +249,11 @@ class TickLoop(ServiceCore):
     def _tick_prepare(self, timing: TickTiming, ref_t: float) -> _TickCtx:
         sup = self.safety
         now = timing.started
-        sup.check(now)
+        if not self._check(now):
+            # the state looks stale but the transports were not read yet: this tick is a miss, its
+            # command zero; the check timer gives the verdict after the I/O turn
+            self._force_miss()
+            return _TickCtx(timing, ref_t, None)
         st = self.latest if sup.linked else None
         if st is not None:
             self._last_used_seq = st.seq
@@ -308,12 +360,15 @@ class TickLoop(ServiceCore):
         job = ctx.job
         assert job is not None
         guard = self._guard
+        budget = self.stats.error_s - (self.clock() - ctx.ref_t)
+        if budget < STEP_FLOOR_S:
+            self._late_start(budget)
+            return None
         try:
             self.inline_steps += 1
             if guard is None or not self.config.loop.controller_thread:
                 return job()
-            budget = self.stats.error_s - (self.clock() - ctx.ref_t)
-            return guard.run(job, max(0.001, budget))
+            return guard.run(job, budget)
         except StepAborted as exc:
             if exc.why == "estop":
                 ctx.estop_abort = True  # the e-stop callback is queued right behind us
@@ -348,6 +403,9 @@ class TickLoop(ServiceCore):
             self._force_miss()
             return None
         budget = self.stats.error_s - (self.clock() - ctx.ref_t)
+        if budget < STEP_FLOOR_S:
+            self._late_start(budget)
+            return None
         try:
             self.worker_steps += 1
             fut = worker.submit(job)
@@ -367,6 +425,16 @@ class TickLoop(ServiceCore):
         except Exception as exc:  # noqa: BLE001 - a controller error stops motion, not the service
             self._controller_error(exc)
             return None
+
+    def _late_start(self, budget: float) -> None:
+        """A step whose budget is already spent (the loop was held up before it): a deadline miss,
+        not a hung controller. The tick writes zero; the controller keeps its state for the next."""
+        self.stats.late_starts += 1
+        self._force_miss()
+        log.warning(
+            "tick started %.3f s past its error budget (the loop was held up): step skipped, counted as a deadline miss",
+            -budget,
+        )
 
     def _controller_error(self, exc: BaseException) -> None:
         self.compute_errors += 1
