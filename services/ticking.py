@@ -1,11 +1,7 @@
 """The tick: phase-locked to SIPs, run inside the SIP callback on the normal path; the safety timer.
 
-See docs/service.md (hot path) for the path of one SIP and what each step costs. Two rules keep a
-stall of the loop (a blocking call on it, a paused process) shorter than the missed-deadline rule
-from faulting the service: the stale-state verdict waits one turn of the loop's I/O, so SIPs that
-queued during the stall are read before anyone calls them missing; and a step that would start with
-less than `STEP_FLOOR_S` of its budget left is skipped as a deadline miss, not run and aborted (an
-abort counts the controller as hung and quarantines it).
+See docs/service.md (hot path; loop stalls): a stall shorter than the missed-deadline rule never
+FAULTs, because the stale verdict waits one I/O turn and a step started too late is skipped as a miss.
 """
 
 from __future__ import annotations
@@ -38,8 +34,7 @@ IO_TURN_S = 0.002
 class TickLoop(ServiceCore):
     """Mixin of `RobotService`: the tick task, one tick, the controller step (inline or worker)."""
 
-    # (last SIP time, instant) of a stale verdict waiting for one I/O turn
-    _stale_wait: tuple[float, float] | None = None
+    _stale_wait: tuple[float, float] | None = None  # (last SIP time, until) of a held stale verdict
 
     # ================================================================= safety timer
     def _next_check(self) -> float:
@@ -74,21 +69,14 @@ class TickLoop(ServiceCore):
         if not self._stale_waiting(now):
             sup.check(now)
             return True
-        last = sup.last_sip_t
-        assert last is not None
-        # every other timeout as of the last instant the state was not yet stale
-        sup.check(min(now, last + sup.timeouts.stale_state_s))
+        # every other timeout, as of the last instant the state was not yet stale
+        sup.check(min(now, (sup.last_sip_t or now) + sup.timeouts.stale_state_s))
         return False
 
     def _stale_waiting(self, now: float) -> bool:
-        """Whether the stale rule would fire at `now` but the transports have not been read since.
-
-        A timer or a window's end can run before the reader callbacks of the same wake-up (uvloop
-        runs timers first; a SIGCONT or a long callback lets both fall due together). The verdict
-        waits `IO_TURN_S`, in which the loop reads what is queued; a link that is really silent
-        faults that much later. Its own timer is the check timer: the stale deadline has passed,
-        so `_schedule_check` arms it at once.
-        """
+        """Whether the stale rule would fire at `now` but the transports may not have been read since
+        (a timer can run before the reader callbacks of the same wake-up): the verdict waits
+        `IO_TURN_S`; the check timer, armed at once for a passed deadline, gives it."""
         sup = self.safety
         last = sup.last_sip_t
         if not sup.linked or last is None or now - last <= sup.timeouts.stale_state_s:
@@ -249,9 +237,7 @@ class TickLoop(ServiceCore):
     def _tick_prepare(self, timing: TickTiming, ref_t: float) -> _TickCtx:
         sup = self.safety
         now = timing.started
-        if not self._check(now):
-            # the state looks stale but the transports were not read yet: this tick is a miss, its
-            # command zero; the check timer gives the verdict after the I/O turn
+        if not self._check(now):  # stale unless the queued SIPs say otherwise: a miss, zero
             self._force_miss()
             return _TickCtx(timing, ref_t, None)
         st = self.latest if sup.linked else None
@@ -427,14 +413,11 @@ class TickLoop(ServiceCore):
             return None
 
     def _late_start(self, budget: float) -> None:
-        """A step whose budget is already spent (the loop was held up before it): a deadline miss,
-        not a hung controller. The tick writes zero; the controller keeps its state for the next."""
+        """A step whose budget is spent before it starts (the loop was held up): a miss, not a hung
+        controller. The tick writes zero; the controller keeps its state."""
         self.stats.late_starts += 1
         self._force_miss()
-        log.warning(
-            "tick started %.3f s past its error budget (the loop was held up): step skipped, counted as a deadline miss",
-            -budget,
-        )
+        log.warning("tick started %.3f s past its error budget (loop held up): step skipped as a miss", -budget)
 
     def _controller_error(self, exc: BaseException) -> None:
         self.compute_errors += 1
