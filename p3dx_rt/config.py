@@ -6,18 +6,19 @@ typo in the file is caught at start instead of silently using a default. A boole
 environment is `true` or `false` (any case) and nothing else: `0`, `yes` or `off` would let a typo
 switch a safety rule. Every loaded config knows where each value came from (`origins()`) and what
 the environment changed (`env_changes()`), so `config check` and `status` can show it.
+
+Size: the sections, the loader and the commented example file (about 110 lines of TOML that a test
+round-trips against the models) are one piece; the origin helpers live in `config_sources`.
 """
 
 from __future__ import annotations
 
 import contextvars
-import json
 import math
 import os
 import tomllib
 import typing
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,6 +26,19 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from p3dx_rt.collision import CollisionConfig
+from p3dx_rt.config_sources import (
+    ENV_PREFIX,
+    EnvChange,
+    env_bool_problems,
+    env_name,
+    env_settings,
+    flatten,
+    get,
+    jsonable,
+    leaves,
+    our_env,
+)
+from p3dx_rt.config_sources import effective_toml as _effective_toml
 from p3dx_rt.ports import parse_port_url
 from p3dx_rt.recording import BlackboxConfig
 from p3dx_rt.ros2_config import Ros2Config
@@ -46,7 +60,6 @@ __all__ = [
 ]
 
 DEFAULT_CONFIG_PATH = Path("/etc/p3dx-rt/config.toml")
-ENV_PREFIX = "P3DX_RT_"
 
 
 class ConfigError(ValueError):
@@ -161,19 +174,6 @@ _toml_data: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("p3d
 _read_env: contextvars.ContextVar[bool] = contextvars.ContextVar("p3dx_rt_read_env", default=True)
 
 
-@dataclass(frozen=True, slots=True)
-class EnvChange:
-    """One value a `P3DX_RT_*` variable changed: what file + defaults gave, and what it is now."""
-
-    variable: str
-    setting: str  # dotted, e.g. safety.collision.enabled
-    old: Any
-    new: Any
-
-    def describe(self) -> str:
-        return f"{self.variable}: {self.setting} {_toml_value(self.old)} -> {_toml_value(self.new)}"
-
-
 class _TomlDictSource(PydanticBaseSettingsSource):
     """Feeds the already-parsed TOML (set by `load_config`) into pydantic-settings."""
 
@@ -244,7 +244,7 @@ class ServiceConfig(BaseSettings):
     # -------------------------------------------------------------- provenance
     def origins(self) -> dict[str, str]:
         """Every setting (dotted) -> "default", "file", "environment" or "override" (a CLI flag)."""
-        return {k: self._origins.get(k, "default") for k in _leaves(type(self))}
+        return {k: self._origins.get(k, "default") for k in leaves(type(self))}
 
     def env_changes(self) -> tuple[EnvChange, ...]:
         """The values the environment changed, with what they would be without it."""
@@ -269,7 +269,7 @@ class ServiceConfig(BaseSettings):
     def _describe_origin(self, setting: str) -> str:
         origin = self._origins.get(setting, "default")
         if origin == "environment":
-            return _env_name(setting)
+            return env_name(setting)
         if origin == "file":
             return f"the config file ({setting})"
         return f"{origin} ({setting})"
@@ -319,7 +319,7 @@ class ServiceConfig(BaseSettings):
         d = self.model_dump(mode="json")
         d["origins"] = {k: v for k, v in self.origins().items() if v != "default"}
         d["environment"] = [
-            {"variable": c.variable, "setting": c.setting, "old": _jsonable(c.old), "new": _jsonable(c.new)}
+            {"variable": c.variable, "setting": c.setting, "old": jsonable(c.old), "new": jsonable(c.new)}
             for c in self._env_changes
         ]
         d["warnings"] = self.warnings()
@@ -363,8 +363,8 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
         except OSError as e:
             raise ConfigError(f"{p}: cannot read: {e}") from None
     problems = _strict_types(ServiceConfig, data, "")
-    env = _our_env(os.environ)
-    env_problems = _env_bool_problems(env)
+    env = our_env(ServiceConfig, os.environ)
+    env_problems = env_bool_problems(ServiceConfig, env)
     if problems or env_problems:
         lines = [f"invalid configuration ({source}):", *problems]
         if env_problems:
@@ -378,10 +378,10 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
         raise ConfigError(_format_validation(e, source)) from None
     finally:
         _toml_data.reset(token)
-    from_env = _env_settings(env)
-    origins = {k: "file" for k in _flatten(data)}
+    from_env = env_settings(ServiceConfig, env)
+    origins = {k: "file" for k in flatten(data)}
     origins.update({k: "environment" for k in from_env})
-    origins.update({k: "override" for k in _flatten(clean)})
+    origins.update({k: "override" for k in flatten(clean)})
     cfg._origins = origins
     changed = [k for k in from_env if origins.get(k) == "environment"]
     if changed:
@@ -403,175 +403,16 @@ def _env_changes(
         _read_env.reset(no_env)
     out = []
     for k in changed:
-        new = _get(cfg, k)
-        old = _get(base, k) if base is not None else "(invalid without the environment)"
+        new = get(cfg, k)
+        old = get(base, k) if base is not None else "(invalid without the environment)"
         if old != new:
             out.append(EnvChange(from_env[k], k, old, new))
     return tuple(out)
 
 
-def _get(cfg: BaseModel, dotted: str) -> Any:
-    obj: Any = cfg
-    for part in dotted.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[str]:
-    out: list[str] = []
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out += _flatten(v, f"{prefix}{k}.")
-        else:
-            out.append(f"{prefix}{k}")
-    return out
-
-
-def _section(ann: Any) -> type[BaseModel] | None:
-    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
-
-
-def _leaves(model: type[BaseModel], prefix: str = "") -> dict[str, Any]:
-    """Every setting (dotted path) of `model` -> its annotation."""
-    out: dict[str, Any] = {}
-    for name, field in model.model_fields.items():
-        sub = _section(field.annotation)
-        if sub is not None:
-            out.update(_leaves(sub, f"{prefix}{name}."))
-        else:
-            out[f"{prefix}{name}"] = field.annotation
-    return out
-
-
-def _sections(model: type[BaseModel], prefix: str = "") -> dict[str, type[BaseModel]]:
-    out: dict[str, type[BaseModel]] = {}
-    for name, field in model.model_fields.items():
-        sub = _section(field.annotation)
-        if sub is not None:
-            out[f"{prefix}{name}"] = sub
-            out.update(_sections(sub, f"{prefix}{name}."))
-    return out
-
-
-def _env_name(setting: str) -> str:
-    return ENV_PREFIX + setting.upper().replace(".", "__")
-
-
-def _our_env(environ: Mapping[str, str]) -> dict[str, str]:
-    """The P3DX_RT_* variables (upper-cased names) that name a setting or a section."""
-    known = {_env_name(k) for k in _leaves(ServiceConfig)} | {_env_name(k) for k in _sections(ServiceConfig)}
-    return {k.upper(): v for k, v in environ.items() if k.upper() in known}
-
-
-def _setting_of(variable: str) -> str:
-    return variable[len(ENV_PREFIX) :].lower().replace("__", ".")
-
-
-def _env_settings(env: Mapping[str, str]) -> dict[str, str]:
-    """Settings (dotted) the environment sets -> the variable that sets them (a section's JSON counts)."""
-    out: dict[str, str] = {}
-    sections = _sections(ServiceConfig)
-    for var, value in sorted(env.items(), key=lambda kv: -kv[0].count("__")):
-        setting = _setting_of(var)
-        if setting in sections:
-            try:
-                parsed = json.loads(value)
-            except ValueError:
-                continue
-            if isinstance(parsed, dict):
-                for k in _flatten(parsed, setting + "."):
-                    out.setdefault(k, var)
-        else:
-            out[setting] = var
-    return out
-
-
-def _is_bool(ann: Any) -> bool:
-    args = set(typing.get_args(ann)) or {ann}
-    args.discard(type(None))
-    return args == {bool}
-
-
-def _env_bool_problems(env: Mapping[str, str]) -> list[str]:
-    """Booleans from the environment: only true / false, so that `0`, `yes` or `off` never guess."""
-    leaves = _leaves(ServiceConfig)
-    sections = _sections(ServiceConfig)
-    out = []
-
-    def refuse(var: str, setting: str, got: Any) -> None:
-        out.append(
-            f"  {var}: {setting} takes true or false (any case), got {got!r}; "
-            "0/1, yes/no and on/off are refused so that a typo cannot switch a rule: write true or false"
-        )
-
-    for var, value in sorted(env.items()):
-        setting = _setting_of(var)
-        if setting in sections:
-            try:
-                parsed = json.loads(value)
-            except ValueError:
-                continue  # pydantic names the bad JSON
-            stack: list[tuple[str, Any]] = [(setting, parsed)]
-            while stack:
-                where, node = stack.pop()
-                if isinstance(node, dict):
-                    stack += [(f"{where}.{k}", v) for k, v in node.items()]
-                elif _is_bool(leaves.get(where)) and not (
-                    isinstance(node, bool) or (isinstance(node, str) and node.strip().lower() in ("true", "false"))
-                ):
-                    refuse(var, where, node)
-        elif _is_bool(leaves.get(setting)) and value.strip().lower() not in ("true", "false"):
-            refuse(var, setting, value)
-    return out
-
-
-def _jsonable(v: Any) -> Any:
-    return str(v) if isinstance(v, Path) else v
-
-
-def _toml_value(v: Any) -> str:
-    """A value as it would be written in the TOML file."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if v is None:
-        return "(unset)"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    return json.dumps(str(v))
-
-
 def effective_toml(cfg: ServiceConfig) -> str:
-    """The effective configuration as TOML, each line marked with where its value came from
-    unless it is the default; environment changes name the variable and the value it replaced."""
-    origins = cfg.origins()
-    changes = {c.setting: c for c in cfg.env_changes()}
-    lines: list[str] = []
-
-    def emit(model: BaseModel, prefix: str) -> None:
-        subs = []
-        for name in type(model).model_fields:
-            value = getattr(model, name)
-            if isinstance(value, BaseModel):
-                subs.append((name, value))
-                continue
-            setting = prefix + name
-            origin = origins.get(setting, "default")
-            text = f"{name} = {_toml_value(value)}" if value is not None else f"# {name} = (unset)"
-            note = ""
-            if origin == "environment":
-                c = changes.get(setting)
-                var = _env_name(setting)
-                note = f"  # environment: {var}" + (f" (was {_toml_value(c.old)})" if c is not None else "")
-            elif origin != "default":
-                note = f"  # {origin}"
-            lines.append(text + note)
-        for name, sub in subs:
-            lines.append("")
-            lines.append(f"[{prefix}{name}]")
-            emit(sub, f"{prefix}{name}.")
-
-    emit(cfg, "")
-    return "\n".join(lines) + "\n"
+    """`p3dx-rt config check`'s view: the effective config as TOML with each value's origin."""
+    return _effective_toml(cfg, cfg.origins(), cfg.env_changes())
 
 
 def env_names(model: type[BaseModel] = None, prefix: str = ENV_PREFIX) -> list[str]:  # type: ignore[assignment]
@@ -613,7 +454,6 @@ def _strict_types(model: type[BaseModel], data: dict[str, Any], prefix: str) -> 
 
     (pydantic's lax mode would coerce them; environment overrides are text and stay lax.)
     """
-    import typing
 
     out: list[str] = []
     for name, value in data.items():
