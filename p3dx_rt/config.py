@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from p3dx_rt.collision import CollisionConfig
+from p3dx_rt.config_params import OdometrySection, RobotSection, ServoSection, model_params, with_fake_servo
 from p3dx_rt.config_sources import (
     ENV_PREFIX,
     EnvChange,
@@ -39,6 +40,7 @@ from p3dx_rt.config_sources import (
     our_env,
 )
 from p3dx_rt.config_sources import effective_toml as _effective_toml
+from p3dx_rt.params import RobotParams
 from p3dx_rt.ports import parse_port_url
 from p3dx_rt.recording import BlackboxConfig
 from p3dx_rt.ros2_config import Ros2Config
@@ -212,6 +214,9 @@ class ServiceConfig(BaseSettings):
     safety: SafetyConfig = SafetyConfig()
     blackbox: BlackboxConfig = BlackboxConfig()
     ros2: Ros2Config = Ros2Config()
+    robot: RobotSection = RobotSection()
+    servo: ServoSection = ServoSection()
+    odometry: OdometrySection = OdometrySection()
 
     @field_validator("port")
     @classmethod
@@ -287,6 +292,33 @@ class ServiceConfig(BaseSettings):
     def error_s(self) -> float:
         return self.loop.budget_error_fraction * self.loop.period_s
 
+    def robot_params(self) -> RobotParams:
+        """The controller's model: nominal P3-DX with `[robot]` and the `[servo]` ramps."""
+        return model_params(self.robot, self.servo)
+
+    def parameters(self) -> dict[str, Any]:
+        """The identified / calibrated parameters in effect, each with where it came from."""
+        origins = self.origins()
+        params = self.robot_params()
+        model: dict[str, Any] = {}
+        for name in type(params).model_fields:
+            section = next((sec for sec, m in _PARAM_SECTIONS if name in m.model_fields), None)
+            setting = f"{section}.{name}" if section else None
+            origin = origins.get(setting, "default") if setting else "default"
+            model[name] = {"value": getattr(params, name), "from": origin, "setting": setting}
+
+        def listed(section: str, obj: BaseModel) -> dict[str, Any]:
+            return {k: {"value": getattr(obj, k), "from": origins[f"{section}.{k}"]} for k in type(obj).model_fields}
+
+        servo, odo = listed("servo", self.servo), listed("odometry", self.odometry)
+        return {
+            "model": model,
+            "servo": servo,
+            "fake_servo": self.port if self.servo.apply_to_fake and self.port.startswith("fake://") else None,
+            "odometry": odo,
+            "odometry_sent_on_connect": [name for name, _ in self.odometry.constants()],
+        }
+
     def safety_limits(self) -> SafetyLimits:
         """The limiter envelope plus the rules to move at all (preconditions, feasibility, tracking)."""
         import dataclasses
@@ -323,6 +355,7 @@ class ServiceConfig(BaseSettings):
             for c in self._env_changes
         ]
         d["warnings"] = self.warnings()
+        d["parameters"] = self.parameters()
         return d
 
 
@@ -382,6 +415,9 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
     origins = {k: "file" for k in flatten(data)}
     origins.update({k: "environment" for k in from_env})
     origins.update({k: "override" for k in flatten(clean)})
+    port = with_fake_servo(cfg.port, cfg.servo)
+    if port != cfg.port:
+        cfg = cfg.model_copy(update={"port": port})
     cfg._origins = origins
     changed = [k for k in from_env if origins.get(k) == "environment"]
     if changed:
@@ -408,6 +444,9 @@ def _env_changes(
         if old != new:
             out.append(EnvChange(from_env[k], k, old, new))
     return tuple(out)
+
+
+_PARAM_SECTIONS: tuple[tuple[str, type[BaseModel]], ...] = (("robot", RobotSection), ("servo", ServoSection))
 
 
 def effective_toml(cfg: ServiceConfig) -> str:

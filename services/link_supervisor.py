@@ -84,6 +84,7 @@ class LinkSupervisor(ServiceCore):
             self.safety.on_connected()
             self._write_zero()
             self._send_enable(False)
+            self._send_odometry(client)
             if self.safety.estop_latched:
                 self._write_estop()
             if not self._ready_notified:
@@ -105,6 +106,16 @@ class LinkSupervisor(ServiceCore):
                 await asyncio.wait_for(client.disconnect(), timeout=0.2)
             await self._sleep_or_shutdown(backoff)
             backoff = min(rc.max_s, backoff * rc.factor)
+
+    def _send_odometry(self, client: RobotLink) -> None:
+        """The config's [odometry] constants as the robot's working values (lost at its power-off)."""
+        packets = self.config.odometry.packets()
+        send = getattr(client, "send", None)
+        if not packets or send is None:
+            return
+        for packet in packets:
+            send(packet)
+        log.info("odometry constants sent: %s", ", ".join(f"{n} {v}" for n, v in self.config.odometry.constants()))
 
     async def _sleep_or_shutdown(self, delay: float) -> None:
         with contextlib.suppress(TimeoutError):

@@ -76,8 +76,6 @@ def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
     """The configured controller preset at the loop's period, plus its velocity mapper."""
     from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
     from p3dx_rt.mapping import MappingConfig, VelocityMapper
-    from p3dx_rt.params import RobotParams
-
     T = config.loop.period_s
     base = PRESETS[config.controller_preset]
     # keep the preset's dimensionless error-dynamics gains delta*T when T changes
@@ -85,7 +83,7 @@ def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
     for key in ("delta1", "delta2"):
         overrides[key] = base[key] * base["T"] / T
     ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
-    params = RobotParams()
+    params = config.robot_params()  # nominal P3-DX with the config's [robot] / [servo]
     ctl = SlidingModeController(ccfg, params)
     lim = config.limits
     mcfg = MappingConfig(mode=ccfg.mapping, v_max_m_s=lim.max_speed_m_s, omega_max_deg_s=lim.max_turn_rate_deg_s)
