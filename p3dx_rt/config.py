@@ -626,6 +626,7 @@ slow_speed_m_s = 0.25
 unknown_speed_m_s = 0.08          # crawl while the sonar of the direction of travel is off or stale
 max_age_s = 0.6                   # older readings are unknown
 max_turn_deg = 15.0               # readings taken before turning more than this are unknown
+hold_s = 2.0                      # a near echo is not erased by a lost (max-range) reading for this long
 beam_half_angle_deg = 15.0
 max_range_m = 5.0
 side_clearance_m = 0.1            # obstacles ahead and this close beside the path count as in the path
@@ -633,4 +634,28 @@ rotate_clearance_m = 0.08         # rotation in place refused if an obstacle is 
 front_extent_m = 0.177            # body (445 x 393 mm): rotation centre to front / rear, half width
 rear_extent_m = 0.268
 half_width_m = 0.1965
+
+# Identified and calibrated parameters (docs/identify.md). Paste the snippets that
+# `p3dx-rt identify` and `p3dx-rt calibrate umbmark` print; an unset key keeps the nominal value.
+[robot]                           # the controller's model (identify, torque model)
+# mass_kg = 10.0                  # with the payload
+# inertia_kgm2 = 0.0624
+# wheel_radius_m = 0.0825
+# axle_distance_m = 0.5
+# max_wheel_torque_nm = 2.5
+
+[servo]                           # the ARCOS velocity servo (identify, servo model)
+# v_gain = 1.0
+# v_tau_s = 0.05
+# w_gain = 1.0
+# w_tau_s = 0.05
+# dead_time_s = 0.02
+# trans_accel_m_s2 = 0.3          # also the model's ramp
+# rot_accel_deg_s2 = 100.0
+apply_to_fake = false             # true: a fake:// robot runs with these ramps
+
+[odometry]                        # UMBmark: sent to the robot as working values on every connect
+# ticks_mm = 128                  # (lost at the robot's power-off unless stored in its FLASH)
+# drift_factor = 0
+# rev_count = 16570
 """
