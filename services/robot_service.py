@@ -76,6 +76,7 @@ def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
     """The configured controller preset at the loop's period, plus its velocity mapper."""
     from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
     from p3dx_rt.mapping import MappingConfig, VelocityMapper
+
     T = config.loop.period_s
     base = PRESETS[config.controller_preset]
     # keep the preset's dimensionless error-dynamics gains delta*T when T changes
