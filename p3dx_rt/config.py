@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from p3dx_rt.collision import CollisionConfig
-from p3dx_rt.config_params import OdometrySection, RobotSection, ServoSection, model_params, with_fake_servo
+from p3dx_rt.config_params import OdometrySection, RobotSection, ServoSection, fake_servo_options, model_params
 from p3dx_rt.config_sources import (
     ENV_PREFIX,
     EnvChange,
@@ -357,6 +357,19 @@ class ServiceConfig(BaseSettings):
         d["warnings"] = self.warnings()
         d["parameters"] = self.parameters()
         return d
+
+
+def with_fake_servo(port: str, servo: ServoSection) -> str:
+    """`port` with the servo's ramps as fake robot options, when asked and the port is `fake://`
+    (options the URL sets itself win: the URL is the more specific statement)."""
+    from urllib.parse import urlencode
+
+    spec = parse_port_url(port)
+    extra = fake_servo_options(servo) if servo.apply_to_fake else {}
+    add = {k: v for k, v in extra.items() if k not in spec.options}
+    if spec.kind != "fake" or spec.path or not add:  # a registered fake takes no options
+        return port
+    return parse_port_url(f"fake://{spec.path}?{urlencode({**spec.options, **add})}").url
 
 
 def _format_validation(err: ValidationError, source: str) -> str:

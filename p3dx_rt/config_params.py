@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from p3dx_rt.params import RobotParams
 
-__all__ = ["RobotSection", "ServoSection", "OdometrySection", "model_params", "fake_servo_options", "with_fake_servo"]
+__all__ = ["RobotSection", "ServoSection", "OdometrySection", "model_params", "fake_servo_options"]
 
 
 class _Params(BaseModel):
@@ -95,21 +95,6 @@ def model_params(robot: RobotSection, servo: ServoSection) -> RobotParams:
     if servo.rot_accel_deg_s2 is not None:
         kw["rot_accel_deg_s2"] = servo.rot_accel_deg_s2
     return RobotParams(**kw)
-
-
-def with_fake_servo(port: str, servo: ServoSection) -> str:
-    """`port` with the servo's ramps as fake robot options, when asked and the port is `fake://`
-    (options the URL sets itself win: the URL is the more specific statement)."""
-    from urllib.parse import urlencode
-
-    from p3dx_rt.ports import parse_port_url
-
-    spec = parse_port_url(port)
-    extra = fake_servo_options(servo) if servo.apply_to_fake else {}
-    add = {k: v for k, v in extra.items() if k not in spec.options}
-    if spec.kind != "fake" or spec.path or not add:  # a registered fake takes no options
-        return port
-    return parse_port_url(f"fake://{spec.path}?{urlencode({**spec.options, **add})}").url
 
 
 def fake_servo_options(servo: ServoSection) -> dict[str, str]:
