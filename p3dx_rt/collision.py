@@ -24,6 +24,12 @@ The rule, per direction of travel (forward uses the front of the body, backward 
   at most `unknown_speed_m_s` (a crawl).
 - Rotation in place (|v| tiny) is allowed unless a reading puts an obstacle within
   `rotate_clearance_m` of the circle the body's corners sweep.
+- A lost echo is not free space: a reading farther than a sonar's near echo seen within `hold_s`
+  does not replace it unless the robot's motion took that echo's arc out of the sonar's cone
+  (`_holds`); a kept echo still counts, aged by odometry, until its hold ends.
+
+Size: the per-sonar reading store, the hold, the carving by neighbours and the rule that reads them
+are one piece over the same arrays; the body and ring geometry is in `collision_geometry`.
 """
 
 from __future__ import annotations
