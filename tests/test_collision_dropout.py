@@ -16,6 +16,7 @@ from bench.bench_collision import ClosedLoop, true_clearance
 from p3dx_rt.collision import CollisionConfig, CollisionGuard, Reason
 from p3dx_rt.drivers.fake_robot import FakeRobotConfig
 
+HOLD = 2.0  # the default; with 0 (a lost echo is free space) the service case hits the box
 LOST = 5.0  # what a sonar reports for a lost echo: its maximum range
 
 
@@ -109,3 +110,34 @@ def test_without_the_hold_the_same_approach_hits_the_box() -> None:
     """The rule is what stops it: with hold_s = 0 (a lost echo counts as free space) it hits."""
     hits = sum(_approach(0.7, seed, hold_s=0.0)[0] for seed in range(6))
     assert hits >= 4
+
+
+async def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> None:
+    """The same approach with the service in the loop: fake robot over TCP, teleop at 0.75 m/s."""
+    import asyncio
+
+    from support import wait_for
+    from test_collision_service import Rig, cfg
+
+    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotServer
+    from p3dx_rt.safety import ServiceState
+    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.sdnotify import SdNotifier
+
+    robot = FakeRobot(FakeRobotConfig(seed=5, map_path="room_box", sonar_model="p3dx", sonar_dropout=0.7))
+    segs = [(x1 / 1000, y1 / 1000, x2 / 1000, y2 / 1000) for x1, y1, x2, y2 in robot.world.segments]
+    server = FakeRobotServer(robot)
+    host, port = await server.serve_tcp("127.0.0.1", 0)
+    svc = RobotService(cfg(f"tcp://{host}:{port}", hold_s=HOLD), notifier=SdNotifier({}))
+    task = asyncio.create_task(svc.run())
+    await wait_for(lambda: svc.state is ServiceState.IDLE or task.done(), timeout=8)
+    svc.arm()
+    await asyncio.sleep(0.5)
+    r = Rig(robot, server, svc, task, segs)
+    try:
+        await r.drive(0.75, until_s=12)
+        assert not r.bumped and r.min_clearance > 0.15, r.min_clearance
+        assert r.max_speed > 0.3  # it did drive at the box
+        assert svc.collision.held_readings > 0
+    finally:
+        await r.close()
