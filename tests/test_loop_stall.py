@@ -127,11 +127,16 @@ async def _stalled_run(
 
 
 # ------------------------------------------------------------------ real stalls on the fake robot
-def test_a_0_3_s_stall_right_after_start_with_a_slow_first_step_never_faults() -> None:
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+def test_a_0_3_s_stall_right_after_start_with_a_slow_first_step_never_faults(loop: str) -> None:
     """The stall ends past the tick's whole budget and the first step is slow (5 ms, cold): the
     step is skipped as a miss instead of aborted as a hung controller (which FAULTed 4 of 4)."""
+    run: Any = asyncio.run
+    if loop == "uvloop":
+        uvloop = pytest.importorskip("uvloop")
+        run = uvloop.run
     for _ in range(3):
-        r = asyncio.run(_stalled_start(0.3, 0.3, slow_s=0.005, before_deadline_s=0.08))
+        r = run(_stalled_start(0.3, 0.3, slow_s=0.005, before_deadline_s=0.08))
         assert r["faults"] == [] and r["state"] is S.RUNNING, r
         assert r["timeouts"] == 0 and r["loop"]["late_starts"] >= 1 and 1 <= r["loop"]["misses"] < 3
 
