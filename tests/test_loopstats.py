@@ -96,3 +96,11 @@ def test_failed_tick_is_a_miss_even_when_short() -> None:
     assert ls.record(tick(0, 0.001), failed=True).miss
     v = ls.record(tick(1, 0.001), failed=True)
     assert v.escalate and ls.failed == 2 and ls.summary()["failed"] == 2
+
+
+def test_late_starts_and_deferred_stale_verdicts_are_in_the_summary() -> None:
+    s = LoopStats(warn_s=0.01, error_s=0.05)
+    assert s.summary()["late_starts"] == 0 and s.summary()["stale_deferred"] == 0
+    s.late_starts += 2
+    s.stale_deferred += 1
+    assert s.summary()["late_starts"] == 2 and s.summary()["stale_deferred"] == 1
