@@ -412,9 +412,9 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
     env = our_env(ServiceConfig, os.environ)
     env_problems = env_bool_problems(ServiceConfig, env)
     if problems or env_problems:
-        lines = [f"invalid configuration ({source}):", *problems]
+        lines = [f"invalid configuration ({source}):", *problems] if problems else []
         if env_problems:
-            lines += ["invalid environment override:", *env_problems]
+            lines += ["invalid environment override (P3DX_RT_*):", *env_problems]
         raise ConfigError("\n".join(lines))
     clean = {k: v for k, v in overrides.items() if v is not None}
     token = _toml_data.set(data)
