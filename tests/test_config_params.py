@@ -120,7 +120,7 @@ def test_the_fake_runs_with_the_servo_ramps_only_when_asked(tmp_path: Path) -> N
     assert load_config(f, port="tcp://127.0.0.1:8101").port == "tcp://127.0.0.1:8101"
 
 
-async def test_the_in_process_fake_accelerates_at_the_configured_ramp(tmp_path: Path) -> None:
+async def test_the_in_process_fake_robot_is_built_with_the_configured_ramp(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     f.write_text("[loop]\nperiod_s = 0.1\n[servo]\ntrans_accel_m_s2 = 0.6\napply_to_fake = true\n")
     r = await start_service(load_config(f))
