@@ -2,22 +2,45 @@
 
 Precedence (highest first): explicit overrides (CLI flags) > environment `P3DX_RT_*` (nested with
 `__`, e.g. `P3DX_RT_LOOP__PERIOD_S=0.1`) > the TOML file > defaults. Unknown keys are errors, so a
-typo in the file is caught at start instead of silently using a default.
+typo in the file is caught at start instead of silently using a default. A boolean from the
+environment is `true` or `false` (any case) and nothing else: `0`, `yes` or `off` would let a typo
+switch a safety rule. Every loaded config knows where each value came from (`origins()`) and what
+the environment changed (`env_changes()`), so `config check` and `status` can show it.
+
+Size: the sections, the loader and the commented example file (about 110 lines of TOML that a test
+round-trips against the models) are one piece; the origin helpers live in `config_sources`.
 """
 
 from __future__ import annotations
 
 import contextvars
 import math
+import os
 import tomllib
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from p3dx_rt.collision import CollisionConfig
+from p3dx_rt.config_params import OdometrySection, RobotSection, ServoSection, fake_servo_options, model_params
+from p3dx_rt.config_sources import (
+    ENV_PREFIX,
+    EnvChange,
+    env_bool_problems,
+    env_name,
+    env_settings,
+    flatten,
+    get,
+    jsonable,
+    leaves,
+    our_env,
+)
+from p3dx_rt.config_sources import effective_toml as _effective_toml
+from p3dx_rt.params import RobotParams
 from p3dx_rt.ports import parse_port_url
 from p3dx_rt.recording import BlackboxConfig
 from p3dx_rt.ros2_config import Ros2Config
@@ -34,10 +57,11 @@ __all__ = [
     "load_config",
     "example_toml",
     "DEFAULT_CONFIG_PATH",
+    "EnvChange",
+    "effective_toml",
 ]
 
 DEFAULT_CONFIG_PATH = Path("/etc/p3dx-rt/config.toml")
-ENV_PREFIX = "P3DX_RT_"
 
 
 class ConfigError(ValueError):
@@ -153,6 +177,7 @@ class SafetyConfig(_Section):
 
 
 _toml_data: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("p3dx_rt_toml_data")
+_read_env: contextvars.ContextVar[bool] = contextvars.ContextVar("p3dx_rt_read_env", default=True)
 
 
 class _TomlDictSource(PydanticBaseSettingsSource):
@@ -198,6 +223,9 @@ class ServiceConfig(BaseSettings):
     safety: SafetyConfig = SafetyConfig()
     blackbox: BlackboxConfig = BlackboxConfig()
     ros2: Ros2Config = Ros2Config()
+    robot: RobotSection = RobotSection()
+    servo: ServoSection = ServoSection()
+    odometry: OdometrySection = OdometrySection()
 
     @field_validator("port")
     @classmethod
@@ -214,7 +242,51 @@ class ServiceConfig(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
+        if not _read_env.get():
+            return (init_settings, _TomlDictSource(settings_cls))
         return (init_settings, env_settings, _TomlDictSource(settings_cls))
+
+    _origins: dict[str, str] = PrivateAttr(default_factory=dict)
+    _env_changes: tuple[EnvChange, ...] = PrivateAttr(default=())
+
+    def __eq__(self, other: object) -> bool:
+        # the value only: where it came from (private attributes) does not make two configs differ
+        return type(other) is type(self) and self.__dict__ == other.__dict__
+
+    __hash__ = None  # type: ignore[assignment]  # (mutable dict fields: never hashable)
+
+    # -------------------------------------------------------------- provenance
+    def origins(self) -> dict[str, str]:
+        """Every setting (dotted) -> "default", "file", "environment" or "override" (a CLI flag)."""
+        return {k: self._origins.get(k, "default") for k in leaves(type(self))}
+
+    def env_changes(self) -> tuple[EnvChange, ...]:
+        """The values the environment changed, with what they would be without it."""
+        return self._env_changes
+
+    def warnings(self) -> list[str]:
+        """What an operator must hear at start: safety rules switched off, and by what."""
+        out = []
+        col = self.safety.collision
+        switches = [("enabled", "the sonar collision guard is OFF: nothing stops the robot before an obstacle")]
+        if col.enabled:
+            switches += [
+                ("front", "the collision guard does not watch forward motion (safety.collision.front = false)"),
+                ("rear", "the collision guard does not watch backward motion (safety.collision.rear = false)"),
+            ]
+        for key, text in switches:
+            if not getattr(col, key):
+                setting = f"safety.collision.{key}"
+                out.append(f"{text} (set by {self._describe_origin(setting)}); set it true to guard the robot")
+        return out
+
+    def _describe_origin(self, setting: str) -> str:
+        origin = self._origins.get(setting, "default")
+        if origin == "environment":
+            return env_name(setting)
+        if origin == "file":
+            return f"the config file ({setting})"
+        return f"{origin} ({setting})"
 
     # -------------------------------------------------------------- derived
     @property
@@ -228,6 +300,33 @@ class ServiceConfig(BaseSettings):
     @property
     def error_s(self) -> float:
         return self.loop.budget_error_fraction * self.loop.period_s
+
+    def robot_params(self) -> RobotParams:
+        """The controller's model: nominal P3-DX with `[robot]` and the `[servo]` ramps."""
+        return model_params(self.robot, self.servo)
+
+    def parameters(self) -> dict[str, Any]:
+        """The identified / calibrated parameters in effect, each with where it came from."""
+        origins = self.origins()
+        params = self.robot_params()
+        model: dict[str, Any] = {}
+        for name in type(params).model_fields:
+            section = next((sec for sec, m in _PARAM_SECTIONS if name in m.model_fields), None)
+            setting = f"{section}.{name}" if section else None
+            origin = origins.get(setting, "default") if setting else "default"
+            model[name] = {"value": getattr(params, name), "from": origin, "setting": setting}
+
+        def listed(section: str, obj: BaseModel) -> dict[str, Any]:
+            return {k: {"value": getattr(obj, k), "from": origins[f"{section}.{k}"]} for k in type(obj).model_fields}
+
+        servo, odo = listed("servo", self.servo), listed("odometry", self.odometry)
+        return {
+            "model": model,
+            "servo": servo,
+            "fake_servo": self.port if self.servo.apply_to_fake and self.port.startswith("fake://") else None,
+            "odometry": odo,
+            "odometry_sent_on_connect": [name for name, _ in self.odometry.constants()],
+        }
 
     def safety_limits(self) -> SafetyLimits:
         """The limiter envelope plus the rules to move at all (preconditions, feasibility, tracking)."""
@@ -255,8 +354,31 @@ class ServiceConfig(BaseSettings):
         )
 
     def summary(self) -> dict[str, Any]:
-        """The JSON-safe view published in status."""
-        return self.model_dump(mode="json")
+        """The JSON-safe view published in status: the values, then `origins` (every setting that is
+        not a default -> file / environment / override), `environment` (what P3DX_RT_* changed:
+        variable, setting, old, new) and `warnings` (safety rules switched off)."""
+        d = self.model_dump(mode="json")
+        d["origins"] = {k: v for k, v in self.origins().items() if v != "default"}
+        d["environment"] = [
+            {"variable": c.variable, "setting": c.setting, "old": jsonable(c.old), "new": jsonable(c.new)}
+            for c in self._env_changes
+        ]
+        d["warnings"] = self.warnings()
+        d["parameters"] = self.parameters()
+        return d
+
+
+def with_fake_servo(port: str, servo: ServoSection) -> str:
+    """`port` with the servo's ramps as fake robot options, when asked and the port is `fake://`
+    (options the URL sets itself win: the URL is the more specific statement)."""
+    from urllib.parse import urlencode
+
+    spec = parse_port_url(port)
+    extra = fake_servo_options(servo) if servo.apply_to_fake else {}
+    add = {k: v for k, v in extra.items() if k not in spec.options}
+    if spec.kind != "fake" or spec.path or not add:  # a registered fake takes no options
+        return port
+    return parse_port_url(f"fake://{spec.path}?{urlencode({**spec.options, **add})}").url
 
 
 def _format_validation(err: ValidationError, source: str) -> str:
@@ -296,16 +418,62 @@ def load_config(path: str | Path | None = None, *, use_default_path: bool = Fals
         except OSError as e:
             raise ConfigError(f"{p}: cannot read: {e}") from None
     problems = _strict_types(ServiceConfig, data, "")
-    if problems:
-        raise ConfigError("\n".join([f"invalid configuration ({source}):", *problems]))
+    env = our_env(ServiceConfig, os.environ)
+    env_problems = env_bool_problems(ServiceConfig, env)
+    if problems or env_problems:
+        lines = [f"invalid configuration ({source}):", *problems] if problems else []
+        if env_problems:
+            lines += ["invalid environment override (P3DX_RT_*):", *env_problems]
+        raise ConfigError("\n".join(lines))
     clean = {k: v for k, v in overrides.items() if v is not None}
     token = _toml_data.set(data)
     try:
-        return ServiceConfig(**clean)
+        cfg = ServiceConfig(**clean)
     except ValidationError as e:
         raise ConfigError(_format_validation(e, source)) from None
     finally:
         _toml_data.reset(token)
+    from_env = env_settings(ServiceConfig, env)
+    origins = {k: "file" for k in flatten(data)}
+    origins.update({k: "environment" for k in from_env})
+    origins.update({k: "override" for k in flatten(clean)})
+    port = with_fake_servo(cfg.port, cfg.servo)
+    if port != cfg.port:
+        cfg = cfg.model_copy(update={"port": port})
+    cfg._origins = origins
+    changed = [k for k in from_env if origins.get(k) == "environment"]
+    if changed:
+        cfg._env_changes = _env_changes(cfg, data, clean, changed, from_env)
+    return cfg
+
+
+def _env_changes(
+    cfg: ServiceConfig, data: dict[str, Any], clean: dict[str, Any], changed: list[str], from_env: dict[str, str]
+) -> tuple[EnvChange, ...]:
+    """What each environment-set value would be from the file and defaults alone."""
+    token, no_env = _toml_data.set(data), _read_env.set(False)
+    try:
+        base: ServiceConfig | None = ServiceConfig(**clean)
+    except ValidationError:
+        base = None  # the file alone does not validate: the environment completes it
+    finally:
+        _toml_data.reset(token)
+        _read_env.reset(no_env)
+    out = []
+    for k in changed:
+        new = get(cfg, k)
+        old = get(base, k) if base is not None else "(invalid without the environment)"
+        if old != new:
+            out.append(EnvChange(from_env[k], k, old, new))
+    return tuple(out)
+
+
+_PARAM_SECTIONS: tuple[tuple[str, type[BaseModel]], ...] = (("robot", RobotSection), ("servo", ServoSection))
+
+
+def effective_toml(cfg: ServiceConfig) -> str:
+    """`p3dx-rt config check`'s view: the effective config as TOML with each value's origin."""
+    return _effective_toml(cfg, cfg.origins(), cfg.env_changes())
 
 
 def env_names(model: type[BaseModel] = None, prefix: str = ENV_PREFIX) -> list[str]:  # type: ignore[assignment]
@@ -347,7 +515,6 @@ def _strict_types(model: type[BaseModel], data: dict[str, Any], prefix: str) -> 
 
     (pydantic's lax mode would coerce them; environment overrides are text and stay lax.)
     """
-    import typing
 
     out: list[str] = []
     for name, value in data.items():
@@ -482,6 +649,7 @@ slow_speed_m_s = 0.25
 unknown_speed_m_s = 0.08          # crawl while the sonar of the direction of travel is off or stale
 max_age_s = 0.6                   # older readings are unknown
 max_turn_deg = 15.0               # readings taken before turning more than this are unknown
+hold_s = 2.0                      # a near echo is not erased by a lost (max-range) reading for this long
 beam_half_angle_deg = 15.0
 max_range_m = 5.0
 side_clearance_m = 0.1            # obstacles ahead and this close beside the path count as in the path
@@ -489,4 +657,28 @@ rotate_clearance_m = 0.08         # rotation in place refused if an obstacle is 
 front_extent_m = 0.177            # body (445 x 393 mm): rotation centre to front / rear, half width
 rear_extent_m = 0.268
 half_width_m = 0.1965
+
+# Identified and calibrated parameters (docs/identify.md). Paste the snippets that
+# `p3dx-rt identify` and `p3dx-rt calibrate umbmark` print; an unset key keeps the nominal value.
+[robot]                           # the controller's model (identify, torque model)
+# mass_kg = 10.0                  # with the payload
+# inertia_kgm2 = 0.0624
+# wheel_radius_m = 0.0825
+# axle_distance_m = 0.5
+# max_wheel_torque_nm = 2.5
+
+[servo]                           # the ARCOS velocity servo (identify, servo model)
+# v_gain = 1.0
+# v_tau_s = 0.05
+# w_gain = 1.0
+# w_tau_s = 0.05
+# dead_time_s = 0.02
+# trans_accel_m_s2 = 0.3          # also the model's ramp
+# rot_accel_deg_s2 = 100.0
+apply_to_fake = false             # true: a fake:// robot runs with these ramps
+
+[odometry]                        # UMBmark: sent to the robot as working values on every connect
+# ticks_mm = 128                  # (lost at the robot's power-off unless stored in its FLASH)
+# drift_factor = 0
+# rev_count = 16570
 """
