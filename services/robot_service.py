@@ -1,10 +1,10 @@
 """The robot service: one asyncio loop that owns the link, the tick, the safety state and systemd.
 
 `RobotService` is a composition of named parts (one file each): `CommandAPI` (commands.py),
-`TickLoop` (ticking.py), `LinkSupervisor` (link_supervisor.py), `TelemetryPublisher`
-(telemetry.py), with the loop tools (loop_tools.py) and the trajectory preparation
-(trajectory_prep.py). This file holds what ties them together: construction, `run()` and the
-shutdown, SIP intake and the wire writes.
+`TickLoop` (ticking.py), `TelemetryPublisher` (telemetry.py), with the loop tools (loop_tools.py)
+and the trajectory preparation (trajectory_prep.py); it holds a `LinkSupervisor`
+(link_supervisor.py, an object of its own) and answers its callbacks. This file holds what ties
+them together: construction, `run()` and the shutdown, SIP intake and the wire writes.
 
 Concurrency model (docs/service.md has the full story)
 - One event loop owns all state. SIPs arrive as transport callbacks (`_on_sip`); commands arrive as
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import math
@@ -38,7 +39,7 @@ from p3dx_rt.safety import (
 )
 from p3dx_rt.schedule import TickScheduler
 from p3dx_rt.services.commands import CommandAPI
-from p3dx_rt.services.link_supervisor import LinkSupervisor, _describe
+from p3dx_rt.services.link_supervisor import LinkCallbacks, LinkSupervisor, arcos_link_factory, describe_error
 from p3dx_rt.services.loop_tools import PreciseTimer, StepGuard, Worker
 from p3dx_rt.services.robot_link import RobotLink
 from p3dx_rt.services.telemetry import LISTENER_KINDS, TelemetryPublisher, state_dict
@@ -104,7 +105,7 @@ def tune_process(switch_interval_s: float = 0.0005) -> None:
     sys.setswitchinterval(switch_interval_s)
 
 
-class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
+class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
     """Loop + safety + driver + controller + systemd notify for one robot.
 
     Commands (`arm`, `disarm`, `start_trajectory`, `teleop`, `stop`, `estop`, `reset`, `heartbeat`,
@@ -125,7 +126,6 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self.clock = clock
         self.T = config.loop.period_s
         self._controller_factory = controller_factory or _default_controller
-        self._client_factory = client_factory
         if notifier is None:
             from p3dx_rt.services.sdnotify import SdNotifier
 
@@ -155,8 +155,6 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self.scheduler: TickScheduler | None = None
         self.client: RobotLink | None = None
         self.latest: RobotState | None = None
-        self.connects = 0
-        self.connect_failures = 0
         self.commands_written = 0
         self.write_errors = 0
         self.estop_writes = 0
@@ -173,14 +171,12 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self._quarantine_left = 0
         self._window_end_handle: asyncio.TimerHandle | None = None
         self._shutdown = asyncio.Event()
-        self._link_changed = asyncio.Event()
         self._sip_waiter: asyncio.Future[Any] | None = None
         self._last_used_seq: int | None = None
         self._last_cmd_t: float | None = None
         self._check_timer: asyncio.TimerHandle | None = None
         self._check_at = math.inf
         self._started_at = clock()
-        self._ready_notified = False
         self.compute_timeouts = 0
         self.guard_corrections = 0  # commands lowered after the write by the same SIP's sonar readings
         self._wire: tuple[float, float] = (0.0, 0.0)  # the last gated command written (m/s, rad/s)
@@ -191,6 +187,19 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self.exit_clean: bool | None = None
         self.failure: str | None = None  # why the service gave up (non-zero exit)
         self._tasks: list[asyncio.Task[None]] = []
+        if client_factory is None:
+            factory = arcos_link_factory(config, clock)
+        else:
+            factory = functools.partial(client_factory, config.port, clock=clock)
+        self.link = LinkSupervisor(factory, self._link_callbacks(), config.reconnect, clock=clock)
+
+    @property
+    def connects(self) -> int:
+        return self.link.connects
+
+    @property
+    def connect_failures(self) -> int:
+        return self.link.connect_failures
 
     # ================================================================= run
     async def run(self) -> None:
@@ -219,7 +228,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         self.scheduler = TickScheduler(
             self.T, origin=now + self.T, phase_lock=lc.phase_lock, window_s=lc.effective_window_s
         )
-        conn = asyncio.create_task(self._connection_task(), name="p3dx-connection")
+        conn = asyncio.create_task(self.link.run(), name="p3dx-connection")
         tick = asyncio.create_task(self._tick_task(), name="p3dx-tick")
         self._tasks = [conn, tick]
         for task in self._tasks:
@@ -236,7 +245,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
         if self._shutdown.is_set() or task.cancelled():
             return
         exc = task.exception()
-        why = f"task {task.get_name()} ended unexpectedly: {_describe(exc) if exc else 'returned'}"
+        why = f"task {task.get_name()} ended unexpectedly: {describe_error(exc) if exc else 'returned'}"
         self.fail(why, exc)
 
     def fail(self, why: str, exc: BaseException | None = None) -> None:
@@ -254,6 +263,7 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
     async def _shutdown_sequence(self, conn: asyncio.Task[None], tick: asyncio.Task[None]) -> None:
         t0 = self.clock()
         budget = self.config.timeouts.shutdown_s
+        self.link.stop()
         self.safety.begin_shutdown()
         self.notifier.stopping(self.state.value)
         for task in (tick, conn):
@@ -285,6 +295,55 @@ class RobotService(CommandAPI, TickLoop, LinkSupervisor, TelemetryPublisher):
             self._guard = None
         self.exit_clean = clean
         log.info("service stopped in %.3f s (clean=%s)", self.clock() - t0, clean)
+
+    # ================================================================= the link's callbacks
+    def _link_callbacks(self) -> LinkCallbacks:
+        return LinkCallbacks(
+            state=self._on_sip,
+            attach=self._link_attached,
+            detach=self._link_detached,
+            connecting=self.safety.on_connecting,
+            connected=self._link_connected,
+            connect_failed=self._link_failed,
+            lost=self._link_lost,
+        )
+
+    def _link_attached(self, client: RobotLink) -> None:
+        self.client = client
+        self.latest = None
+        self.collision.forget()  # a new session restarts odometry: old readings cannot be aged
+        self._last_used_seq = None
+
+    def _link_detached(self) -> None:
+        self.client = None
+        self.latest = None
+
+    def _link_connected(self, client: RobotLink, first: bool) -> None:
+        self.safety.on_connected()
+        self._write_zero()
+        self._send_enable(False)
+        if self.safety.estop_latched:
+            self._write_estop()
+        if first:
+            self.notifier.ready(self.state.value)
+        log.info("connected to %s (%s)", self.config.port, client.identity)
+
+    def _link_failed(self, why: str, retry_in_s: float | None) -> None:
+        self.safety.on_connect_failed(why)
+        if retry_in_s is None:
+            self.fail(f"cannot connect to {self.config.port}: {why} (permanent; not retrying)")
+            return
+        self._event("connect_failed", {"error": why, "retry_in_s": retry_in_s})
+        log.warning("connect to %s failed: %s (retry in %.2f s)", self.config.port, why, retry_in_s)
+
+    def _link_lost(self, why: str) -> None:
+        if self._shutdown.is_set():
+            return
+        self.safety.on_link_lost(why)
+        self.latest = None
+        waiter = self._sip_waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
 
     # ================================================================= SIPs
     def _on_sip(self, st: Any) -> None:

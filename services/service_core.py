@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from p3dx_rt.loopstats import LoopStats, TickStats
     from p3dx_rt.safety import SafetySupervisor, ServiceState, Transition
     from p3dx_rt.schedule import TickScheduler
+    from p3dx_rt.services.link_supervisor import LinkSupervisor
     from p3dx_rt.services.loop_tools import PreciseTimer, StepGuard, Worker
     from p3dx_rt.services.robot_link import RobotLink
     from p3dx_rt.services.trajectory_prep import _Trajectory
@@ -40,8 +41,7 @@ class ServiceCore:
         scheduler: TickScheduler | None
         client: RobotLink | None
         latest: RobotState | None
-        connects: int
-        connect_failures: int
+        link: LinkSupervisor
         commands_written: int
         write_errors: int
         estop_writes: int
@@ -57,7 +57,6 @@ class ServiceCore:
         exit_clean: bool | None
         failure: str | None
         _controller_factory: Callable[[ServiceConfig], tuple[Any, Any]]
-        _client_factory: Callable[..., RobotLink] | None
         _listeners: dict[str, list[Callable[[dict[str, Any]], None]]]
         _traj: _Trajectory | None
         _controller: Any | None
@@ -70,19 +69,21 @@ class ServiceCore:
         _quarantine_left: int
         _window_end_handle: asyncio.TimerHandle | None
         _shutdown: asyncio.Event
-        _link_changed: asyncio.Event
         _sip_waiter: asyncio.Future[Any] | None
         _last_used_seq: int | None
         _last_cmd_t: float | None
         _check_timer: asyncio.TimerHandle | None
         _check_at: float
         _started_at: float
-        _ready_notified: bool
         _miss_flag: bool
         _tasks: list[asyncio.Task[None]]
 
         @property
         def state(self) -> ServiceState: ...
+        @property
+        def connects(self) -> int: ...
+        @property
+        def connect_failures(self) -> int: ...
         def estop(self, source: str = "local") -> dict[str, Any]: ...
         def fail(self, why: str, exc: BaseException | None = None) -> None: ...
         def _event(self, kind: str, payload: dict[str, Any]) -> None: ...
@@ -91,7 +92,6 @@ class ServiceCore:
         def _on_transition(self, tr: Transition) -> None: ...
         def _on_safety_event(self, kind: str, payload: dict[str, Any]) -> None: ...
         def _on_sip(self, st: Any) -> None: ...
-        def _on_link_lost(self, exc: BaseException | None = None) -> None: ...
         def _schedule_check(self) -> None: ...
         def _reset_motion(self) -> None: ...
         def _send_enable(self, on: bool) -> None: ...
