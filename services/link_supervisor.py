@@ -130,6 +130,8 @@ class LinkSupervisor:
                 return
             self.phase = LinkPhase.BACKOFF
             await self._wait(self.backoff)
+            if self.ended():
+                return
             self.backoff = min(self.policy.max_s, self.backoff * self.policy.factor)
 
     async def _session(self, loop: asyncio.AbstractEventLoop) -> bool:
@@ -160,6 +162,10 @@ class LinkSupervisor:
             if link is not None and self.link is not link:
                 await _close(link)
             raise
+        except _Stopped:
+            if link is not None:
+                await _close(link)
+            return False
         except Exception as exc:  # noqa: BLE001 - any failure: back off and retry (unless permanent)
             self.connect_failures += 1
             why = describe_error(exc)
@@ -247,24 +253,39 @@ class LinkSupervisor:
                 f.remove_done_callback(wake)
 
     async def _within(self, aw: Awaitable[_T], timeout: float, what: str) -> _T:
+        """`aw`, cut off after `timeout` (TimeoutError) or by `stop()` (`_Stopped`)."""
         task = asyncio.ensure_future(aw)
-        expired = False
+        why: list[str] = []
 
-        def expire() -> None:
-            nonlocal expired
-            expired = True
-            task.cancel()
+        def cut(reason: str) -> None:
+            if not task.done():
+                why.append(reason)
+                task.cancel()
+
+        def on_stop(_f: object) -> None:
+            cut("stop")
 
         assert self._call_later is not None
-        handle = self._call_later(timeout, expire)
+        handle = self._call_later(timeout, lambda: cut("timeout"))
+        stop = self._stop
+        if stop is not None:
+            stop.add_done_callback(on_stop)
         try:
             return await task
         except asyncio.CancelledError:
-            if expired:
+            if why[:1] == ["timeout"]:
                 raise TimeoutError(f"{what} did not finish within {timeout:g} s") from None
+            if why[:1] == ["stop"]:
+                raise _Stopped from None
             raise
         finally:
             handle.cancel()
+            if stop is not None:
+                stop.remove_done_callback(on_stop)
+
+
+class _Stopped(Exception):
+    """`stop()` cut a connection attempt short."""
 
 
 async def _close(link: RobotLink) -> None:
