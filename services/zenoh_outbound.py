@@ -11,75 +11,31 @@ everything behind it waited too. Now each class of traffic has its own bounded l
   sample is dropped and counted (`telemetry_dropped`) rather than waiting.
 
 A slow subscriber can delay the lane it is on; never the others, and never the event loop:
-`submit` only appends to a bounded deque.
+`submit` only appends to a bounded deque (`lanes.BoundedLane`).
 """
 
 from __future__ import annotations
 
-import collections
 import logging
 import math
-import threading
 from collections.abc import Callable
 from typing import Any, overload
 
 from p3dx_rt import schemas as S
+from p3dx_rt.services.lanes import BoundedLane
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
 LANES: dict[str, int] = {"replies": 1024, "reliable": 8192, "telemetry": 64}
 
 
-class Lane(threading.Thread):
-    """A bounded queue of callables and the one thread that runs them in order."""
-
-    def __init__(self, name: str, bound: int) -> None:
-        super().__init__(name=f"p3dx-zenoh-{name}", daemon=True)
-        self.bound = bound
-        self.q: collections.deque[Callable[[], None] | None] = collections.deque()
-        self.cv = threading.Condition()
-        self.dropped = 0
-        self.errors = 0
-        self.done = 0
-        self.high_water = 0
-
-    def submit(self, fn: Callable[[], None]) -> bool:
-        with self.cv:
-            if len(self.q) >= self.bound:
-                self.dropped += 1
-                return False
-            self.q.append(fn)
-            self.high_water = max(self.high_water, len(self.q))
-            self.cv.notify()
-        return True
-
-    def run(self) -> None:
-        while True:
-            with self.cv:
-                while not self.q:
-                    self.cv.wait()
-                fn = self.q.popleft()
-            if fn is None:
-                return
-            try:
-                fn()
-                self.done += 1
-            except Exception:  # noqa: BLE001 - one bad sample must not stop publishing
-                self.errors += 1
-                log.exception("zenoh output failed")
-
-    def stop(self, timeout: float = 1.0) -> None:
-        with self.cv:
-            self.q.append(None)
-            self.cv.notify()
-        self.join(timeout)
-
-
 class Outbound:
     """The three lanes; `counters()` for the status reply."""
 
     def __init__(self, bounds: dict[str, int] | None = None) -> None:
-        self.lanes = {name: Lane(name, n) for name, n in {**LANES, **(bounds or {})}.items()}
+        self.lanes = {
+            name: BoundedLane(f"p3dx-zenoh-{name}", n, logger=log) for name, n in {**LANES, **(bounds or {})}.items()
+        }
 
     def start(self) -> None:
         for lane in self.lanes.values():
