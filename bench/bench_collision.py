@@ -40,6 +40,7 @@ from p3dx_rt.arcos.packets import SIP_MOVING, SIP_STOPPED, decode_sip  # noqa: E
 from p3dx_rt.arcos.units import Odometry, sip_to_state, units_for_subclass  # noqa: E402
 from p3dx_rt.collision import CollisionConfig, CollisionGuard  # noqa: E402
 from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig  # noqa: E402
+from p3dx_rt.geometry import rectangle_clearance  # noqa: E402
 from p3dx_rt.mapping import quantise_velocity  # noqa: E402
 from p3dx_rt.safety import SafetyLimits, SafetySupervisor, SafetyTimeouts  # noqa: E402
 
@@ -48,42 +49,9 @@ BODY_FRONT, BODY_REAR, BODY_HALF_W = 0.177, 0.268, 0.1965
 
 
 # ------------------------------------------------------------------ truth geometry
-def _seg_dist(p: tuple[float, float], s: Seg) -> float:
-    x1, y1, x2, y2 = s
-    dx, dy = x2 - x1, y2 - y1
-    L2 = dx * dx + dy * dy
-    u = 0.0 if L2 == 0 else max(0.0, min(1.0, ((p[0] - x1) * dx + (p[1] - y1) * dy) / L2))
-    return math.hypot(p[0] - x1 - u * dx, p[1] - y1 - u * dy)
-
-
-def _cross(a: Seg, b: Seg) -> bool:
-    def o(px: float, py: float, qx: float, qy: float, rx: float, ry: float) -> float:
-        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
-
-    return (o(*b, a[0], a[1]) * o(*b, a[2], a[3]) < 0) and (o(*a, b[0], b[1]) * o(*a, b[2], b[3]) < 0)
-
-
 def true_clearance(pose: tuple[float, float, float], segs: list[Seg]) -> float:
-    """Distance between the body rectangle and the nearest segment; 0 when touching or through."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    pts = [
-        (x + px * c - py * s, y + px * s + py * c)
-        for px, py in (
-            (BODY_FRONT, BODY_HALF_W),
-            (BODY_FRONT, -BODY_HALF_W),
-            (-BODY_REAR, -BODY_HALF_W),
-            (-BODY_REAR, BODY_HALF_W),
-        )
-    ]
-    body = [(*pts[i], *pts[(i + 1) % 4]) for i in range(4)]
-    best = math.inf
-    for w in segs:
-        for e in body:
-            if _cross(e, w):
-                return 0.0
-            best = min(best, _seg_dist(e[:2], w), _seg_dist(w[:2], e), _seg_dist(w[2:], e))
-    return best
+    """Distance between the body rectangle and the nearest segment; 0 when touching, through or inside."""
+    return rectangle_clearance(pose, segs, BODY_FRONT, BODY_REAR, BODY_HALF_W)
 
 
 # ------------------------------------------------------------------ worlds (robot starts at 0,0 heading +x)

@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-Seg = tuple[float, float, float, float]
+from p3dx_rt.geometry import Segment as Seg
+from p3dx_rt.geometry import rectangle_clearance
 
 #: The fake robot's example map (ARIA .map): a 6 x 5 m room, a 0.6 m box 2.5 m ahead of the start.
 MAP = "room_box"
@@ -41,27 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _clearance(pose: tuple[float, float, float], segs: list[Seg], front: float, rear: float, hw: float) -> float:
-    """True distance body rectangle -> nearest segment (corners and edges sampled at 1 cm)."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    best = math.inf
-    pts = []
-    for k in range(21):
-        u = k / 20
-        for px, py in (
-            (front, -hw + 2 * hw * u),
-            (-rear, -hw + 2 * hw * u),
-            (-rear + (front + rear) * u, hw),
-            (-rear + (front + rear) * u, -hw),
-        ):
-            pts.append((x + px * c - py * s, y + px * s + py * c))
-    for x1, y1, x2, y2 in segs:
-        dx, dy = x2 - x1, y2 - y1
-        L2 = dx * dx + dy * dy or 1e-12
-        for px, py in pts:
-            u = max(0.0, min(1.0, ((px - x1) * dx + (py - y1) * dy) / L2))
-            best = min(best, math.hypot(px - x1 - u * dx, py - y1 - u * dy))
-    return best
+    """True distance body rectangle -> nearest segment (0 when touching or through)."""
+    return rectangle_clearance(pose, segs, front, rear, hw)
 
 
 async def _drive(out: Path, clearance_m: float, period_s: float, say: Any) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.geometry import rectangle_clearance
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.sdnotify import SdNotifier
@@ -40,50 +41,9 @@ def write_map(path: Path, segs: list[Seg]) -> str:
     return str(path)
 
 
-def _seg_dist(p: tuple[float, float], s: Seg) -> float:
-    x1, y1, x2, y2 = s
-    dx, dy = x2 - x1, y2 - y1
-    L2 = dx * dx + dy * dy
-    u = 0.0 if L2 == 0 else max(0.0, min(1.0, ((p[0] - x1) * dx + (p[1] - y1) * dy) / L2))
-    return math.hypot(p[0] - x1 - u * dx, p[1] - y1 - u * dy)
-
-
-def _segs_cross(a: Seg, b: Seg) -> bool:
-    def orient(px, py, qx, qy, rx, ry):
-        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
-
-    d1 = orient(b[0], b[1], b[2], b[3], a[0], a[1])
-    d2 = orient(b[0], b[1], b[2], b[3], a[2], a[3])
-    d3 = orient(a[0], a[1], a[2], a[3], b[0], b[1])
-    d4 = orient(a[0], a[1], a[2], a[3], b[2], b[3])
-    return d1 * d2 < 0 and d3 * d4 < 0
-
-
-def footprint(pose: tuple[float, float, float]) -> list[Seg]:
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    pts = [
-        (x + px * c - py * s, y + px * s + py * c)
-        for px, py in (
-            (BODY_FRONT, BODY_HALF_W),
-            (BODY_FRONT, -BODY_HALF_W),
-            (-BODY_REAR, -BODY_HALF_W),
-            (-BODY_REAR, BODY_HALF_W),
-        )
-    ]
-    return [(*pts[i], *pts[(i + 1) % 4]) for i in range(4)]
-
-
 def clearance(pose: tuple[float, float, float], segs: list[Seg]) -> float:
-    """True distance between the body rectangle and the nearest wall (0 when touching or through)."""
-    body = footprint(pose)
-    best = math.inf
-    for w in segs:
-        for e in body:
-            if _segs_cross(e, w):
-                return 0.0
-            best = min(best, _seg_dist(e[:2], w), _seg_dist(w[:2], e), _seg_dist(w[2:], e))
-    return best
+    """True distance between the body rectangle and the nearest wall (0 when touching, through or inside)."""
+    return rectangle_clearance(pose, segs, BODY_FRONT, BODY_REAR, BODY_HALF_W)
 
 
 # ------------------------------------------------------------------ the loop

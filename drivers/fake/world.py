@@ -21,10 +21,19 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from p3dx_rt.geometry import (
+    Segment,
+    closest_pair,
+    closest_point,
+    inside_rectangle,
+    point_distance,
+    ray_distance,
+    rectangle,
+)
+
 #: what a P3-DX sonar reports when nothing echoes (mm)
 SONAR_MAX_MM = 5000
 
-Segment = tuple[float, float, float, float]
 
 MAPS_DIR = Path(__file__).with_name("maps")
 EXAMPLE_MAPS = ("corridor", "room_box", "doorway")
@@ -132,52 +141,12 @@ def _meaningful(text: str) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------
-# geometry
-
-
-def _seg_seg_closest(a: Segment, b: Segment) -> tuple[float, tuple[float, float], tuple[float, float]]:
-    """(distance, point on a, point on b) of the closest pair of two segments."""
-    ax, ay, bx, by = a
-    cx, cy, dx, dy = b
-    ux, uy, vx, vy = bx - ax, by - ay, dx - cx, dy - cy
-    den = ux * vy - uy * vx
-    if abs(den) > 1e-12:
-        wx, wy = cx - ax, cy - ay
-        s = (wx * vy - wy * vx) / den
-        t = (wx * uy - wy * ux) / den
-        if 0.0 <= s <= 1.0 and 0.0 <= t <= 1.0:
-            p = (ax + s * ux, ay + s * uy)
-            return 0.0, p, p
-    best: tuple[float, tuple[float, float], tuple[float, float]] | None = None
-    for px, py, seg, on_a in ((ax, ay, b, True), (bx, by, b, True), (cx, cy, a, False), (dx, dy, a, False)):
-        q = _closest_on_segment(px, py, seg)
-        d = math.hypot(q[0] - px, q[1] - py)
-        if best is None or d < best[0]:
-            best = (d, (px, py), q) if on_a else (d, q, (px, py))
-    assert best is not None
-    return best
-
-
-def _closest_on_segment(px: float, py: float, s: Segment) -> tuple[float, float]:
-    x1, y1, x2, y2 = s
-    ex, ey = x2 - x1, y2 - y1
-    ll = ex * ex + ey * ey
-    t = 0.0 if ll == 0 else max(0.0, min(1.0, ((px - x1) * ex + (py - y1) * ey) / ll))
-    return x1 + t * ex, y1 + t * ey
+# the body (the segment geometry itself is p3dx_rt.geometry)
 
 
 def footprint(x: float, y: float, th: float) -> list[Segment]:
     """The body rectangle's four edges in the map frame for the axle at (x, y) mm heading th."""
-    c, s = math.cos(th), math.sin(th)
-    hw = BODY_WIDTH_MM / 2
-    corners = [(BODY_FRONT_MM, hw), (-BODY_REAR_MM, hw), (-BODY_REAR_MM, -hw), (BODY_FRONT_MM, -hw)]
-    pts = [(x + px * c - py * s, y + px * s + py * c) for px, py in corners]
-    return [(*pts[i], *pts[(i + 1) % 4]) for i in range(4)]
-
-
-def _point_seg_dist(px: float, py: float, s: Segment) -> float:
-    qx, qy = _closest_on_segment(px, py, s)
-    return math.hypot(qx - px, qy - py)
+    return rectangle(x, y, th, BODY_FRONT_MM, BODY_REAR_MM, BODY_WIDTH_MM / 2)
 
 
 def _outline(step: float = 10.0) -> tuple[tuple[float, float], ...]:
@@ -193,7 +162,7 @@ def _outline(step: float = 10.0) -> tuple[tuple[float, float], ...]:
 
 
 def _inside_body(px: float, py: float) -> bool:
-    return -BODY_REAR_MM < px < BODY_FRONT_MM and abs(py) < BODY_WIDTH_MM / 2
+    return inside_rectangle(px, py, BODY_FRONT_MM, BODY_REAR_MM, BODY_WIDTH_MM / 2)
 
 
 def bumper_of(px: float, py: float) -> tuple[str, int]:
@@ -286,19 +255,7 @@ class World:
     # -- sonar ---------------------------------------------------------------------------------
     def ray(self, ox: float, oy: float, heading: float, max_mm: float = SONAR_MAX_MM) -> float:
         """Distance from (ox, oy) along ``heading`` to the nearest segment, capped at ``max_mm``."""
-        dx, dy = math.cos(heading), math.sin(heading)
-        best = max_mm
-        for x1, y1, x2, y2 in self.segments:
-            ex, ey = x2 - x1, y2 - y1
-            den = dx * ey - dy * ex
-            if abs(den) < 1e-12:
-                continue
-            wx, wy = x1 - ox, y1 - oy
-            t = (wx * ey - wy * ex) / den  # along the ray
-            u = (wx * dy - wy * dx) / den  # along the segment
-            if 0.0 <= u <= 1.0 and 0.0 < t < best:
-                best = t
-        return best
+        return ray_distance(ox, oy, heading, self.segments, max_mm)
 
     def cone(self, ox: float, oy: float, heading: float, half_angle: float, max_mm: float = SONAR_MAX_MM) -> float:
         """Distance to the nearest point of any segment or map point inside the beam cone, capped at max_mm.
@@ -354,12 +311,12 @@ class World:
         c, s = math.cos(th), math.sin(th)
         for seg in self.segments:
             # cheap reject: the segment's nearest point to the axle is beyond the body's reach
-            q = _closest_on_segment(x, y, seg)
+            q = closest_point(x, y, seg)
             if math.hypot(q[0] - x, q[1] - y) > reach:
                 continue
             best: tuple[float, tuple[float, float]] | None = None
             for e in edges:
-                d, p_body, _ = _seg_seg_closest(e, seg)
+                d, p_body, _ = closest_pair(e, seg)
                 if best is None or d < best[0]:
                     best = (d, p_body)
             assert best is not None
@@ -377,7 +334,7 @@ class World:
             touching = [
                 (rx, ry)
                 for rx, ry in _OUTLINE
-                if _point_seg_dist(x + rx * c - ry * s, y + rx * s + ry * c, seg) <= limit
+                if point_distance(x + rx * c - ry * s, y + rx * s + ry * c, seg) <= limit
             ]
             if not touching:
                 px, py = best[1]
@@ -398,12 +355,12 @@ class World:
         reach = _REACH + within
         c, s = math.cos(th), math.sin(th)
         for seg in self.segments:
-            q = _closest_on_segment(x, y, seg)
+            q = closest_point(x, y, seg)
             if math.hypot(q[0] - x, q[1] - y) > reach:
                 continue
             if edges is None:
                 edges = footprint(x, y, th)
-            if any(_seg_seg_closest(e, seg)[0] <= within for e in edges):
+            if any(closest_pair(e, seg)[0] <= within for e in edges):
                 out.append(seg)
                 continue
             ex_, ey_ = seg[0] - x, seg[1] - y
