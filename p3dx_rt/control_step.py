@@ -8,34 +8,50 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple, Protocol
 
+from p3dx_rt.controller import ControlOutput, RefLike
 from p3dx_rt.mapping import VelocityMapper, quantise_velocity
+from p3dx_rt.reference import RefSample
 
-__all__ = ["ControlStep", "control_step", "sample_refs"]
+__all__ = ["Controller", "ControlOutput", "ControlStep", "Sampler", "control_step", "sample_refs"]
+
+
+class Controller(Protocol):
+    """What a step needs of a controller (`SlidingModeController` is one; a test double may be)."""
+
+    def step(self, x: Sequence[float], ref_k: RefLike, ref_k1: RefLike, ref_k2: RefLike) -> ControlOutput: ...
+
+    def reset(self) -> None: ...
+
+
+class Sampler(Protocol):
+    """A reference trajectory as far as one step samples it."""
+
+    def sample(self, t: float) -> RefSample: ...
 
 
 class ControlStep(NamedTuple):
     """The controller's output, the reference at this sample and the (v m/s, omega rad/s) command."""
 
-    out: Any
-    ref: Any
+    out: ControlOutput
+    ref: RefSample
     v: float
     omega: float
 
 
-def sample_refs(sampler: Any, t: float, T: float) -> tuple[Any, Any, Any]:
+def sample_refs(sampler: Sampler, t: float, T: float) -> tuple[RefSample, RefSample, RefSample]:
     """The reference at t, t+T and t+2T (the controller's one-step look-ahead needs all three)."""
     return sampler.sample(t), sampler.sample(t + T), sampler.sample(t + 2.0 * T)
 
 
 def control_step(
-    controller: Any,
+    controller: Controller,
     mapper: VelocityMapper | None,
     x: Sequence[float],
-    r0: Any,
-    r1: Any,
-    r2: Any,
+    r0: RefSample,
+    r1: RefSample,
+    r2: RefSample,
     *,
     quantise: bool = False,
 ) -> ControlStep:

@@ -161,12 +161,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 class RefLike(Protocol):
-    """What the controller needs of a reference sample (``trajectories.RefSample`` fits)."""
+    """What the controller needs of a reference sample (``trajectories.RefSample`` fits; read-only)."""
 
-    x: float
-    y: float
-    vx: float
-    vy: float
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def vx(self) -> float: ...
+    @property
+    def vy(self) -> float: ...
 
 
 class ParamsLike(Protocol):

@@ -26,7 +26,7 @@ from p3dx_rt.arcos.commands import vel2_counts
 from p3dx_rt.controller import ControlOutput
 from p3dx_rt.params import RobotParams
 
-__all__ = ["MappingConfig", "VelocityCommand", "WheelCommand", "VelocityMapper"]
+__all__ = ["MappingConfig", "VelocityCommand", "WheelCommand", "VelocityMapper", "quantise_pair", "quantise_velocity"]
 
 _RAD2DEG = 180.0 / math.pi
 
@@ -109,6 +109,7 @@ class VelocityMapper:
         self.T = float(T)
         self.alpha_n = float(alpha_n)
         self.pi_n = float(pi_n)
+        self._w_max = math.radians(config.omega_max_deg_s)
         self._prev: tuple[float, float] | None = None
 
     def reset(self) -> None:
@@ -127,8 +128,9 @@ class VelocityMapper:
         cfg = self.config
         if not (math.isfinite(v_cmd) and math.isfinite(omega_cmd)):
             raise ValueError(f"non-finite velocity command ({v_cmd!r}, {omega_cmd!r})")
-        v = _clamp(v_cmd, cfg.v_max_m_s)
-        w = _clamp(omega_cmd, math.radians(cfg.omega_max_deg_s))
+        vm, wm = cfg.v_max_m_s, self._w_max
+        v = vm if v_cmd > vm else (-vm if v_cmd < -vm else v_cmd)  # _clamp, inline: once per tick
+        w = wm if omega_cmd > wm else (-wm if omega_cmd < -wm else omega_cmd)
         if self._prev is not None:
             pv, pw = self._prev
             if cfg.accel_m_s2 is not None:
@@ -150,7 +152,18 @@ class VelocityMapper:
 
 def quantise_velocity(v_m_s: float, omega_rad_s: float) -> VelocityCommand:
     """Round to the integer mm/s and deg/s that VEL and RVEL carry (half away from zero)."""
-    return VelocityCommand(_round_half_away(v_m_s * 1000.0), _round_half_away(omega_rad_s * _RAD2DEG))
+    return VelocityCommand(*quantise_pair(v_m_s, omega_rad_s))
+
+
+def quantise_pair(v_m_s: float, omega_rad_s: float) -> tuple[int, int]:
+    """`quantise_velocity` as a plain (mm/s, deg/s) pair: the one rounding on the service's write path.
+
+    `int()` of a non-negative float is its floor, so this is `_round_half_away` inlined (ValueError
+    for NaN, OverflowError for infinity, as there).
+    """
+    a = v_m_s * 1000.0
+    b = omega_rad_s * _RAD2DEG
+    return (int(a + 0.5) if a >= 0 else -int(0.5 - a)), (int(b + 0.5) if b >= 0 else -int(0.5 - b))
 
 
 def split_wheels(v_m_s: float, omega_rad_s: float, track_m: float, divisor_mm_s: int = 20) -> WheelCommand:

@@ -30,8 +30,9 @@ from typing import Any
 
 from p3dx_rt.collision import CollisionGuard
 from p3dx_rt.config import ServiceConfig
+from p3dx_rt.control_step import Controller
 from p3dx_rt.loopstats import LoopStats
-from p3dx_rt.mapping import quantise_velocity
+from p3dx_rt.mapping import VelocityMapper, quantise_pair
 from p3dx_rt.safety import (
     CommandRejected,
     SafetySupervisor,
@@ -42,6 +43,7 @@ from p3dx_rt.services.commands import CommandAPI
 from p3dx_rt.services.link_supervisor import LinkCallbacks, LinkSupervisor, arcos_link_factory, describe_error
 from p3dx_rt.services.loop_tools import PreciseTimer, StepGuard, Worker
 from p3dx_rt.services.robot_link import RobotLink
+from p3dx_rt.services.service_core import ControllerFactory, Notifier
 from p3dx_rt.services.telemetry import LISTENER_KINDS, TelemetryPublisher, state_dict
 from p3dx_rt.services.ticking import TickLoop
 from p3dx_rt.services.trajectory_prep import (
@@ -73,7 +75,7 @@ class ServiceFailure(RuntimeError):
     """The service cannot go on (a permanent link error, a crashed task): the process must exit non-zero."""
 
 
-def _default_controller(config: ServiceConfig) -> tuple[Any, Any]:
+def _default_controller(config: ServiceConfig) -> tuple[Controller, VelocityMapper | None]:
     """The configured controller preset at the loop's period, plus its velocity mapper."""
     from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
     from p3dx_rt.mapping import MappingConfig, VelocityMapper
@@ -118,9 +120,9 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         config: ServiceConfig,
         *,
         clock: Callable[[], float] = time.monotonic,
-        controller_factory: Callable[[ServiceConfig], tuple[Any, Any]] | None = None,
+        controller_factory: ControllerFactory | None = None,
         client_factory: Callable[..., RobotLink] | None = None,
-        notifier: Any | None = None,
+        notifier: Notifier | None = None,
     ) -> None:
         self.config = config
         self.clock = clock
@@ -161,8 +163,8 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         self.last_command: tuple[int, int] = (0, 0)
         self.last_telemetry: dict[str, Any] | None = None
         self._traj: _Trajectory | None = None
-        self._controller: Any | None = None
-        self._mapper: Any | None = None
+        self._controller: Controller | None = None
+        self._mapper: VelocityMapper | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._worker: Worker | None = None
         self._timer: PreciseTimer | None = None
@@ -171,7 +173,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         self._quarantine_left = 0
         self._window_end_handle: asyncio.TimerHandle | None = None
         self._shutdown = asyncio.Event()
-        self._sip_waiter: asyncio.Future[Any] | None = None
+        self._sip_waiter: asyncio.Future[RobotState | None] | None = None
         self._last_used_seq: int | None = None
         self._last_cmd_t: float | None = None
         self._check_timer: asyncio.TimerHandle | None = None
@@ -346,23 +348,22 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
             waiter.set_result(None)
 
     # ================================================================= SIPs
-    def _on_sip(self, st: Any) -> None:
+    def _on_sip(self, st: RobotState) -> None:
         """Every decoded SIP: update safety, publish odom, release a phase-locked tick."""
         self.latest = st
         sup = self.safety
+        # RobotState's fields are already typed (bools, ints, floats): no conversions here
         sup.on_robot_state(
             st.t,
             v=st.v,
             omega=st.omega,
-            stall=bool(st.stall_left or st.stall_right),
-            bumpers=(int(st.bumpers_front) << 8) | int(st.bumpers_rear),
-            battery_v=float(st.battery_v),
-            estop_pressed=bool(st.estop_pressed),
+            stall=st.stall_left or st.stall_right,
+            bumpers=(st.bumpers_front << 8) | st.bumpers_rear,  # SafetySupervisor keeps one packed mask
+            battery_v=st.battery_v,
+            estop_pressed=st.estop_pressed,
         )
         # the pose ages the guard's readings now; this SIP's readings join after the command is written
-        self.collision.observe_pose(
-            st.t, st.x, st.y, st.theta, st.v, sonar_on=bool(st.sonar) or bool(getattr(st, "flags", 0) & 0b11110)
-        )
+        self.collision.observe_pose(st.t, st.x, st.y, st.theta, st.v, sonar_on=bool(st.sonar or st.flags & 0b11110))
         if sup.state is S.STOPPING and not sup.shutting_down:
             sup.check(st.t)
         waiter = self._sip_waiter
@@ -382,7 +383,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
                     return
         self._after_sip(st)
 
-    def _after_sip(self, st: Any) -> None:
+    def _after_sip(self, st: RobotState) -> None:
         """What a SIP teaches that the command just written did not need to wait for."""
         if st.sonar:
             self.collision.observe_readings(st.sonar)
@@ -406,19 +407,19 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
 
     # ================================================================= wire
     def _write_velocity(self, v: float, w: float) -> None:
-        cmd = quantise_velocity(v, w)
+        cmd = quantise_pair(v, w)  # the one rounding: the driver gets the integers it writes
         client = self.client
         if client is None or not self.safety.linked:
             return
         try:
-            client.set_velocity(cmd.v_mm_s, cmd.omega_deg_s)
+            client.set_velocity(*cmd)
         except Exception as exc:  # noqa: BLE001 - the link-loss path handles the rest
             self.write_errors += 1
             log.warning("velocity write failed: %r", exc)
             return
         self.commands_written += 1
         self._wire = (v, w)
-        self.last_command = (cmd.v_mm_s, cmd.omega_deg_s)
+        self.last_command = cmd
         self._last_cmd_t = self.clock()
 
     def _write_zero(self) -> None:

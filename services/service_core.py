@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     from p3dx_rt.collision import CollisionGuard
     from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.control_step import Controller, ControlOutput
     from p3dx_rt.loopstats import LoopStats, TickStats
+    from p3dx_rt.mapping import VelocityMapper
+    from p3dx_rt.reference import RefSample
     from p3dx_rt.safety import SafetySupervisor, ServiceState, Transition
     from p3dx_rt.schedule import TickScheduler
     from p3dx_rt.services.link_supervisor import LinkSupervisor
@@ -24,7 +27,20 @@ if TYPE_CHECKING:
     from p3dx_rt.services.trajectory_prep import _Trajectory
     from p3dx_rt.state import RobotState
 
-__all__ = ["ServiceCore"]
+__all__ = ["ControllerFactory", "Notifier", "ServiceCore"]
+
+
+class Notifier(Protocol):
+    """What the service tells its supervisor (systemd's sd_notify: `sdnotify.SdNotifier`)."""
+
+    def ready(self, status: str | None = None) -> bool: ...
+    def status(self, text: str) -> bool: ...
+    def watchdog(self, now: float | None = None) -> bool: ...
+    def stopping(self, status: str | None = None) -> bool: ...
+
+
+#: builds the controller and its velocity mapper (None: a torque plant, no velocity interface)
+ControllerFactory = Callable[["ServiceConfig"], "tuple[Controller, VelocityMapper | None]"]
 
 
 class ServiceCore:
@@ -34,7 +50,7 @@ class ServiceCore:
         config: ServiceConfig
         clock: Callable[[], float]
         T: float
-        notifier: Any
+        notifier: Notifier
         safety: SafetySupervisor
         collision: CollisionGuard
         stats: LoopStats
@@ -56,11 +72,11 @@ class ServiceCore:
         worker_steps: int
         exit_clean: bool | None
         failure: str | None
-        _controller_factory: Callable[[ServiceConfig], tuple[Any, Any]]
+        _controller_factory: ControllerFactory
         _listeners: dict[str, list[Callable[[dict[str, Any]], None]]]
         _traj: _Trajectory | None
-        _controller: Any | None
-        _mapper: Any | None
+        _controller: Controller | None
+        _mapper: VelocityMapper | None
         _loop: asyncio.AbstractEventLoop | None
         _worker: Worker | None
         _timer: PreciseTimer | None
@@ -69,7 +85,7 @@ class ServiceCore:
         _quarantine_left: int
         _window_end_handle: asyncio.TimerHandle | None
         _shutdown: asyncio.Event
-        _sip_waiter: asyncio.Future[Any] | None
+        _sip_waiter: asyncio.Future[RobotState | None] | None
         _last_used_seq: int | None
         _last_cmd_t: float | None
         _check_timer: asyncio.TimerHandle | None
@@ -88,10 +104,18 @@ class ServiceCore:
         def fail(self, why: str, exc: BaseException | None = None) -> None: ...
         def _event(self, kind: str, payload: dict[str, Any]) -> None: ...
         def _publish(self, kind: str, payload: dict[str, Any]) -> None: ...
-        def _telemetry(self, tick: TickStats, st: Any, ref: Any, out: Any, v: float, w: float) -> dict[str, Any]: ...
+        def _telemetry(
+            self,
+            tick: TickStats,
+            st: RobotState | None,
+            ref: RefSample | None,
+            out: ControlOutput | None,
+            v: float,
+            w: float,
+        ) -> dict[str, Any]: ...
         def _on_transition(self, tr: Transition) -> None: ...
         def _on_safety_event(self, kind: str, payload: dict[str, Any]) -> None: ...
-        def _on_sip(self, st: Any) -> None: ...
+        def _on_sip(self, st: RobotState) -> None: ...
         def _schedule_check(self) -> None: ...
         def _reset_motion(self) -> None: ...
         def _send_enable(self, on: bool) -> None: ...

@@ -7,9 +7,12 @@ import logging
 import math
 from typing import Any
 
+from p3dx_rt.controller import ControlOutput
 from p3dx_rt.loopstats import TickStats
+from p3dx_rt.reference import RefSample
 from p3dx_rt.safety import ServiceState, Transition
 from p3dx_rt.services.service_core import ServiceCore
+from p3dx_rt.state import RobotState
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -47,7 +50,15 @@ class TelemetryPublisher(ServiceCore):
                 self.listener_errors += 1
                 log.exception("%s listener failed", kind)
 
-    def _telemetry(self, tick: TickStats, st: Any, ref: Any, out: Any, v: float, w: float) -> dict[str, Any]:
+    def _telemetry(
+        self,
+        tick: TickStats,
+        st: RobotState | None,
+        ref: RefSample | None,
+        out: ControlOutput | None,
+        v: float,
+        w: float,
+    ) -> dict[str, Any]:
         pose = None if st is None else {"x": st.x, "y": st.y, "theta": st.theta}
         reference = None if ref is None else {"x": ref.x, "y": ref.y, "theta": ref.theta}
         err = None
@@ -94,7 +105,7 @@ def _jsonable(obj: Any) -> Any:
 _STATE_FIELDS: tuple[str, ...] = ()
 
 
-def state_dict(st: Any) -> dict[str, Any]:
+def state_dict(st: RobotState) -> dict[str, Any]:
     """`RobotState.as_dict()` without its recursive copy (every field is immutable): once per SIP."""
     global _STATE_FIELDS
     if not _STATE_FIELDS:

@@ -6,6 +6,8 @@ import dataclasses
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from p3dx_rt.controller import ControllerConfig, ControlOutput, SlidingModeController
@@ -15,6 +17,7 @@ from p3dx_rt.mapping import (
     VelocityMapper,
     WheelCommand,
     commanded_speeds,
+    quantise_pair,
     quantise_velocity,
     split_wheels,
 )
@@ -138,3 +141,42 @@ def test_mapping_config_from_params() -> None:
     params = RobotParams(trans_vel_max_m_s=0.8, rot_vel_max_deg_s=120.0, axle_distance_m=0.357)
     m = MappingConfig.from_params(params, "estimated", accel_m_s2=0.3)
     assert (m.mode, m.v_max_m_s, m.omega_max_deg_s, m.track_m, m.accel_m_s2) == ("estimated", 0.8, 120.0, 0.357, 0.3)
+
+
+# ---- the write path's one rounding and the mapper's clamp, inlined: the same numbers as the formulas
+
+
+def _half_away(x: float) -> int:
+    """The reference rounding: half away from zero, written the plain way."""
+    return int(math.floor(abs(x) + 0.5)) * (1 if x >= 0 else -1)
+
+
+_speeds = st.floats(-2000.0, 2000.0, allow_nan=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(v=_speeds, w=_speeds)
+def test_quantise_pair_is_round_half_away_from_zero(v: float, w: float) -> None:
+    q = quantise_pair(v / 1000.0, w)
+    assert q == (_half_away((v / 1000.0) * 1000.0), _half_away(w * (180.0 / math.pi)))
+    assert q == (quantise_velocity(v / 1000.0, w).v_mm_s, quantise_velocity(v / 1000.0, w).omega_deg_s)
+
+
+@pytest.mark.parametrize("mm_s", [0.5, 1.5, 2.5, -0.5, -1.5, -2.5, 0.49999999999999994, -0.0, 0.0, 999.5, -999.5])
+def test_quantise_pair_at_the_halves(mm_s: float) -> None:
+    assert quantise_pair(mm_s / 1000.0, 0.0)[0] == _half_away((mm_s / 1000.0) * 1000.0)
+
+
+def test_quantise_pair_refuses_what_has_no_integer() -> None:
+    with pytest.raises(ValueError):
+        quantise_pair(math.nan, 0.0)
+    with pytest.raises(OverflowError):
+        quantise_pair(0.0, math.inf)
+
+
+@settings(max_examples=300, deadline=None)
+@given(v=st.floats(-5.0, 5.0), w=st.floats(-20.0, 20.0))
+def test_limit_clamps_as_the_plain_formula(v: float, w: float) -> None:
+    m = mapper(v_max_m_s=1.2, omega_max_deg_s=300.0)
+    wm = math.radians(300.0)
+    assert m.limit(v, w) == (max(-1.2, min(1.2, v)), max(-wm, min(wm, w)))
