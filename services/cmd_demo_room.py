@@ -15,6 +15,7 @@ import asyncio
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,7 @@ def _clearance(pose: tuple[float, float, float], segs: list[Seg], front: float, 
     return rectangle_clearance(pose, segs, front, rear, hw)
 
 
-async def _drive(out: Path, clearance_m: float, period_s: float, say: Any) -> dict[str, Any]:
+async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[str], None]) -> dict[str, Any]:
     from p3dx_rt.collision import P3DX_SONAR_RING
     from p3dx_rt.config import load_config
     from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer

@@ -8,9 +8,13 @@ bytes itself: every write goes through one of these methods.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from p3dx_rt.state import RobotState
+
+if TYPE_CHECKING:
+    from p3dx_rt.drivers.client import Identity
+    from p3dx_rt.drivers.errors import ArcosConnectionError
 
 __all__ = ["RobotLink"]
 
@@ -22,18 +26,18 @@ class RobotLink(Protocol):
     #: called with every accepted state (one per SIP), in order, on the loop
     on_state: list[Callable[[RobotState], None]]
     #: called once when the link is lost (the exception says why)
-    on_link_lost: list[Callable[[Any], None]]
+    on_link_lost: list[Callable[[ArcosConnectionError], None]]
     #: the freshest state, None before the first SIP
     latest: RobotState | None
     #: who answered the handshake (name, class, subclass), for status
-    identity: Any
+    identity: Identity | None
 
     @property
     def sip_cycle_s(self) -> float:
         """The robot's SIP period (from its CONFIG packet, else the ARCOS default)."""
         ...
 
-    async def connect(self) -> Any:
+    async def connect(self) -> object:
         """Open the port and do the handshake; raises on failure (permanent errors say so)."""
         ...
 
