@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from p3dx_rt.geometry import point_distance
 from p3dx_rt.params import MassSchedule, RobotParams
 from p3dx_rt.plant import ServoConfig, ServoPlant
 
@@ -266,8 +267,4 @@ def _lerp(a: tuple[float, float, float], b: tuple[float, float, float], f: float
 
 
 def _dist_to(p: tuple[float, float, float], seg: tuple[float, float, float, float]) -> float:
-    x1, y1, x2, y2 = seg
-    ex, ey = x2 - x1, y2 - y1
-    ll = ex * ex + ey * ey
-    t = 0.0 if ll == 0 else max(0.0, min(1.0, ((p[0] - x1) * ex + (p[1] - y1) * ey) / ll))
-    return math.hypot(x1 + t * ex - p[0], y1 + t * ey - p[1])
+    return point_distance(p[0], p[1], seg)
