@@ -1,6 +1,10 @@
 """`LinkSupervisor` on its own: a scripted `RobotLink` whose connect, SIPs and loss the test fires,
 on the virtual clock (tests/support/clock.py). Nothing here sleeps: the supervisor's timers are the
-virtual clock's, the test moves time and lets the loop run the woken coroutine."""
+virtual clock's, the test moves time and lets the loop run the woken coroutine.
+
+Size: one piece because the sequences, the (phase, event) table and the hypothesis model all
+drive the same scripted link and rig, and the table and the model must agree with each other.
+"""
 
 from __future__ import annotations
 
