@@ -45,8 +45,11 @@ class RobotLink(Protocol):
         """Orderly close: zero velocity, motors off, CLOSE."""
         ...
 
-    def set_velocity(self, v_mm_s: float, omega_deg_s: float) -> None:
-        """Translational (mm/s) and rotational (deg/s) velocity, written now in one write."""
+    def set_velocity(self, v_mm_s: int, omega_deg_s: int) -> None:
+        """Translational (mm/s) and rotational (deg/s) velocity, written now in one write.
+
+        The service passes the quantised command (`mapping.quantise_pair`): the integers VEL and
+        RVEL carry, so nothing is rounded twice."""
         ...
 
     def estop(self) -> None:

@@ -400,6 +400,26 @@ async def test_estop_during_connect_is_written_as_soon_as_the_robot_answers() ->
     assert task.done() and svc.connects == 1
 
 
+async def test_the_service_hands_the_link_the_quantised_integers() -> None:
+    clock = VirtualClock()
+    link = ScriptedLink(clock)
+    svc = _service(clock, link)
+    task = asyncio.create_task(svc.link.run())
+    await settle()
+    link.accept()
+    await settle()
+    link.sip()
+    await settle()
+    svc._write_velocity(0.1235, 0.0505)  # 123.5 mm/s rounds away from zero; 2.89 deg/s
+    svc._write_velocity(-0.1235, -0.0505)
+    assert link.calls[-2:] == [("vel", 124, 3), ("vel", -124, -3)]
+    assert all(type(x) is int for call in link.calls[-2:] for x in call[1:])
+    assert svc.last_command == (-124, -3)
+    svc.link.stop()
+    await settle()
+    assert task.done()
+
+
 async def test_the_service_counts_and_reports_what_the_supervisor_counts() -> None:
     clock = VirtualClock()
     link = ScriptedLink(clock)
