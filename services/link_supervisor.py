@@ -102,6 +102,7 @@ class LinkSupervisor:
         self._stop: asyncio.Future[None] | None = None
         self._lost: asyncio.Future[None] | None = None
         self._first: asyncio.Future[None] | None = None
+        self._running = False
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -117,6 +118,9 @@ class LinkSupervisor:
 
     async def run(self) -> None:
         """Keep the link up until `stop()` (returns) or a permanent error (returns, phase FAILED)."""
+        if self._running:
+            raise RuntimeError("LinkSupervisor.run() is already running: one supervisor keeps one link")
+        self._running = True
         loop = asyncio.get_running_loop()
         if self._call_later is None:
             self._call_later = loop.call_later

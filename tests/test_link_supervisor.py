@@ -360,6 +360,15 @@ async def test_stop_during_backoff_ends_at_once_and_a_loss_after_stop_is_not_rep
     assert rig2.kinds("lost") == [] and rig2.sup.link is link  # left attached for the orderly close
 
 
+async def test_a_second_run_is_refused_and_changes_nothing() -> None:
+    rig = Rig()
+    await rig.start()
+    with pytest.raises(RuntimeError, match="already running"):
+        await rig.sup.run()
+    assert rig.sup.phase is P.CONNECTING and len(rig.links) == 1
+    await rig.close()
+
+
 # ----------------------------------------------------------------------------- the service's wiring
 
 
