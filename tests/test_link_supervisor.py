@@ -383,6 +383,21 @@ def _service(clock: VirtualClock, link: ScriptedLink) -> Any:
     return svc
 
 
+def test_the_production_factory_builds_a_fresh_arcos_client_per_attempt() -> None:
+    from p3dx_rt.config import load_config
+    from p3dx_rt.drivers.client import ArcosClient
+    from p3dx_rt.services.link_supervisor import arcos_link_factory
+
+    cfg = load_config(port="tcp://127.0.0.1:9", timeouts={"link_lost_s": 0.45}, reconnect={"connect_timeout_s": 2.5})
+    clock = VirtualClock()
+    make = arcos_link_factory(cfg, clock)
+    a, b = make(), make()
+    assert isinstance(a, ArcosClient) and a is not b and isinstance(a, RobotLink)
+    assert a.url == "tcp://127.0.0.1:9" and a.clock is clock and a.connect_timeout_s == 2.5
+    assert a.sip_timeout_cycles == 5  # ceil(0.45 / 0.1): the driver's backstop after the service's stale-state fault
+    assert a.keepalive_s == cfg.timeouts.keepalive_s
+
+
 async def test_estop_during_connect_is_written_as_soon_as_the_robot_answers() -> None:
     from p3dx_rt.safety import ServiceState
 
