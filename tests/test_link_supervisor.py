@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as hs
-from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
 from p3dx_rt.config import ReconnectConfig
 from p3dx_rt.drivers.errors import PermanentLinkError
@@ -632,21 +632,42 @@ class SupervisorMachine(RuleBasedStateMachine):
             return
         self.phase = nxt
 
-    @precondition(lambda self: self.phase not in (P.STOPPED, P.FAILED))
-    @rule(event=hs.sampled_from([e for e in EVENTS if e not in ("advance", "stop")]))
-    def event(self, event: str) -> None:
+    # one rule per event, so a sequence such as refuse, advance, accept, sip is likely; the two
+    # final events (a permanent error, stop) fire on one draw in eight so runs go on long enough
+    def _step(self, event: str) -> None:
         self._run(event)
         self._expect(event)
+
+    @rule()
+    def accept(self) -> None:
+        self._step("accept")
+
+    @rule()
+    def refuse(self) -> None:
+        self._step("refuse")
+
+    @rule()
+    def sip(self) -> None:
+        self._step("sip")
+
+    @rule()
+    def lose(self) -> None:
+        self._step("lose")
+
+    @rule(draw=hs.integers(0, 7))
+    def refuse_permanent(self, draw: int) -> None:
+        if draw == 0:
+            self._step("refuse_permanent")
+
+    @rule(draw=hs.integers(0, 7))
+    def stop(self, draw: int) -> None:
+        if draw == 0:
+            self._step("stop")
 
     @rule(dt=hs.sampled_from([0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 2.9, 3.0, 4.0]))
     def advance(self, dt: float) -> None:
         self._run("advance", dt)
         self._expect("advance", dt)
-
-    @rule()
-    def stop(self) -> None:
-        self._run("stop")
-        self._expect("stop")
 
     @invariant()
     def agrees_with_the_model(self) -> None:
@@ -655,6 +676,9 @@ class SupervisorMachine(RuleBasedStateMachine):
         assert sup.backoff == pytest.approx(self.backoff)
         assert (sup.connects, sup.connect_failures) == (self.connects, self.failures)
         assert len(self.rig.kinds("connected")) == self.connects
+        assert len(self.rig.kinds("failed")) == self.failures
+        attached = len(self.rig.kinds("attach")) - len(self.rig.kinds("detach"))
+        assert attached == (0 if sup.link is None else 1)  # every attach is undone exactly once
 
     @invariant()
     def only_the_attached_link_is_wired(self) -> None:
