@@ -88,7 +88,7 @@ class TelemetryPublisher(ServiceCore):
         return d
 
 
-def _jsonable(obj: Any) -> Any:
+def _jsonable(obj: object) -> object:
     if obj is None or isinstance(obj, (str, int, float, bool)):
         return obj
     if hasattr(obj, "_asdict"):
