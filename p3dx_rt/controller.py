@@ -210,12 +210,16 @@ def _forward(vx: float, vy: float, th: float, vh: float) -> tuple[float, float]:
 
 
 class RefLike(Protocol):
-    """What the controller needs of a reference sample (``trajectories.RefSample`` fits)."""
+    """What the controller needs of a reference sample (``trajectories.RefSample`` fits; read-only)."""
 
-    x: float
-    y: float
-    vx: float
-    vy: float
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def vx(self) -> float: ...
+    @property
+    def vy(self) -> float: ...
 
 
 class ParamsLike(Protocol):
