@@ -121,9 +121,30 @@ class RosNode:
         return [str(r.ok.key_expr) for r in self.session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
 
     def call_empty(self, name: str) -> list[Any]:
-        req = b"\x00\x01\x00\x00\x00"  # CDR header + the one-byte placeholder of an empty struct
-        att = W.Attachment(1, time.time_ns(), b"\x42" * 16).encode()
-        return list(self.session.get(f"0/{name}/std_srvs::srv::dds_::Empty_/*", payload=req, attachment=att, timeout=5))
+        """Call a std_srvs/Empty service as rmw_zenoh does: node and service-client tokens first (the
+        service serves only a caller a live graph token backs), the client's GID in the attachment."""
+        zid = str(self.session.info.zid())
+        t = "std_srvs/srv/Empty"
+        client = W.entity_token(
+            0, zid, 0, 1, "SC", "", "ros_peer", f"/{name}", t, W.Codec().type_hash(t), W.DEFAULT_QOS
+        )
+        tokens = [
+            self.session.liveliness().declare_token(W.node_token(0, zid, 0, "", "ros_peer")),
+            self.session.liveliness().declare_token(client),
+        ]
+        try:
+            req = b"\x00\x01\x00\x00\x00"  # CDR header + the one-byte placeholder of an empty struct
+            att = W.Attachment(1, time.time_ns(), W.gid_of(client)).encode()
+            key = f"0/{name}/std_srvs::srv::dds_::Empty_/*"
+            for _ in range(50):  # the service learns the client's token through the router first
+                replies = list(self.session.get(key, payload=req, attachment=att, timeout=5))
+                if replies and replies[0].ok is not None:
+                    return replies
+                time.sleep(0.1)
+            return replies
+        finally:
+            for tok in tokens:
+                tok.undeclare()
 
     def close(self) -> None:
         self.session.close()
