@@ -17,7 +17,6 @@ A slow subscriber can delay the lane it is on; never the others, and never the e
 from __future__ import annotations
 
 import asyncio
-import collections
 import logging
 import math
 import threading

@@ -22,7 +22,6 @@ import collections
 import contextlib
 import logging
 import math
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ import zenoh
 
 from p3dx_rt.authority import Front, Principal, anonymous
 from p3dx_rt.services import api
+from p3dx_rt.services.lanes import BoundedLane
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.config import Ros2Config
@@ -50,32 +50,6 @@ MAX_PENDING_QUERIES = 32
 MAX_PENDING_SENDERS = 8
 #: zenoh-bridge-ros2dds carries no sender identity: the bridge itself is the one principal
 ROS2DDS = Principal(Front.ROS2, "ros2dds-bridge", True, "zenoh-bridge-ros2dds: DDS senders are not visible")
-
-
-class _Output(threading.Thread):
-    def __init__(self) -> None:
-        super().__init__(name="p3dx-ros2-out", daemon=True)
-        self.q: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
-        self.errors = 0
-        self.dropped = 0
-
-    def submit(self, fn: Callable[[], None], *, droppable: bool = True) -> None:
-        if droppable and self.q.qsize() > _OUT_MAX:
-            self.dropped += 1
-            return
-        self.q.put(fn)
-
-    def run(self) -> None:
-        while (fn := self.q.get()) is not None:
-            try:
-                fn()
-            except Exception:  # noqa: BLE001 - one bad message must not stop publishing
-                self.errors += 1
-                log.exception("ros2 output failed")
-
-    def stop(self, timeout: float = 1.0) -> None:
-        self.q.put(None)
-        self.join(timeout)
 
 
 def decode_twist(codec: W.Codec, data: bytes, stamped: bool) -> tuple[float, float]:
@@ -138,7 +112,7 @@ class Ros2Node:
         self._pubs: dict[str, tuple[Any, W.Sequencer]] = {}
         self._entities: list[Any] = []
         self._unlisten: list[Callable[[], None]] = []
-        self._out = _Output()
+        self._out = BoundedLane("p3dx-ros2-out", _OUT_MAX + 1, logger=log)
         self._timer: asyncio.TimerHandle | None = None
         self._sips: collections.deque[float] = collections.deque(maxlen=64)
         self._latest: dict[str, Any] | None = None
