@@ -56,6 +56,9 @@ class _Trajectory:
         refs = self._refs
         if j in refs:
             return
+        # a tick at j - 3 asks for j: what is older than its next tick (j - 2) is never read again
+        for old in [k for k in refs if k < j - 2]:
+            del refs[old]
         many = getattr(self.built, "sample_many", None)
         if many is None:
             refs[j] = self.built.sample(j * T)
