@@ -39,7 +39,7 @@ from p3dx_rt.arcos.framing import StreamParser  # noqa: E402
 from p3dx_rt.arcos.packets import SIP_MOVING, SIP_STOPPED, decode_sip  # noqa: E402
 from p3dx_rt.arcos.units import Odometry, sip_to_state, units_for_subclass  # noqa: E402
 from p3dx_rt.collision import CollisionConfig, CollisionGuard  # noqa: E402
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig  # noqa: E402
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig  # noqa: E402
 from p3dx_rt.mapping import quantise_velocity  # noqa: E402
 from p3dx_rt.safety import SafetyLimits, SafetySupervisor, SafetyTimeouts  # noqa: E402
 

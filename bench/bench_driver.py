@@ -176,7 +176,7 @@ def figures_for(kind: str, m: dict[str, list[float]]) -> list[dict]:
 async def hot_loop(n: int = 5000) -> float:
     """Receive path with a warm cache: the same SIP bytes fed ``n`` times into a connected client."""
     from p3dx_rt.arcos import commands as C
-    from p3dx_rt.drivers.fake_robot import FakeRobot
+    from p3dx_rt.drivers.fake import FakeRobot
 
     robot = FakeRobot()
     robot.connect(0.0)

@@ -41,7 +41,7 @@ if str(ROOT) not in sys.path:
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.arcos.framing import StreamParser  # noqa: E402
 from p3dx_rt.arcos.packets import SIP_TYPES  # noqa: E402
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer, register, unregister  # noqa: E402
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer, register, unregister  # noqa: E402
 from p3dx_rt.drivers.fault_proxy import FaultLink, FaultSpec, PtyFaultProxy  # noqa: E402
 from p3dx_rt.drivers.proxy import register_link, unregister_link  # noqa: E402
 from p3dx_rt.drivers.transports import proxy_factory  # noqa: E402

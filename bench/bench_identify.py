@@ -108,7 +108,7 @@ async def _fake_servo(mass: float, seed: int, path: Path, duration: float) -> No
 
     import numpy as np
 
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.drivers.client import ArcosClient
 
     loop = asyncio.get_running_loop()

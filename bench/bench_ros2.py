@@ -35,7 +35,7 @@ from bench.procs import proc_cpu_s, stop  # noqa: E402
 from bench.rig import latency_after, ms, peer_json5, pty_robot, start_service, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.config import load_config  # noqa: E402
-from p3dx_rt.drivers import fake_robot as fr  # noqa: E402
+from p3dx_rt.drivers import fake as fr  # noqa: E402
 from p3dx_rt.services import zenoh_config as zc  # noqa: E402
 from p3dx_rt.services.ros2 import wire as W  # noqa: E402
 from p3dx_rt.services.ros2.messages import Builder  # noqa: E402

@@ -136,7 +136,7 @@ async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict
     robot_id = f"soak{os.getpid()}"
     # The fake robot lives here, not in the service: its command history (a 10^5-entry deque,
     # ~25 entries/s) would otherwise be measured as the service's RSS growth.
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 
     robot_server = FakeRobotServer(FakeRobot(FakeRobotConfig(seed=1)))
     pty_path = await robot_server.serve_pty()

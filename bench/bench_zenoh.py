@@ -43,7 +43,7 @@ from bench.common import figure, pct, print_figures, write_results  # noqa: E402
 from bench.procs import proc_rss_mb, stop  # noqa: E402
 from bench.rig import CLI, latency_after, ms, peer_json5, pty_robot, start_service, wait_for, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
-from p3dx_rt.drivers import fake_robot as fr  # noqa: E402
+from p3dx_rt.drivers import fake as fr  # noqa: E402
 from p3dx_rt.services import zenoh_config as zc  # noqa: E402
 from p3dx_rt.services.router import RouterProcess, free_port  # noqa: E402
 

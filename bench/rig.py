@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.drivers import fake as fr
 
 __all__ = [
     "CLI",

@@ -360,7 +360,7 @@ async def umbmark(
     operator: OperatorTruth | None = None,
 ) -> dict[str, Any]:
     """The whole procedure on ``port``; returns the result dict (JSON keys plus details)."""
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.drivers.client import ArcosClient
     from p3dx_rt.drivers.transports import parse_port_url
     from p3dx_rt.umbmark import arcos_parameters, borenstein, e_max_syst

@@ -67,7 +67,7 @@ def _clearance(pose: tuple[float, float, float], segs: list[Seg], front: float, 
 async def _drive(out: Path, clearance_m: float, period_s: float, say: Any) -> dict[str, Any]:
     from p3dx_rt.collision import P3DX_SONAR_RING
     from p3dx_rt.config import load_config
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
     from p3dx_rt.safety import CommandRejected, ServiceState
     from p3dx_rt.services.robot_service import RobotService
     from p3dx_rt.services.sdnotify import SdNotifier

@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     import signal
     import sys
 
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 
     logging.basicConfig(
         stream=sys.stderr,

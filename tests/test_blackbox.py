@@ -159,7 +159,7 @@ async def test_real_service_estop_is_written_out(tmp_path, service):
     from support import free_port, wait_for
 
     from p3dx_rt.config import load_config
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.safety import ServiceState
 
     name = f"bb{free_port()}"

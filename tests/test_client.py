@@ -13,7 +13,7 @@ from p3dx_rt.arcos.framing import StreamParser, frame
 from p3dx_rt.arcos.packets import SyncReply, encode_sync_reply
 from p3dx_rt.drivers.client import ArcosClient, ClientState
 from p3dx_rt.drivers.errors import ArcosConnectionError, ArcosHandshakeError, ArcosProtocolError, ArcosTimeoutError
-from p3dx_rt.drivers.fake_robot import Conn, FakeRobot, FakeRobotServer, register, unregister
+from p3dx_rt.drivers.fake import Conn, FakeRobot, FakeRobotServer, register, unregister
 from p3dx_rt.drivers.transports import PortSpec, Transport, open_transport
 
 pytestmark = pytest.mark.timeout(30)

@@ -19,7 +19,7 @@ from support import wait_for
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.sdnotify import SdNotifier

@@ -11,7 +11,7 @@ from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.arcos.framing import StreamParser
 from p3dx_rt.arcos.packets import SIP_MOVING, SIP_STOPPED, decode_config, decode_sip
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig
 
 NOMINAL_REV = round(math.pi * 500 * 128 / 8)  # the fake's 0.5 m wheelbase, 128 ticks/mm
 

@@ -20,7 +20,7 @@ from p3dx_rt.arcos.packets import (
     decode_sync_reply,
 )
 from p3dx_rt.arcos.units import Odometry, units_for_subclass
-from p3dx_rt.drivers.fake_robot import Conn, FakeFaults, FakeRobot, FakeRobotConfig, SonarMap
+from p3dx_rt.drivers.fake import Conn, FakeFaults, FakeRobot, FakeRobotConfig, SonarMap
 
 
 class Harness:

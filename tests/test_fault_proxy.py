@@ -17,7 +17,7 @@ from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.framing import StreamParser
 from p3dx_rt.drivers.client import ArcosClient
 from p3dx_rt.drivers.errors import ArcosConnectionError
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.drivers.fault_proxy import (
     FaultInjector,
     FaultLink,

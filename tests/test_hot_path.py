@@ -16,7 +16,7 @@ import pytest
 from support import service_config, start_service, wait_for
 
 from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.loop_tools import StepAborted, StepGuard
 from p3dx_rt.services.robot_service import _default_controller

@@ -174,7 +174,7 @@ def test_servo_fit_refuses_a_constant_set_point() -> None:
 
 async def _drive_fake(mass: float, seed: int, path: Path, duration: float) -> None:
     """Velocity set-points every 0.3 s (as the service writes them), recorded like `client record`."""
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.drivers.client import ArcosClient
 
     loop = asyncio.get_running_loop()

@@ -13,7 +13,7 @@ from support import wait_for
 from support.robots import drive_and_check
 
 from p3dx_rt.drivers.client import ArcosClient
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -158,7 +158,7 @@ def test_parsing_imports_no_driver_and_registers_nothing() -> None:
 
 
 def _fake_accepts(opts: dict[str, str]) -> bool:
-    from p3dx_rt.drivers.fake_robot import FakeRobotConfig
+    from p3dx_rt.drivers.fake import FakeRobotConfig
 
     try:
         FakeRobotConfig.from_options(opts)
@@ -168,7 +168,7 @@ def _fake_accepts(opts: dict[str, str]) -> bool:
 
 
 def test_fake_option_names_are_the_fake_robots() -> None:
-    from p3dx_rt.drivers.fake_robot import FakeRobotConfig
+    from p3dx_rt.drivers.fake import FakeRobotConfig
 
     with pytest.raises(ValueError) as info:
         FakeRobotConfig.from_options({"no_such_option": "1"})

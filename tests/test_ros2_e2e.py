@@ -21,7 +21,7 @@ from support.zenoh_pair import endpoint, open_client, open_listener
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.ros2 import wire as W

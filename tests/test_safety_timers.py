@@ -14,7 +14,7 @@ import math
 import pytest
 from support.clock import Timer, VirtualClock
 
-from p3dx_rt.drivers.fake_robot import Conn, FakeRobot
+from p3dx_rt.drivers.fake import Conn, FakeRobot
 from p3dx_rt.safety import CommandRejected, SafetyLimits, SafetySupervisor, SafetyTimeouts, ServiceState, StopReason
 
 S = ServiceState

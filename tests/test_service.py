@@ -14,7 +14,7 @@ from support import NotifyReader, wait_for
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.robot_service import RobotService, _default_controller
 from p3dx_rt.services.sdnotify import SdNotifier

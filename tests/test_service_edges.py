@@ -12,7 +12,7 @@ import pytest
 from support import NotifyReader, free_port, service_config, start_service, wait_for
 
 from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.robot_service import ServiceFailure
 from p3dx_rt.services.sdnotify import SdNotifier

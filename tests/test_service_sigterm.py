@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 
 
 async def _recv_until(sock: socket.socket, pred, timeout: float) -> list[list[str]]:

@@ -16,7 +16,7 @@ import pytest
 from support import Running, service_config, wait_for
 
 from p3dx_rt.controller import ControllerConfig
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.params import MassSchedule
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.robot_service import RobotService

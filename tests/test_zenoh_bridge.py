@@ -19,7 +19,7 @@ import zenoh
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.robot_service import RobotService

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from p3dx_rt.drivers.client import ClientState
-from p3dx_rt.drivers.fake_robot import Conn, FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import Conn, FakeRobot, FakeRobotConfig, FakeRobotServer
 
 __all__ = ["pty_robot", "tcp_robot", "drive_and_check"]
 
