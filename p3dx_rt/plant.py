@@ -16,6 +16,11 @@ sample, the payload mass following a `MassSchedule`. It has two integrators:
 acceleration limits, a per-wheel PI velocity servo producing torques clamped to the motor limit, and
 the same dynamics (1) underneath, so payload mass changes the response. The wheels enforce the
 non-holonomic constraint (5), so this plant carries no lateral velocity.
+
+Size: one piece for now because the servo plant is the torque plant's dynamics (1) under a PI
+loop (same gains `_gains`, same state checks) and the simulator, the fake robot and the tests
+import both from here; the servo half (`ServoConfig`, `ServoPlant`, ~330 lines) is the part to
+move out once `sim.py` (which imports both) has been split.
 """
 
 from __future__ import annotations

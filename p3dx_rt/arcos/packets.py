@@ -7,6 +7,10 @@ invalid data and never anything else.
 
 Optional trailing fields are ``None`` when absent. On the wire they can only be dropped from the
 end, so the encoders refuse a present field after an absent one.
+
+Size: one piece because it is the whole robot -> client direction of the protocol, five packet
+types each as record + encoder + decoder sharing `_check` and `PacketError`, read side by side
+with the protocol reference; `decode_robot_packet` dispatches over all of them.
 """
 
 from __future__ import annotations
