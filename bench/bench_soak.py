@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "tests"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
 
 from bench.procs import proc_cpu_s  # noqa: E402
 
@@ -37,7 +38,8 @@ PAGE = os.sysconf("SC_PAGE_SIZE")
 
 def child(interval_s: float, argv: list[str]) -> int:
     """Inside the service process: keep the circle running, print one JSON stats line per interval."""
-    from bench.bench_faults import S, circle_through, run_product_with_driver
+    from support.fault_procs import run_product_with_driver
+    from support.fault_rig import S, circle_through
 
     async def driver(svc: Any) -> None:
         lateness: list[float] = []

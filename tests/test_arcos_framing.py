@@ -7,8 +7,8 @@ import random
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support.arcos_fuzz import reference_parse  # an independent byte-by-byte oracle
 
-from bench.fuzz_parser import reference_parse  # an independent byte-by-byte oracle
 from p3dx_rt.arcos.framing import (
     MAX_SEND_COUNT,
     ROBOT_PACKET_TYPES,

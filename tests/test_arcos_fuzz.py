@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from bench.fuzz_parser import build_corpus, reference_checksum, reference_parse, run_fuzz
+from support.arcos_fuzz import build_corpus, reference_checksum, reference_parse, run_fuzz
+
 from p3dx_rt.arcos.framing import StreamParser, checksum
 
 

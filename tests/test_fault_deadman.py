@@ -5,9 +5,8 @@ SIGSTOP -> within the heartbeat lease + 0.1 s; the stop is latched."""
 from __future__ import annotations
 
 import pytest
+from support.fault_procs import row_client_death
 from support.faults import assert_row
-
-from bench.bench_faults import row_client_death
 
 
 @pytest.mark.slow

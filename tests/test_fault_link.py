@@ -1,13 +1,12 @@
-"""CI-sized fault rows for the link: cut (TCP close and silent pty), SIP blackout. The same scenario
-code as `bench/bench_faults.py` with few repetitions; any unintended motion, crash, late detection
-or missing reconnect fails the test."""
+"""CI-sized fault rows for the link: cut (TCP close and silent pty), SIP blackout. The scenarios of
+`tests/support/fault_rows.py` (which `bench/bench_faults.py` runs many times) with few repetitions;
+any unintended motion, crash, late detection or missing reconnect fails the test."""
 
 from __future__ import annotations
 
 import pytest
+from support.fault_rows import row_link_cut, row_sip_blackout
 from support.faults import assert_row
-
-from bench.bench_faults import row_link_cut, row_sip_blackout
 
 
 @pytest.mark.slow

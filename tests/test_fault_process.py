@@ -5,9 +5,8 @@ ENABLE 0, CLOSE on the wire and exit 0 within 1 s."""
 from __future__ import annotations
 
 import pytest
+from support.fault_procs import row_service_sigkill, row_service_sigterm
 from support.faults import assert_row
-
-from bench.bench_faults import row_service_sigkill, row_service_sigterm
 
 
 @pytest.mark.slow

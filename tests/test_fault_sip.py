@@ -5,9 +5,8 @@ exactly when the configured stale-state timeout says."""
 from __future__ import annotations
 
 import pytest
+from support.fault_rows import row_corruption, row_sip_timing
 from support.faults import assert_row
-
-from bench.bench_faults import row_corruption, row_sip_timing
 
 
 @pytest.mark.slow
@@ -33,14 +32,15 @@ async def test_checksum_valid_corruption_does_not_steer_the_robot(d: int) -> Non
     errors); the resulting pose jump must not steer the command. The driver's plausibility check
     refuses the 1.4 m jump (without it the command moved by 0.6-0.7); the 0.36 m jump is inside
     its bound (1.5 x top speed x SIP gap + 5 cm = 0.38 m) and still steers it: fails today."""
-    from bench.bench_faults import row_forged_sip
+    from support.fault_rows import row_forged_sip
 
     row = await row_forged_sip(1, seed=23, d=d)
     assert_row(row)
 
 
 def test_forged_sip_passes_the_checksum_with_a_1m_jump() -> None:
-    from bench.bench_faults import forge_sip
+    from support.fault_rows import forge_sip
+
     from p3dx_rt.arcos.framing import StreamParser
     from p3dx_rt.arcos.packets import SIP_STOPPED, Sip, decode_sip, encode_sip
 

@@ -4,9 +4,8 @@ velocity on the wire within a tick, FAULT, and WATCHDOG=1 withheld on a real NOT
 from __future__ import annotations
 
 import pytest
+from support.fault_rows import row_controller_stall
 from support.faults import assert_row
-
-from bench.bench_faults import row_controller_stall
 
 
 @pytest.mark.slow

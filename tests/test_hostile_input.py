@@ -4,15 +4,10 @@ error, nothing on the wire), and mutations of a captured ARCOS stream through th
 
 from __future__ import annotations
 
-import sys
 from collections import Counter
-from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.bench_hostile import (  # noqa: E402
+from support.hostile import (
     KINDS,
     capture_stream,
     captured_corpus,
@@ -23,7 +18,8 @@ from bench.bench_hostile import (  # noqa: E402
     valid_payload,
     zenoh_phase,
 )
-from p3dx_rt import schemas as SCH  # noqa: E402
+
+from p3dx_rt import schemas as SCH
 
 
 def test_generator_covers_every_kind_and_bases_are_valid() -> None:
