@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo demo-room check format test bench fuzz clean
+.PHONY: demo demo-room check format test test-fast bench fuzz clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -37,6 +37,11 @@ format: $(STAMP)
 TEST_WORKERS ?= 2
 test: check
 	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
+
+# The unit tier (about a minute, no `make check`): tests/conftest.py marks every test that brings up
+# processes, sockets, ptys, Zenoh or a running service `integration`; this runs the rest.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal -m "not integration and not slow"
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

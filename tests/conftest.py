@@ -1,9 +1,15 @@
 """Shared test configuration: the hypothesis profile for CI, shared paths, and the fixtures built
 from `tests/support/` (a fake robot on a pty or on TCP, a running service, a Zenoh pair, virtual
-time). Helpers that are not fixtures are imported straight from `support`."""
+time). Helpers that are not fixtures are imported straight from `support`.
+
+The unit tier (`make test-fast`): every test that starts a process, opens a socket, a pty or a
+Zenoh session, or runs a real service gets the `integration` marker here (from its fixtures and its
+own source, see `_is_integration`), so the tier does not depend on which file a test sits in.
+"""
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
@@ -22,6 +28,67 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 TESTS_DIR = Path(__file__).resolve().parent
 DATA_DIR = TESTS_DIR / "data"
+
+#: fixtures that bring up real I/O (a fake robot on a pty or TCP, a service, Zenoh sessions)
+IO_FIXTURES = frozenset({"pty_robot", "tcp_robot", "service", "zenoh_pair"})
+#: words in a test's own source that mean real processes, sockets, ptys, Zenoh or wall-clock waits
+IO_WORDS = (
+    "subprocess",
+    "Popen",
+    "zenoh",
+    "Zenoh",
+    "serve_pty",
+    "serve_tcp",
+    "openpty",
+    "socket",
+    "start_service",
+    "RobotService(",
+    "Rig(",
+    "row_",
+    "pty_robot",
+    "tcp_robot",
+    "time.sleep(",
+    "asyncio.sleep(",
+    "wait_for(",
+    "wait_until",
+    "run_cli",
+    "capture_stream",
+    "Thread(",
+    "FakeRobotServer",
+    "ArcosClient",
+    "open_link",
+    "connect(",
+)
+
+
+def _is_integration(item: pytest.Item) -> bool:
+    """Real I/O by fixture, or by what the test's own code (or its module, for a coroutine test
+    in a module that does I/O at all) calls; when in doubt, integration."""
+    if IO_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return True
+    fn = getattr(item, "function", None)
+    if fn is None:
+        return True
+    try:
+        src = inspect.getsource(fn)
+        mod_src = inspect.getsource(inspect.getmodule(fn))  # type: ignore[arg-type]
+    except (OSError, TypeError):
+        return True
+    if any(w in src for w in IO_WORDS):
+        return True
+    return inspect.iscoroutinefunction(fn) and any(w in mod_src for w in IO_WORDS)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", "integration: real processes, sockets, ptys, Zenoh or a running service (set by conftest)"
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if _is_integration(item):
+            item.add_marker(pytest.mark.integration)
 
 
 @pytest.fixture
