@@ -285,6 +285,9 @@ def fleet(args: argparse.Namespace, remote: RemoteRobot) -> int:
                 if row["conflict"]:
                     who = ", ".join(f"pid {s.get('pid')} on {s.get('host')}" for s in row["served_by"])
                     warn = f"  CONFLICT: {row['services']} services answer for this id ({who})"
+                if not row.get("answered", True):
+                    print(f"  {row['robot_id']:<20} no answer (alive, but its status did not reply)", flush=True)
+                    continue
                 print(
                     f"  {row['robot_id']:<20} {row['state'] or '?':<12} {fmt_pose(row['pose'])}  "
                     f"owner: {row['owner'] or '-'}{warn}",

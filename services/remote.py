@@ -289,7 +289,9 @@ class RemoteRobot:
 
 
 def fleet(session: zenoh.Session, timeout: float = 3.0) -> list[dict[str, Any]]:
-    """Robots with a live `alive` token, their state, and conflicts (two services, one id)."""
+    """Robots with a live `alive` token, their state, and conflicts (two services, one id).
+
+    A robot whose status does not answer (even asked alone) has `answered` False and no state."""
     robots = set()
     for r in session.liveliness().get(f"{ROOT}/*/alive", timeout=timeout):
         if r.ok is not None:
@@ -305,6 +307,13 @@ def fleet(session: zenoh.Session, timeout: float = 3.0) -> list[dict[str, Any]]:
             body = loads(r.ok.payload.to_bytes())
             if body.get("robot_id"):
                 by_id.setdefault(body["robot_id"], []).append(body)
+    for rid in sorted(robots - set(by_id)):
+        # alive but its reply to the wildcard query was lost or late (a loaded service): ask it alone
+        for r in session.get(f"{ROOT}/{rid}/status", timeout=timeout):
+            if r.ok is not None:
+                body = loads(r.ok.payload.to_bytes())
+                if body.get("robot_id") == rid:
+                    by_id.setdefault(rid, []).append(body)
     out = []
     for rid in sorted(robots | set(by_id)):
         sts = by_id.get(rid, [])
@@ -314,6 +323,7 @@ def fleet(session: zenoh.Session, timeout: float = 3.0) -> list[dict[str, Any]]:
         out.append(
             {
                 "robot_id": rid,
+                "answered": bool(sts),  # False: alive but no status reply; state and pose are then None
                 "state": st.get("state"),
                 "pose": svc.get("pose"),
                 "owner": (svc.get("owner") or {}).get("name") if isinstance(svc.get("owner"), dict) else None,

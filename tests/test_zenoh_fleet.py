@@ -9,12 +9,15 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 
 from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.remote import fleet
 from p3dx_rt.services.router import RouterProcess, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
@@ -58,17 +61,9 @@ def test_three_robots_on_one_router(tmp_path):
             while alive_robots(watcher) != set(ids) and time.monotonic() < end:
                 time.sleep(0.2)
             assert alive_robots(watcher) == set(ids)
-            # one fleet client sees all three, with their state
-            deadline = time.monotonic() + 15
-            while True:
-                out = subprocess.run(
-                    [*CLI, "client", "--connect", ep, "fleet", "--json"], capture_output=True, text=True, timeout=30
-                )
-                assert out.returncode == 0, out.stderr
-                rows = json.loads(out.stdout.strip().splitlines()[-1])
-                if {r["state"] for r in rows} == {"IDLE"} or time.monotonic() > deadline:
-                    break
-                time.sleep(0.3)
+            # one fleet client sees all three, with their state (once each service has answered once)
+            wait_fleet(watcher, lambda st: st == dict.fromkeys(ids, "IDLE"))
+            rows = cli_fleet(ep)
             assert [r["robot_id"] for r in rows] == ids
             assert {r["state"] for r in rows} == {"IDLE"}
             # commands reach exactly the addressed robot
@@ -79,10 +74,8 @@ def test_three_robots_on_one_router(tmp_path):
                 timeout=30,
             )
             assert out.returncode == 0 and "state READY" in out.stdout, out.stderr
-            out = subprocess.run(
-                [*CLI, "client", "--connect", ep, "fleet", "--json"], capture_output=True, text=True, timeout=30
-            )
-            states = {r["robot_id"]: r["state"] for r in json.loads(out.stdout.strip().splitlines()[-1])}
+            wait_fleet(watcher, lambda st: st.get("fleet-b") == "READY")
+            states = {r["robot_id"]: r["state"] for r in cli_fleet(ep)}
             assert states == {"fleet-a": "IDLE", "fleet-b": "READY", "fleet-c": "IDLE"}
             out = subprocess.run(
                 [*CLI, "client", "--connect", ep, "--robot", "fleet-c", "status", "--json"],
@@ -111,6 +104,49 @@ def test_three_robots_on_one_router(tmp_path):
                     p.wait(5)
                 if p.stderr:
                     p.stderr.close()
+
+
+def cli_fleet(ep: str, timeout: float = 20.0) -> list[dict[str, Any]]:
+    """`p3dx-rt client fleet --json` until every robot answered (a loaded service can miss one
+    query): a row carries a state it got, or says it got none."""
+    end = time.monotonic() + timeout
+    while True:
+        cmd = [*CLI, "client", "--connect", ep, "fleet", "--json"]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        rows: list[dict[str, Any]] = json.loads(out.stdout.strip().splitlines()[-1])
+        for r in rows:
+            assert r["answered"] or r["state"] is None, r
+        if all(r["answered"] for r in rows) or time.monotonic() > end:
+            return rows
+
+
+def wait_fleet(session: zenoh.Session, ok: Callable[[dict[str, str | None]], bool], timeout: float = 20.0) -> None:
+    """Until every robot has answered its status with the states `ok` wants (services open their
+    bridge in the background, so the first queries can find a robot alive but not yet serving)."""
+    end = time.monotonic() + timeout
+    seen: dict[str, str | None] = {}
+    while time.monotonic() < end:
+        seen = {r["robot_id"]: r["state"] for r in fleet(session, timeout=2.0) if r["answered"]}
+        if ok(seen):
+            return
+    raise AssertionError(f"fleet states not reached: {seen}")
+
+
+def test_fleet_says_no_answer_for_a_robot_that_is_alive_but_does_not_answer(zenoh_pair) -> None:
+    """A live token without a status reply is listed as 'no answer', never with a state."""
+    token = zenoh_pair.robot.liveliness().declare_token("p3dx/ghost-1/alive")
+    try:
+        base = [*CLI, "client", "--connect", zenoh_pair.endpoint, "--timeout", "1", "fleet"]
+        out = subprocess.run(base, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        line = next(ln for ln in out.stdout.splitlines() if "ghost-1" in ln)
+        assert "no answer" in line and "?" not in line and "None" not in line
+        out = subprocess.run([*base, "--json"], capture_output=True, text=True, timeout=30)
+        (row,) = json.loads(out.stdout.strip().splitlines()[-1])
+        assert row["robot_id"] == "ghost-1" and row["answered"] is False and row["state"] is None
+    finally:
+        token.undeclare()
 
 
 def test_client_without_a_service_says_so(tmp_path):
