@@ -85,10 +85,18 @@ def pytest_configure(config: pytest.Config) -> None:
     )
 
 
+def _tier(item: pytest.Item) -> int:
+    return 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("integration") else 2
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the integration tests, then run the long ones first: the xdist workers start on the
+    multi-second scenarios and fill the end with unit tests, instead of one worker finishing
+    alone on the Zenoh files that sort last (a stable sort keeps each tier in file order)."""
     for item in items:
         if _is_integration(item):
             item.add_marker(pytest.mark.integration)
+    items.sort(key=_tier)
 
 
 @pytest.fixture

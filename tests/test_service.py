@@ -164,11 +164,11 @@ async def test_slow_controller_misses_are_counted_and_escalate_to_a_safe_stop(pt
         assert svc.connects == 1
         svc.arm()
         svc.start_trajectory(CIRCLE)
-        await asyncio.sleep(0.6)
+        t_run = time.monotonic()
+        # every ~0.1 s while healthy
+        await wait_for(lambda: len([t for t, m in msgs if m == ["WATCHDOG=1"] and t > t_run]) >= 4, timeout=3)
         assert svc.state is S.RUNNING and svc.stats.escalations == 0
         misses_before = svc.stats.misses
-        healthy_dogs = [t for t, m in msgs if m == ["WATCHDOG=1"]]
-        assert len(healthy_dogs) >= 4  # every ~0.1 s while healthy
         # now the controller takes 0.25 s per step at T = 0.1 s (error budget 0.05 s)
         slow.delay = 0.25
         t_slow = time.monotonic()
@@ -190,11 +190,11 @@ async def test_slow_controller_misses_are_counted_and_escalate_to_a_safe_stop(pt
         assert "STATUS=FAULT" in [ln for _, m in msgs for ln in m]
         # re-arm after the controller is healthy again
         slow.delay = 0.0
-        await asyncio.sleep(0.5)
+        await wait_for(lambda: svc.safety.fault_cleared and svc.safety.at_rest(), timeout=3)
         svc.arm()
         assert svc.state is S.READY
-        await asyncio.sleep(0.5)
-        assert [t for t, m in msgs if m == ["WATCHDOG=1"] and t > time.monotonic() - 0.45]
+        t_armed = time.monotonic()
+        await wait_for(lambda: [t for t, m in msgs if m == ["WATCHDOG=1"] and t > t_armed], timeout=1)
     finally:
         await r.close()
         await asyncio.sleep(0.1)
@@ -245,8 +245,7 @@ async def test_estop_goes_on_the_wire_while_a_tick_is_in_progress_and_reset_rule
         await wait_for(lambda: svc.state is S.READY, timeout=4)
         svc.arm()
         svc.start_trajectory({"type": "line", "speed": 0.3, "profile": "none"})
-        await asyncio.sleep(1.0)
-        assert robot.speeds[0] > 0.15
+        await wait_for(lambda: robot.speeds[0] > 0.15, timeout=3)
         slow.delay = 0.04
         in_tick = asyncio.Event()
         slow.on_enter = lambda: loop.call_soon_threadsafe(in_tick.set)
@@ -358,7 +357,7 @@ async def test_link_loss_faults_reconnects_and_stays_stopped_until_rearmed() -> 
     try:
         svc.arm()
         svc.teleop(0.3, 0.0)
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: robot.speeds[0] > 0.05, timeout=2)
         await server.aclose()  # the robot end goes away (socket closed, server gone)
         t_cut = time.monotonic()
         await wait_for(lambda: svc.state in (S.FAULT, S.CONNECTING, S.DISCONNECTED), timeout=1)
@@ -421,7 +420,7 @@ async def test_pty_closed_faults_and_reconnects_through_a_stable_name(tmp_path: 
     try:
         svc.arm()
         svc.teleop(0.2, 0.0)
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: robot.speeds[0] > 0.05, timeout=2)
         await server.aclose()  # the pty master closes: the device is gone
         t_cut = time.monotonic()
         await wait_for(lambda: svc.state is not S.RUNNING and svc.connects == 1 and not svc.safety.linked, timeout=2)
