@@ -52,8 +52,7 @@ async def test_connect_identity_config_stream_and_clean_disconnect(robot: FakeRo
         await client.enable_motors(True)
         assert client.latest is not None and client.latest.motors_enabled
         client.set_velocity(300, 0)
-        await asyncio.sleep(1.2)
-        assert client.latest.v > 0.2
+        await client.wait_for(lambda s: s.v > 0.2, 3.0)
         await client.disconnect()
     assert client.state is ClientState.CLOSED
     tail = names(robot)[-4:]
@@ -102,7 +101,7 @@ async def test_estop_is_on_the_wire_when_the_call_returns(robot: FakeRobot) -> N
         await client.connect()
         await client.enable_motors()
         client.set_velocity(400, 0)
-        await asyncio.sleep(0.3)
+        await client.wait_for(lambda s: s.v > 0.05, 2.0)
         client.estop()
         assert names(robot)[-1] == "E_STOP"  # no await in between
         assert robot.estop_hold
@@ -173,10 +172,10 @@ async def test_bad_checksums_mid_stream_are_counted_and_the_stream_continues(rob
     client = ArcosClient("fake://bot")
     async with asyncio.timeout(5):
         await client.connect()
-        await asyncio.sleep(1.0)
-        s = client.stats()
-        assert s["parser"]["bad_checksums"] >= 2
-        assert s["sips"] >= 5 and client.connected
+        await client.wait_for(
+            lambda _: client.stats()["parser"]["bad_checksums"] >= 2 and client.stats()["sips"] >= 5, 3.0
+        )
+        assert client.connected
         await client.disconnect()
 
 
