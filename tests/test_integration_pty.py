@@ -93,8 +93,7 @@ async def test_pty_hostbaud_switch_up_and_fall_back() -> None:
             assert client.stats_.baud_switch == "switched 9600 -> 115200"
             assert client.transport.baud == 115200 and server.robot.line_baud == 115200  # type: ignore[union-attr]
             n = client.stats_.sips
-            await asyncio.sleep(0.5)
-            assert client.stats_.sips >= n + 3
+            await client.wait_for(lambda _, n=n: client.stats_.sips >= n + 3, 2.0)
             await client.disconnect()
             assert server.robot.line_baud == 9600  # CLOSE restores the robot's speed
         async with FakeRobotServer(FakeRobot(FakeRobotConfig(honour_hostbaud=False))) as server:
@@ -104,8 +103,8 @@ async def test_pty_hostbaud_switch_up_and_fall_back() -> None:
             assert client.stats_.baud_switch.startswith("fell back to 9600")
             assert client.transport.baud == 9600  # type: ignore[union-attr]
             n = client.stats_.sips
-            await asyncio.sleep(0.5)
-            assert client.stats_.sips >= n + 3 and client.connected
+            await client.wait_for(lambda _, n=n: client.stats_.sips >= n + 3, 2.0)
+            assert client.connected
             assert server.pty is not None and server.pty.garbled_in > 0  # the PULSE at 115200 was garbage
             await client.disconnect()
 

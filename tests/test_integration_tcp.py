@@ -65,7 +65,7 @@ async def test_tcp_drop_stops_the_robot_and_waits(tcp_robot) -> None:
         await client.connect()
         await client.enable_motors()
         client.set_velocity(300, 0)
-        await asyncio.sleep(0.8)
+        await client.wait_for(lambda s: s.v > 0.1, 3.0)
         client._timer_task.cancel()  # noqa: SLF001 - the client process dies: socket dropped, no CLOSE
         client.transport.close()  # type: ignore[union-attr]
         await wait_for(lambda: not robot.connected)
@@ -100,10 +100,10 @@ async def test_tcp_edge_cases_lost_echo_junk_and_bad_checksums(tcp_robot) -> Non
         client = ArcosClient(url, step_timeout_s=0.3)
         await client.connect()
         assert client.handshake_log[0] == "no reply to SYNC0 within 0.3 s"
-        await asyncio.sleep(1.0)
+        await client.wait_for(lambda _: client.stats()["parser"]["bad_checksums"] >= 2 and client.stats_.sips >= 6, 3.0)
         p = client.stats()["parser"]
         assert p["junk_bytes"] >= 8 and p["bad_checksums"] >= 2
-        assert client.connected and client.stats_.sips >= 6
+        assert client.connected
         await client.disconnect()
 
 
