@@ -284,10 +284,16 @@ async def test_proxy_corrupt_split_duplicate_reorder_keep_the_stream_parsable() 
         # generous link-loss limit: this test is about parsing, not about stale-state handling
         client = await _proxy_client("proxy+fake://?ctl=t1", sip_timeout_cycles=10)
         ctl.set("rx", corrupt=0.001, split=0.5, duplicate=0.1, reorder=0.05)
-        await asyncio.sleep(1.5)
-        p = client.stats()["parser"]
         rx, tx = ctl.rx.stats, ctl.tx.stats
-        assert rx.split_chunks > 0 and rx.duplicated_chunks + rx.reordered_chunks > 0
+        s0 = client.stats_.sips
+        # enough SIPs through the damage to have split, duplicated or reordered some
+        await client.wait_for(
+            lambda _: (
+                client.stats_.sips >= s0 + 5 and rx.split_chunks > 0 and rx.duplicated_chunks + rx.reordered_chunks > 0
+            ),
+            5.0,
+        )
+        p = client.stats()["parser"]
         assert client.connected, client.lost_error
         assert client.stats_.sips >= 5  # damaged SIPs are lost, the rest decode
         assert p["bad_checksums"] == 0 or rx.corrupted_bytes > 0
@@ -312,7 +318,7 @@ async def test_proxy_delay_adds_latency_in_order() -> None:
     assert client.stats_.handshake_s >= 3 * 0.08
     seqs: list[int] = []
     client.on_state.append(lambda s: seqs.append(s.seq))
-    await asyncio.sleep(0.6)
+    await client.wait_for(lambda _: len(seqs) >= 4, 3.0)
     assert seqs == sorted(seqs) and len(seqs) >= 4
     await client.disconnect()
 
