@@ -31,17 +31,18 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes), so xdist workers cut its
-# wall time: 2 workers ~2x on 2 cores. 4 are faster still (~3x) but starve the in-process 10 Hz
-# loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
-TEST_WORKERS ?= 2
+# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): ~95 s of CPU in ~230 s
+# on 2 workers. 3 workers on 2 cores: ~160 s with every test passing (shared machine, load ~3);
+# 4 starve the in-process 10 Hz loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
+# tests/conftest.py orders the long tests first so that no worker ends alone on a slow file.
+TEST_WORKERS ?= 3
 test: check
 	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
 
 # The unit tier (about a minute, no `make check`): tests/conftest.py marks every test that brings up
 # processes, sockets, ptys, Zenoh or a running service `integration`; this runs the rest.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal -m "not integration and not slow"
+	$(BIN)/python -m pytest tests -n 2 --dist worksteal -m "not integration and not slow"
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

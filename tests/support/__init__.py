@@ -3,7 +3,9 @@
 Imported by test files as `from support import ...` (pytest puts tests/ on sys.path); the fixtures
 built from these live in `tests/conftest.py`. Modules: `clock` (virtual time and fired timers),
 `robots` (fake robot over a pty / TCP), `zenoh_pair` (loopback sessions, scouting off), `faults`
-(the fault-row check). This module: waiting, free ports, service configs and runners, sd_notify.
+(the fault-row check), the scenarios `bench/` also runs: `fault_rig`, `fault_rows`, `fault_procs`
+(the fault table), `hostile` (hostile payloads and streams), `arcos_fuzz` (the parser fuzzer and
+its oracle). This module: waiting, free ports, service configs and runners, sd_notify.
 """
 
 from __future__ import annotations
