@@ -66,3 +66,34 @@ def test_the_one_sample_prefetch_is_bounded_too() -> None:
     worst, misses = _run_ticks(traj, 3000)
     assert worst <= 5, f"the one-sample cache grew to {worst} entries"
     assert misses == 1
+
+
+async def test_a_running_service_keeps_its_reference_cache_bounded() -> None:
+    """The same through the real tick: a service on TCP to the fake robot (SIPs every 50 ms, T =
+    0.05 s) tracks a circle for 2 batches of prefetch; the started trajectory's cache stays bounded."""
+    from support import service_config, start_service, wait_for
+    from support.robots import tcp_robot
+
+    from p3dx_rt.safety import ServiceState
+
+    async with tcp_robot(sip_ms=50) as (_server, url):
+        r = await start_service(service_config(url, loop={"period_s": 0.05}))
+        try:
+            svc = r.svc
+            svc.arm()
+            svc.start_trajectory(dict(CIRCLE))
+            traj = svc._traj
+            assert traj is not None
+            k0 = svc.stats.ticks
+            worst = 0
+
+            def enough() -> bool:
+                nonlocal worst
+                worst = max(worst, len(traj._refs))
+                return svc.stats.ticks >= k0 + 2 * PREFETCH_BATCH
+
+            await wait_for(enough, timeout=15, step=0.02)
+            assert svc.state is ServiceState.RUNNING and svc._traj is traj
+            assert worst <= BOUND, f"{worst} cached samples after {svc.stats.ticks - k0} ticks"
+        finally:
+            await r.close()
