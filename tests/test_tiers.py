@@ -8,7 +8,7 @@ import pytest
 #: modules whose every test brings up ptys, TCP, Zenoh or processes
 ALL_IO = ("test_integration_tcp.py", "test_integration_pty.py", "test_fault_link.py", "test_zenoh_fleet.py")
 #: modules of pure cores: none of their tests may be taken for integration
-ALL_PURE = ("test_arcos_units.py", "test_mapping.py", "test_schedule.py", "test_memory_bounds.py")
+ALL_PURE = ("test_arcos_units.py", "test_mapping.py", "test_schedule.py", "test_loopstats.py")
 
 
 def _items(request: pytest.FixtureRequest, module: str) -> list[pytest.Item]:
