@@ -175,8 +175,11 @@ async def test_real_service_estop_is_written_out(tmp_path, service):
         assert r.svc.state is ServiceState.IDLE
         bb = BlackBox(config.blackbox, name).attach(r.svc)
         try:
+            seen = {"telemetry": 0, "odom": 0}
+            for kind in seen:
+                r.svc.add_listener(kind, lambda _d, kind=kind: seen.__setitem__(kind, seen[kind] + 1))
             r.svc.arm()
-            await asyncio.sleep(1.0)
+            await wait_for(lambda: min(seen.values()) >= 6, timeout=5)  # history before the trigger
             r.svc.estop("test")
             await wait_for(lambda: bb.files, timeout=5, step=0.05)
         finally:
