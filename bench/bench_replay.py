@@ -81,7 +81,7 @@ async def run(quick: bool) -> list[dict[str, Any]]:
 
     from p3dx_rt.arcos.commands import Cmd
     from p3dx_rt.config import load_config
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.safety import ServiceState
     from p3dx_rt.services import zenoh_config as zc
     from p3dx_rt.services.command_keys import COMMAND_KEYS

@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "tests"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
 
 from bench.procs import proc_cpu_s  # noqa: E402
 
@@ -37,7 +38,8 @@ PAGE = os.sysconf("SC_PAGE_SIZE")
 
 def child(interval_s: float, argv: list[str]) -> int:
     """Inside the service process: keep the circle running, print one JSON stats line per interval."""
-    from bench.bench_faults import S, circle_through, run_product_with_driver
+    from support.fault_procs import run_product_with_driver
+    from support.fault_rig import S, circle_through
 
     async def driver(svc: Any) -> None:
         lateness: list[float] = []
@@ -136,7 +138,7 @@ async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict
     robot_id = f"soak{os.getpid()}"
     # The fake robot lives here, not in the service: its command history (a 10^5-entry deque,
     # ~25 entries/s) would otherwise be measured as the service's RSS growth.
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 
     robot_server = FakeRobotServer(FakeRobot(FakeRobotConfig(seed=1)))
     pty_path = await robot_server.serve_pty()

@@ -184,7 +184,7 @@ def _after(log: Callable[[str], None], e_before: float, e_after: float) -> None:
 
 def _fake_of(port: str, clock: Callable[[], float] | None) -> tuple[Any, str | None, str]:
     """(in-process fake robot or None, the name we registered it under or None, the URL to open)."""
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
     from p3dx_rt.drivers.transports import parse_port_url
 
     spec = parse_port_url(port)
@@ -201,7 +201,7 @@ def _fake_of(port: str, clock: Callable[[], float] | None) -> tuple[Any, str | N
 
 
 async def _drop_fake(name: str | None) -> None:
-    from p3dx_rt.drivers import fake_robot as fr
+    from p3dx_rt.drivers import fake as fr
 
     if name is not None:
         server = fr.registered(name)

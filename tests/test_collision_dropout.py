@@ -14,7 +14,7 @@ from test_collision import readings, wall
 
 from bench.bench_collision import ClosedLoop, true_clearance
 from p3dx_rt.collision import CollisionConfig, CollisionGuard, Reason
-from p3dx_rt.drivers.fake_robot import FakeRobotConfig
+from p3dx_rt.drivers.fake import FakeRobotConfig
 
 HOLD = 2.0  # the default; with 0 (a lost echo is free space) the service case hits the box
 LOST = 5.0  # what a sonar reports for a lost echo: its maximum range
@@ -119,7 +119,7 @@ async def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> Non
     from support import wait_for
     from test_collision_service import Rig, cfg
 
-    from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotServer
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotServer
     from p3dx_rt.safety import ServiceState
     from p3dx_rt.services.robot_service import RobotService
     from p3dx_rt.services.sdnotify import SdNotifier

@@ -11,7 +11,7 @@ from support import free_port, wait_for
 from support.zenoh_pair import endpoint, open_listener
 
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.command_keys import COMMAND_KEYS, QUERY_ONLY_KEYS, commanding
 from p3dx_rt.services.robot_service import RobotService

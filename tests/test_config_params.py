@@ -20,7 +20,7 @@ from support import start_service, wait_for
 from test_identify import _servo_data, _synthetic
 
 from p3dx_rt.config import ConfigError, load_config
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.identify import fit_servo, fit_torque, simulate_servo_axis
 from p3dx_rt.services.cmd_calibrate import config_section
 from p3dx_rt.services.cmd_identify import snippet

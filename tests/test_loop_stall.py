@@ -21,7 +21,7 @@ import pytest
 from support import Running, service_config, wait_for
 from support.clock import VirtualClock
 
-from p3dx_rt.drivers.fake_robot import FakeRobot, FakeRobotConfig, FakeRobotServer
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.sdnotify import SdNotifier
