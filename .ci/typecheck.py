@@ -20,7 +20,12 @@ from mypy import api
 ROOT = Path(__file__).resolve().parent.parent
 TREE = ROOT / "build" / "typecheck"
 # package folder inside the installed p3dx_rt -> repository folder
-MOUNTS = {"drivers": ROOT / "drivers", "services": ROOT / "services"}
+MOUNTS = {
+    "drivers": ROOT / "drivers",
+    "services": ROOT / "services",
+    "sdk": ROOT / "sdk",
+    "testing": ROOT / "testing",
+}
 
 
 def build_tree() -> Path:

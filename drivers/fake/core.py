@@ -14,6 +14,7 @@ sonar, the packet encoding and the servers are their own modules.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import random
 import time
@@ -102,6 +103,7 @@ class FakeRobot:
         self.stop_button = False  # the red STOP button is pressed
         self.estall = False  # motors cut by the button; cleared by ENABLE 1 after release
         self.forced_bumpers = (0, 0)  # (front, rear) masks set from Python, bit k = segment k
+        self.forced_stall = (False, False)  # (left, right) wheel stall bits set from Python
         self._glide = [0.0, 0.0]
         self._reset_session_state()
 
@@ -212,6 +214,23 @@ class FakeRobot:
                 raise ValueError(f"{label} bumper mask must be 0..0x7F (bit k = segment k), got {m}")
         self.forced_bumpers = (front, rear)
         self._check_bumpstall()
+
+    def set_stall(self, left: bool = False, right: bool = False) -> None:
+        """Report a wheel stall (the SIP's stall bits) on the given sides, as an overloaded motor would."""
+        self.forced_stall = (bool(left), bool(right))
+
+    def set_battery(self, volts: float) -> None:
+        """The battery voltage the SIPs report from now on (0.1 V resolution, as the firmware's)."""
+        if not (isinstance(volts, (int, float)) and 0 <= volts <= 25.5):
+            raise ValueError(f"battery voltage must be 0..25.5 V, got {volts!r}")
+        self.config = dataclasses.replace(self.config, battery_dv=round(volts * 10))
+
+    def set_sonar_dropout(self, fraction: float) -> None:
+        """From now on each sonar reading is lost (reads max range) with this probability."""
+        if not (isinstance(fraction, (int, float)) and 0 <= fraction <= 1):
+            raise ValueError(f"sonar dropout must be a probability 0..1, got {fraction!r}")
+        self.config = dataclasses.replace(self.config, sonar_dropout=float(fraction))
+        self.sonar.config = self.config
 
     @property
     def bump_stalled(self) -> bool:

@@ -53,6 +53,8 @@ def stall_bumpers(r: FakeRobot) -> int:
     v = (front << 9) | (rear << 1)
     if r.bump_stalled or r.body.pushing:
         v |= 0x0101
+    left, right = r.forced_stall
+    v |= (0x0001 if left else 0) | (0x0100 if right else 0)
     r.body.pushing = False  # reported once per SIP; set again while still pushing
     return v
 

@@ -391,6 +391,15 @@ class World:
             out.segments.append(seg)
         return out
 
+    def clearance(self, x: float, y: float, th: float) -> float:
+        """Distance (mm) from the footprint at this pose to the nearest segment; 0 in contact, inf if none."""
+        edges = footprint(x, y, th)
+        best = math.inf
+        for seg in self.segments:
+            for e in edges:
+                best = min(best, _seg_seg_closest(e, seg)[0])
+        return best
+
     def touching(self, x: float, y: float, th: float, within: float = 0.5) -> list[Segment]:
         """Segments crossing, within ``within`` mm of, or inside the footprint (no bumper work: the hot path)."""
         out: list[Segment] = []

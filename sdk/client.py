@@ -1,0 +1,612 @@
+"""The async SDK: `connect(...)` gives a `Robot`; `Robot.start(spec)` a `Run`; `Robot.teleop()` a `Teleop`.
+
+Built on `p3dx_rt.services.remote` (keys, queries, the lease, the owner token): the SDK adds the
+asyncio side, typed messages and exceptions. Zenoh callbacks run on Zenoh threads; each sample is
+decoded there and handed to the loop with `call_soon_threadsafe`. Every subscriber queue is bounded
+(`queue_size`, default 256): when a consumer falls behind, the *oldest* sample is dropped and
+`Subscription.dropped` counts it. Blocking Zenoh queries run in the loop's default executor.
+
+Leaving `connect`'s block (normally or by an exception), cancelling the task, or the process dying
+stops whatever this client started: the first two release the lease (a stop on the wire at once),
+the last by the dead-man (the owner token vanishes with the session; the lease expires).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import math
+import os
+import re
+import socket
+import time
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
+from typing import Any, Generic, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from p3dx_rt import schemas as S
+from p3dx_rt.sdk.errors import MotionStopped, RobotLost, RobotRefused
+from p3dx_rt.sdk.models import Outcome, RunResult, classify_stop, describe_stop, guard_hold
+from p3dx_rt.services.remote import RemoteRobot, Reply, loads, open_session
+
+__all__ = ["connect", "Robot", "Run", "Teleop", "Subscription", "default_owner", "STALE_S"]
+
+M = TypeVar("M", bound=BaseModel)
+
+#: no telemetry and no answer for this long = the service is gone
+STALE_S = 1.5
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def default_owner() -> str:
+    """host-pid, cleaned to the owner-id alphabet."""
+    raw = f"{socket.gethostname()}-{os.getpid()}"
+    clean = re.sub(r"[^A-Za-z0-9_.-]", "-", raw).lstrip("-_.") or "client"
+    return clean[:64]
+
+
+class Subscription(Generic[M], AsyncIterator[M]):
+    """An async iterator of typed messages of one key, bounded (oldest dropped, counted in `dropped`).
+
+    It ends (StopAsyncIteration) when closed or when the run it belongs to ends; it raises
+    `RobotLost` when the service goes away."""
+
+    def __init__(self, robot: Robot, kind: str, model: type[M], maxsize: int, until: Run | None = None) -> None:
+        self._robot, self.kind, self._model = robot, kind, model
+        self._q: collections.deque[M] = collections.deque(maxlen=maxsize)
+        self._wake = asyncio.Event()
+        self._closed = False
+        self._until = until
+        self.dropped = 0
+        robot._subs[kind].append(self)
+
+    def _push(self, msg: Any) -> None:
+        if len(self._q) == self._q.maxlen:
+            self.dropped += 1
+        self._q.append(msg)
+        self._wake.set()
+
+    def _poke(self) -> None:
+        self._wake.set()
+
+    def __aiter__(self) -> Subscription[M]:
+        return self
+
+    async def __anext__(self) -> M:
+        while True:
+            if self._q:
+                return self._q.popleft()
+            if self._closed or (self._until is not None and self._until.done):
+                self.close()
+                raise StopAsyncIteration
+            if self._robot.lost is not None:
+                raise RobotLost(self._robot.lost)
+            self._wake.clear()
+            await self._wake.wait()
+
+    def close(self) -> None:
+        self._closed = True
+        with contextlib.suppress(ValueError):
+            self._robot._subs[self.kind].remove(self)
+        self._wake.set()
+
+    async def __aenter__(self) -> Subscription[M]:
+        return self
+
+    async def __aexit__(self, *_: object) -> None:
+        self.close()
+
+
+class _Motion:
+    """What a Run and a Teleop share: the lease's heartbeat, the end of the motion, its cause."""
+
+    kind = "motion"
+
+    def __init__(self, robot: Robot, heartbeat_s: float) -> None:
+        self.robot = robot
+        self.heartbeat_s = heartbeat_s
+        self.started_at = time.monotonic()
+        self.ended = asyncio.Event()
+        self.outcome: Outcome | None = None
+        self.reason = ""
+        self.we_stopped = False
+        self.heartbeat_refused: str | None = None
+        self._hb: asyncio.Task[None] | None = None
+        self._errs: list[float] = []
+
+    @property
+    def done(self) -> bool:
+        return self.ended.is_set()
+
+    def _start_heartbeat(self) -> None:
+        self._hb = asyncio.get_running_loop().create_task(self._heartbeat())
+
+    async def _heartbeat(self) -> None:
+        seq = 0
+        while not self.done:
+            await asyncio.sleep(self.heartbeat_s)
+            seq += 1
+            try:
+                reply = await self.robot._call(self.robot.remote.heartbeat, seq, min(1.0, 4 * self.heartbeat_s))
+            except RobotLost:
+                return
+            if reply is not None and not reply.ok:
+                self.heartbeat_refused = reply.reason
+
+    def _finish(self, outcome: Outcome, reason: str) -> None:
+        if self.done:
+            return
+        self.outcome, self.reason = outcome, reason
+        self.ended.set()
+        if self._hb is not None:
+            self._hb.cancel()
+        if self.robot._motion is self:
+            self.robot._motion = None
+
+    def _on_telemetry(self, d: Mapping[str, Any]) -> None:
+        err = d.get("position_error_m")
+        if isinstance(err, (int, float)) and math.isfinite(err):
+            self._errs.append(float(err))
+
+    def result(self) -> RunResult:
+        errs = self._errs
+        return RunResult(
+            outcome=self.outcome or Outcome.STOPPED,
+            reason=self.reason,
+            duration_s=time.monotonic() - self.started_at,
+            rms_position_error_m=math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else None,
+            max_position_error_m=max(errs) if errs else None,
+            samples=len(errs),
+        )
+
+    async def _release(self) -> None:
+        """Give the robot back: release the lease (a stop on the wire), a plain stop if unsupported."""
+        self.we_stopped = True
+        if self.done:
+            return
+        rep = await self.robot._call(self.robot.remote.release)
+        if rep is not None and not rep.ok and "not supported" in rep.reason:
+            await self.robot._call(self.robot.remote.simple, "stop")
+
+
+class Run(_Motion):
+    """A trajectory this client started and owns. `await run.wait()` gives its `RunResult`."""
+
+    kind = "trajectory"
+
+    def __init__(self, robot: Robot, reply: Reply, heartbeat_s: float, duration: float | None) -> None:
+        super().__init__(robot, heartbeat_s)
+        self.trajectory = str(reply.result.get("trajectory", "?"))
+        d = reply.result.get("duration_s")
+        self.planned_s: float | None = float(d) if isinstance(d, (int, float)) else None
+        self.lease_s: float | None = reply.result.get("lease_s")
+        self._limit: asyncio.TimerHandle | None = None
+        if duration is not None:
+            self._limit = asyncio.get_running_loop().call_later(duration, self._duration_up, duration)
+
+    def _duration_up(self, duration: float) -> None:
+        async def stop() -> None:
+            with contextlib.suppress(Exception):
+                await self._release()
+            self._finish(Outcome.FINISHED, f"duration {duration:g} s elapsed")
+
+        self.robot._spawn(stop())
+
+    def _finish(self, outcome: Outcome, reason: str) -> None:
+        if self._limit is not None:
+            self._limit.cancel()
+        super()._finish(outcome, reason)
+
+    async def wait(self, timeout: float | None = None) -> RunResult:
+        """Until the run ends; its result. Raises `RobotLost` if the service went away first."""
+        await asyncio.wait_for(self.robot._until(self.ended), timeout)
+        return self.result()
+
+    async def cancel(self) -> RunResult:
+        """Stop the run (release the lease; the robot stops at once) and return its result."""
+        await self._release()
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(self.robot._until(self.ended), self.robot.remote.timeout)
+        self._finish(Outcome.STOPPED, "released by its owner")
+        return self.result()
+
+    def telemetry(self, queue_size: int = 256) -> Subscription[S.Telemetry]:
+        """Telemetry while the run lasts (the iterator ends with it)."""
+        return Subscription(self.robot, "telemetry", S.Telemetry, queue_size, until=self)
+
+
+class Teleop(_Motion):
+    """Velocity setpoints (`await t.send(v, w)`); the service's dead-man stops the robot when they stop."""
+
+    kind = "teleop"
+
+    def __init__(self, robot: Robot, heartbeat_s: float) -> None:
+        super().__init__(robot, heartbeat_s)
+        self.seq = 0
+        self.sent = False
+        self.v = self.w = 0.0
+
+    async def send(self, v: float, w: float = 0.0) -> None:
+        """One setpoint (m/s, rad/s). Raises `RobotRefused` for the first, `MotionStopped` (with the
+        cause) once the robot stopped taking them, `RobotLost` if the service is gone."""
+        if self.done:
+            raise MotionStopped(describe_stop(self.outcome or Outcome.STOPPED, self.reason), self._outcome_name())
+        self.seq += 1
+        self.v, self.w = float(v), float(w)
+        reply = await self.robot._call(self.robot.remote.teleop, self.v, self.w, self.seq)
+        if reply is None:
+            raise RobotLost(self.robot._no_answer())
+        if not reply.ok:
+            if not self.sent:
+                raise RobotRefused("teleop", reply.reason)
+            self._finish(self.outcome or Outcome.STOPPED, self.reason or reply.reason)
+            raise MotionStopped(describe_stop(self.outcome or Outcome.STOPPED, self.reason), self._outcome_name())
+        if not self.sent:
+            self.sent = True
+            self.started_at = time.monotonic()
+            self.robot._motion = self
+            self._start_heartbeat()
+
+    def _outcome_name(self) -> str:
+        return (self.outcome or Outcome.STOPPED).value
+
+    @property
+    def hold(self) -> str | None:
+        """The collision guard's hold on the last setpoint, as a sentence (None when not held)."""
+        return guard_hold((self.robot.latest_telemetry or {}).get("guard"), self.v)
+
+    async def __aenter__(self) -> Teleop:
+        return self
+
+    async def __aexit__(self, *_: object) -> None:
+        if self.sent and not self.done:
+            with contextlib.suppress(Exception):
+                await self._release()
+            self._finish(Outcome.STOPPED, "released by its owner")
+
+
+class Robot:
+    """One robot service seen from this client (from `connect`; not thread-safe: use it on its loop)."""
+
+    def __init__(self, remote: RemoteRobot, *, stale_s: float = STALE_S) -> None:
+        self.remote = remote
+        self.robot_id = remote.robot
+        self.owner = remote.owner
+        self.stale_s = stale_s
+        self.lost: str | None = None
+        self.state: str | None = None
+        self.latest_telemetry: dict[str, Any] | None = None
+        self.last_events: collections.deque[dict[str, Any]] = collections.deque(maxlen=20)
+        self._alive: bool | None = None
+        self._seen = time.monotonic()
+        self._loop = asyncio.get_running_loop()
+        self._subs: dict[str, list[Subscription[Any]]] = {k: [] for k in ("telemetry", "odom", "state", "events")}
+        self._motion: _Motion | None = None
+        self._zenoh: list[Any] = []
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._lost_event = asyncio.Event()
+        self.invalid = 0
+
+    # ------------------------------------------------------------------ plumbing
+    def _spawn(self, coro: Any) -> None:
+        t = self._loop.create_task(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+
+    async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """A blocking RemoteRobot call off the loop; Zenoh errors of a closing session are `RobotLost`."""
+        if self.lost is not None:
+            raise RobotLost(self.lost)
+        try:
+            out = await self._loop.run_in_executor(None, fn, *args)
+        except zenoh.ZError as exc:
+            raise RobotLost(f"Zenoh session failed: {exc}") from exc
+        if out is not None:
+            self._seen = time.monotonic()
+        return out
+
+    async def _until(self, ev: asyncio.Event) -> None:
+        """Wait for `ev`, raising `RobotLost` if the service goes first."""
+        if ev.is_set():
+            return
+        w1 = self._loop.create_task(ev.wait())
+        w2 = self._loop.create_task(self._lost_event.wait())
+        try:
+            await asyncio.wait({w1, w2}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            w1.cancel()
+            w2.cancel()
+        if not ev.is_set() and self.lost is not None:
+            raise RobotLost(self.lost)
+
+    def _no_answer(self) -> str:
+        return f"no answer from robot {self.robot_id!r} on {self.remote.prefix}/ (is the service up, same robot id?)"
+
+    def _from_zenoh(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: decode here, hand over, never block
+            d = loads(sample.payload.to_bytes())
+            with contextlib.suppress(RuntimeError):  # the loop closed under a late sample
+                self._loop.call_soon_threadsafe(self._dispatch, kind, d)
+
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._set_alive, alive)
+
+    def _set_alive(self, alive: bool) -> None:
+        self._alive = alive
+        if not alive:
+            self._mark_lost(
+                f"robot service {self.robot_id!r} is gone (its liveliness token {self.remote.keys.alive} vanished)"
+            )
+
+    def _mark_lost(self, why: str) -> None:
+        if self.lost is not None:
+            return
+        self.lost = why
+        self._lost_event.set()
+        for subs in self._subs.values():
+            for s in subs:
+                s._poke()
+
+    _MODELS: dict[str, type[BaseModel]] = {
+        "telemetry": S.Telemetry,
+        "odom": S.Odom,
+        "state": S.StateChange,
+        "events": S.Event,
+    }
+
+    def _dispatch(self, kind: str, d: dict[str, Any]) -> None:
+        self._seen = time.monotonic()
+        m = self._motion
+        if kind == "telemetry":
+            self.latest_telemetry = d
+            self.state = d.get("state", self.state)
+            if m is not None:
+                m._on_telemetry(d)
+        elif kind == "state":
+            self.state = d.get("state", self.state)
+            if m is not None and d.get("previous") == "RUNNING" and d.get("state") != "RUNNING":
+                reason = str(d.get("reason") or "")
+                m._finish(classify_stop(reason, d.get("state"), we_stopped=m.we_stopped), reason)
+        elif kind == "events":
+            self.last_events.append(d)
+        subs = self._subs.get(kind)
+        if subs:
+            try:
+                msg = self._MODELS[kind].model_validate(d)
+            except ValidationError:
+                self.invalid += 1
+                return
+            for s in tuple(subs):
+                s._push(msg)
+
+    async def _watchdog(self) -> None:
+        """Liveness: the token, and telemetry/answers no older than `stale_s`; and a motion whose end
+        message was lost is ended from the telemetry's state."""
+        while self.lost is None:
+            await asyncio.sleep(0.1)
+            now = time.monotonic()
+            if now - self._seen > self.stale_s:
+                self._mark_lost(
+                    f"no telemetry or answer from robot {self.robot_id!r} for {now - self._seen:.1f} s "
+                    "(service, its host or the Zenoh router is gone)"
+                )
+            m = self._motion
+            if m is not None and self.state not in (None, "RUNNING") and now - m.started_at > 0.5:
+                last = self.last_events[-1] if self.last_events else {}
+                reason = str(last.get("message") or f"robot now {self.state}")
+                m._finish(classify_stop(reason, self.state, we_stopped=m.we_stopped), reason)
+
+    async def _open(self) -> None:
+        r, sess = self.remote, self.remote.session
+        self._zenoh.append(sess.liveliness().declare_subscriber(r.keys.alive, self._on_alive, history=True))
+        for kind in ("telemetry", "odom", "state", "events"):
+            self._zenoh.append(sess.declare_subscriber(getattr(r.keys, kind), self._from_zenoh(kind)))
+        r.declare_token()
+        st = await self._call(r.status)
+        if st is None:
+            raise RobotLost(self._no_answer())
+        self.state = st.get("state")
+        self._status_cache = st
+        self._spawn(self._watchdog())
+
+    async def _close(self) -> None:
+        m = self._motion
+        if m is not None and not m.done:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(m._release(), self.remote.timeout)
+            m._finish(Outcome.STOPPED, "released by its owner")
+        for t in tuple(self._tasks):
+            t.cancel()
+        for ent in self._zenoh:
+            with contextlib.suppress(Exception):
+                ent.undeclare()
+        self._zenoh.clear()
+        await self._loop.run_in_executor(None, self.remote.close)
+
+    # ------------------------------------------------------------------ commands
+    async def status_dict(self) -> dict[str, Any]:
+        """The service's status as the JSON it sent (every section, also ones this SDK does not know)."""
+        st = await self._call(self.remote.status)
+        if st is None:
+            raise RobotLost(self._no_answer())
+        self.state = st.get("state", self.state)
+        return dict(st)
+
+    async def status(self) -> S.Status:
+        """The service's status, typed (`state`, `service`, `loop`, `owners`, `robot`, ...)."""
+        st = await self.status_dict()
+        try:
+            return S.Status.model_validate(st)
+        except ValidationError:  # a newer service with sections this build does not know
+            return S.Status.model_construct(**st)
+
+    async def _simple(self, name: str) -> S.CommandResult:
+        reply: Reply | None = await self._call(self.remote.simple, name)
+        if reply is None:
+            raise RobotLost(self._no_answer())
+        if not reply.ok:
+            raise RobotRefused(name.replace("_", "-"), reply.reason)
+        return S.CommandResult.model_validate(reply.body)
+
+    async def arm(self) -> S.CommandResult:
+        """Motors on (IDLE -> READY); also the explicit re-arm after a latched stop."""
+        return await self._simple("arm")
+
+    async def disarm(self) -> S.CommandResult:
+        return await self._simple("disarm")
+
+    async def stop(self) -> S.CommandResult:
+        """Stop the robot (anyone's motion; latched until re-armed)."""
+        m = self._motion
+        if m is not None:
+            m.we_stopped = True
+        return await self._simple("stop")
+
+    async def reset(self) -> S.CommandResult:
+        """Clear an e-stop or a cleared fault at rest (-> IDLE)."""
+        return await self._simple("reset")
+
+    async def odometry_reset(self) -> S.CommandResult:
+        return await self._simple("odometry_reset")
+
+    async def estop(self, source: str | None = None, *, confirm: bool = True) -> str | None:
+        """E-stop (a put: lowest latency, never dropped). With `confirm`, wait until the status says
+        ESTOP and return that state; raises `RobotLost` if it never does within the timeout."""
+        await self._call(self.remote.estop, source or f"sdk {self.owner}")
+        if not confirm:
+            return None
+        t_end = time.monotonic() + self.remote.timeout
+        while time.monotonic() < t_end:
+            if self.state == "ESTOP":
+                return "ESTOP"
+            st = await self._call(self.remote.status)
+            if st is not None and st.get("state") == "ESTOP":
+                self.state = "ESTOP"
+                return "ESTOP"
+            await asyncio.sleep(0.05)
+        raise RobotLost(f"e-stop sent to {self.robot_id!r} but not confirmed (no status answer in ESTOP)")
+
+    def _heartbeat_s(self, st: Mapping[str, Any] | None, wanted: float = 0.2) -> float:
+        try:
+            lease = float(st["service"]["config"]["timeouts"]["lease_s"])  # type: ignore[index]
+        except (KeyError, TypeError, ValueError):
+            return wanted
+        return max(0.02, min(wanted, lease / 4.0))
+
+    async def _ready(self, arm: bool) -> dict[str, Any]:
+        if self._motion is not None and not self._motion.done:
+            raise RobotRefused("start", "this client already runs a motion; cancel it first")
+        st = await self.status_dict()
+        t_end = time.monotonic() + 5.0
+        while st.get("state") == "STOPPING" and time.monotonic() < t_end:
+            await asyncio.sleep(0.1)
+            st = await self.status_dict()
+        if arm and st.get("state") != "RUNNING":
+            await self.arm()
+        return st
+
+    async def start(self, spec: Any, duration: float | None = None, *, arm: bool = True) -> Run:
+        """Start a trajectory (`Circle`, `Line`, `Figure8`, `Waypoints`, or its dict) as its owner.
+
+        Arms first unless `arm=False`. `duration` stops it after that many seconds (outcome
+        `finished`). Raises `RobotRefused` with the service's reason (nothing moved)."""
+        if duration is not None and not (0 < duration < 1e7):
+            raise ValueError(f"duration {duration!r}: a positive number of seconds")
+        body = spec.model_dump(mode="json") if isinstance(spec, BaseModel) else dict(spec)
+        st = await self._ready(arm)
+        reply: Reply | None = await self._call(self.remote.start_trajectory, body)
+        if reply is None:
+            raise RobotLost(self._no_answer())
+        if not reply.ok:
+            raise RobotRefused("start", reply.reason)
+        run = Run(self, reply, self._heartbeat_s(st), duration)
+        self.state = "RUNNING"
+        self._motion = run
+        run._start_heartbeat()
+        return run
+
+    def teleop(self, *, arm: bool = True) -> _TeleopCM:
+        """`async with robot.teleop() as t: await t.send(v, w)`; the dead-man applies between sends."""
+        return _TeleopCM(self, arm)
+
+    # ------------------------------------------------------------------ streams
+    def telemetry(self, queue_size: int = 256) -> Subscription[S.Telemetry]:
+        return Subscription(self, "telemetry", S.Telemetry, queue_size)
+
+    def odometry(self, queue_size: int = 256) -> Subscription[S.Odom]:
+        return Subscription(self, "odom", S.Odom, queue_size)
+
+    def events(self, queue_size: int = 256) -> Subscription[S.Event]:
+        return Subscription(self, "events", S.Event, queue_size)
+
+    def states(self, queue_size: int = 64) -> Subscription[S.StateChange]:
+        return Subscription(self, "state", S.StateChange, queue_size)
+
+
+class _TeleopCM:
+    def __init__(self, robot: Robot, arm: bool) -> None:
+        self.robot, self.arm = robot, arm
+        self.t: Teleop | None = None
+
+    async def __aenter__(self) -> Teleop:
+        st = await self.robot._ready(self.arm)
+        self.t = Teleop(self.robot, self.robot._heartbeat_s(st))
+        return self.t
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self.t is not None:
+            await self.t.__aexit__(*exc)
+
+
+@contextlib.asynccontextmanager
+async def connect(
+    robot: str = "p3dx",
+    connect: str | Sequence[str] | None = None,
+    owner: str | None = None,
+    *,
+    zenoh_config: str | os.PathLike[str] | None = None,
+    timeout: float = 3.0,
+    stale_s: float = STALE_S,
+) -> AsyncIterator[Robot]:
+    """`async with connect(robot="r1", connect="tcp/127.0.0.1:7447") as r:` a `Robot`.
+
+    `connect`: endpoint(s) (tcp/HOST:PORT; default tcp/127.0.0.1:7447, or the `zenoh_config` file's).
+    Raises `RobotLost` when no session opens or the service does not answer, `ValueError` for a bad
+    robot id, owner or config file."""
+    from p3dx_rt.services.zenoh_config import ZenohConfigError
+
+    if not _ID.fullmatch(robot):
+        raise ValueError(f"robot id {robot!r}: letters, digits, _ . - only (max 64)")
+    owner = owner or default_owner()
+    if not _ID.fullmatch(owner):
+        raise ValueError(f"owner {owner!r}: letters, digits, _ . - only (max 64)")
+    if not (0.05 <= timeout <= 60):
+        raise ValueError(f"timeout {timeout!r}: 0.05..60 s")
+    eps = [connect] if isinstance(connect, str) else (list(connect) if connect else None)
+    loop = asyncio.get_running_loop()
+    try:
+        session = await loop.run_in_executor(
+            None, open_session, None if zenoh_config is None else os.fspath(zenoh_config), eps
+        )
+    except ZenohConfigError as exc:
+        raise ValueError(str(exc)) from exc
+    except zenoh.ZError as exc:
+        raise RobotLost(f"cannot open a Zenoh session: {str(exc).split(' at /')[0]}") from exc
+    remote = RemoteRobot(session, robot, owner=owner, timeout=timeout, owns_session=True)
+    r = Robot(remote, stale_s=stale_s)
+    try:
+        await r._open()
+    except BaseException:
+        await r._close()
+        raise
+    try:
+        yield r
+    finally:
+        await asyncio.shield(r._close())

@@ -1,0 +1,296 @@
+"""The SDK against a real service (in-process fake robot, real Zenoh on loopback): results, refusals,
+stop causes, the lease bound when the user's code raises, loss of the service, the sync portal."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import AsyncIterator
+
+import pytest
+import pytest_asyncio
+from support import free_port
+from support.zenoh_service import ZenohService, first_zero_after, zenoh_service
+
+import p3dx_rt
+from p3dx_rt import Circle, Line, MotionStopped, RobotLost, RobotRefused
+from p3dx_rt.safety import ServiceState
+from p3dx_rt.sdk import Outcome, Subscription
+from p3dx_rt.sdk.models import classify_stop, guard_disabled, guard_hold, guard_status_hold
+
+LEASE_S = 0.6
+pytestmark = pytest.mark.asyncio(loop_scope="module")
+
+
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
+async def zs() -> AsyncIterator[ZenohService]:
+    async with zenoh_service("sdk", lease_s=LEASE_S) as s:
+        yield s
+
+
+@pytest_asyncio.fixture(autouse=True, loop_scope="module")
+async def at_rest(zs: ZenohService) -> AsyncIterator[None]:
+    """Each test starts from a robot at rest, IDLE or READY, nothing latched, and the service's
+    trajectory-build rate bucket refilled (it allows 2/s, burst 4)."""
+    bucket = zs.bridge._build_bucket
+    t_end = time.monotonic() + 3
+    while bucket.tokens + (time.monotonic() - bucket.t) * bucket.rate < 2 and time.monotonic() < t_end:
+        await asyncio.sleep(0.02)
+    yield
+    svc = zs.svc
+    if svc.state is ServiceState.RUNNING:
+        svc.stop()
+    t_end = time.monotonic() + 5
+    while svc.state is ServiceState.STOPPING and time.monotonic() < t_end:
+        await asyncio.sleep(0.05)
+    if svc.state in (ServiceState.ESTOP, ServiceState.FAULT):
+        while time.monotonic() < t_end:
+            try:
+                svc.reset()
+                break
+            except Exception:  # noqa: BLE001 - not at rest yet
+                await asyncio.sleep(0.05)
+
+
+def line_here(robot: p3dx_rt.Robot, length: float = 0.3, speed: float = 0.3) -> Line:
+    pose = (robot.latest_telemetry or {}).get("pose") or {"x": 0.0, "y": 0.0, "theta": 0.0}
+    return Line(start_x=pose["x"], start_y=pose["y"], heading=pose["theta"], speed=speed, length=length)
+
+
+def circle_here(robot: p3dx_rt.Robot, radius: float = 0.4) -> Circle:
+    pose = (robot.latest_telemetry or {}).get("pose") or {"x": 0.0, "y": 0.0, "theta": 0.0}
+    x, y, th = pose["x"], pose["y"], pose["theta"]
+    return Circle(
+        center_x=x - radius * math.sin(th),
+        center_y=y + radius * math.cos(th),
+        radius=radius,
+        omega=0.3,
+        phase=math.remainder(th - math.pi / 2, 2 * math.pi),
+    )
+
+
+async def wait_telemetry(robot: p3dx_rt.Robot) -> None:
+    t_end = time.monotonic() + 3
+    while robot.latest_telemetry is None:
+        assert time.monotonic() < t_end, "no telemetry"
+        await asyncio.sleep(0.02)
+
+
+async def test_a_line_finishes_with_its_errors(zs: ZenohService) -> None:
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        await wait_telemetry(robot)
+        st = await robot.status()
+        assert st.robot_id == zs.name and st.state in ("IDLE", "READY")
+        run = await robot.start(line_here(robot))
+        samples = []
+        async for tel in run.telemetry():
+            samples.append(tel)
+        res = await run.wait(timeout=15)
+    assert res.outcome is Outcome.FINISHED and res.ok, res
+    assert res.reason.startswith("trajectory finished")
+    assert samples and all(s.robot_id == zs.name for s in samples)
+    assert res.rms_position_error_m is not None and res.max_position_error_m is not None
+    assert 0 <= res.rms_position_error_m <= res.max_position_error_m < 0.1
+    assert 1.0 < res.duration_s < 15
+
+
+async def test_refusal_names_the_owner_and_changes_nothing(zs: ZenohService) -> None:
+    async with (
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice,
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="bob") as bob,
+    ):
+        await wait_telemetry(alice)
+        run = await alice.start(circle_here(alice))
+        with pytest.raises(RobotRefused) as exc:
+            await bob.start(circle_here(bob), arm=False)
+        assert exc.value.owner == "alice" and "alice" in exc.value.reason
+        assert not run.done and zs.svc.state is ServiceState.RUNNING
+        res = await run.cancel()
+    assert res.outcome is Outcome.STOPPED
+
+
+async def test_another_clients_stop_is_preemption(zs: ZenohService) -> None:
+    async with (
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice,
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="bob") as bob,
+    ):
+        await wait_telemetry(alice)
+        run = await alice.start(circle_here(alice))
+        await bob.stop()
+        res = await run.wait(timeout=5)
+        assert res.outcome is Outcome.PREEMPTED
+        with pytest.raises(MotionStopped) as exc:
+            res.raise_for_outcome()
+        assert exc.value.outcome == "preempted"
+
+
+async def test_an_estop_says_who_sent_it(zs: ZenohService) -> None:
+    async with (
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice,
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="bob") as bob,
+    ):
+        await wait_telemetry(alice)
+        run = await alice.start(circle_here(alice))
+        assert await bob.estop("bob-panel") == "ESTOP"
+        res = await run.wait(timeout=5)
+        assert res.outcome is Outcome.ESTOPPED and "bob-panel" in res.reason
+        await alice.reset()
+
+
+async def test_a_frozen_client_is_stopped_by_the_deadman(zs: ZenohService) -> None:
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        await wait_telemetry(robot)
+        run = await robot.start(circle_here(robot))
+        assert run._hb is not None
+        run._hb.cancel()  # the heartbeat stops, as in a frozen process
+        res = await run.wait(timeout=5)
+    assert res.outcome is Outcome.DEADMAN and "lease expired" in res.reason
+
+
+async def test_an_exception_inside_connect_stops_the_robot_on_the_wire(zs: ZenohService) -> None:
+    """The user's program raises mid-run: the robot gets VEL 0 within the lease bound."""
+    t_raise = 0.0
+    with pytest.raises(ZeroDivisionError):
+        async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+            await wait_telemetry(robot)
+            await robot.start(circle_here(robot))
+            await asyncio.sleep(0.5)  # let it move
+            assert not zs.robot.standing_still
+            t_raise = time.monotonic()
+            _ = 1 / 0
+    t_end = time.monotonic() + LEASE_S + 1
+    while first_zero_after(zs.robot, t_raise) is None and time.monotonic() < t_end:
+        await asyncio.sleep(0.01)
+    t0 = first_zero_after(zs.robot, t_raise)
+    assert t0 is not None and t0 - t_raise < LEASE_S, t0
+
+
+async def test_teleop_moves_and_stops_when_the_block_ends(zs: ZenohService) -> None:
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        await wait_telemetry(robot)
+        x0 = zs.robot.true_pose
+        async with robot.teleop() as t:
+            for _ in range(10):
+                await t.send(0.2, 0.0)
+                await asyncio.sleep(0.1)
+            assert t.hold is None
+            t_leave = time.monotonic()
+        t_end = time.monotonic() + 2
+        while first_zero_after(zs.robot, t_leave) is None and time.monotonic() < t_end:
+            await asyncio.sleep(0.01)
+        assert first_zero_after(zs.robot, t_leave) is not None
+        assert math.hypot(zs.robot.true_pose[0] - x0[0], zs.robot.true_pose[1] - x0[1]) > 0.05
+
+
+async def test_teleop_after_a_stop_raises_with_the_cause(zs: ZenohService) -> None:
+    async with (
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice,
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="bob") as bob,
+    ):
+        await wait_telemetry(alice)
+        async with alice.teleop() as t:
+            await t.send(0.1, 0.0)
+            await bob.estop("bob-panel")
+            t_end = time.monotonic() + 3
+            while not t.done and time.monotonic() < t_end:
+                await asyncio.sleep(0.02)
+            with pytest.raises(MotionStopped) as exc:
+                await t.send(0.1, 0.0)
+            assert exc.value.outcome == "estopped" and "bob-panel" in exc.value.cause
+        await alice.reset()
+
+
+async def test_events_and_odometry_are_typed(zs: ZenohService) -> None:
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        odo = robot.odometry()
+        o = await asyncio.wait_for(odo.__anext__(), 3)
+        assert o.robot_id == zs.name and isinstance(o.pose.x, float)
+        odo.close()
+        async with robot.events() as ev:
+            with pytest.raises(RobotRefused):
+                await robot.reset()  # refused at rest in IDLE/READY: the service says so in an event too
+            e = await asyncio.wait_for(ev.__anext__(), 3)
+            assert e.kind == "rejected"
+
+
+async def test_a_vanished_service_is_robot_lost() -> None:
+    async with zenoh_service("sdklost", lease_s=LEASE_S) as s:
+        robot_cm = p3dx_rt.connect(robot=s.name, connect=s.ep, owner="alice")
+        robot = await robot_cm.__aenter__()
+        try:
+            await wait_telemetry(robot)
+            run = await robot.start(circle_here(robot))
+            t_kill = time.monotonic()
+            await s.bridge.aclose()  # the service's Zenoh side goes: token, telemetry, answers
+            with pytest.raises(RobotLost):
+                await run.wait(timeout=5)
+            assert time.monotonic() - t_kill < 2.5
+        finally:
+            await robot_cm.__aexit__(None, None, None)
+
+
+async def test_nothing_to_connect_to_is_robot_lost() -> None:
+    with pytest.raises(RobotLost, match="no answer|cannot open"):
+        async with p3dx_rt.connect(robot="nobody", connect=f"tcp/127.0.0.1:{free_port()}", timeout=0.3):
+            pass
+
+
+async def test_bad_arguments_are_refused_before_connecting() -> None:
+    for kw in ({"robot": "a/b"}, {"owner": "x y"}, {"timeout": 0.0}):
+        with pytest.raises(ValueError):
+            async with p3dx_rt.connect(**kw):  # type: ignore[arg-type]
+                pass
+
+
+async def test_connect_sync_same_api(zs: ZenohService) -> None:
+    def script() -> tuple[str, Outcome, list[float]]:
+        with p3dx_rt.connect_sync(robot=zs.name, connect=zs.ep, owner="carol") as robot:
+            state = robot.status().state
+            robot.arm()
+            tel = robot.telemetry()
+            xs = [next(tel).t for _ in range(3)]
+            tel.close()
+            p = robot.status().service["pose"]
+            run = robot.start(Line(start_x=p["x"], start_y=p["y"], heading=p["theta"], speed=0.2), arm=False)
+            res = run.cancel()
+            return state, res.outcome, xs
+
+    state, outcome, ts = await asyncio.to_thread(script)
+    assert state in ("IDLE", "READY") and outcome is Outcome.STOPPED and ts == sorted(ts)
+
+
+async def test_a_full_queue_drops_the_oldest() -> None:
+    class _R:
+        lost = None
+        _subs: dict[str, list[object]] = {"telemetry": []}
+
+    sub: Subscription[int] = Subscription(_R(), "telemetry", int, 3)  # type: ignore[arg-type,type-var]
+    for k in range(5):
+        sub._push(k)
+    assert sub.dropped == 2 and [await sub.__anext__() for _ in range(3)] == [2, 3, 4]
+
+
+async def test_stop_classification_table() -> None:
+    assert classify_stop("trajectory finished", "STOPPING") is Outcome.FINISHED
+    assert classify_stop("e-stop from zenoh put (x)", "ESTOP") is Outcome.ESTOPPED
+    assert classify_stop("trajectory lease expired: owner 'a'", "STOPPING") is Outcome.DEADMAN
+    assert classify_stop("trajectory owner lost", "STOPPING") is Outcome.DEADMAN
+    assert classify_stop("operator stop", "STOPPING") is Outcome.PREEMPTED
+    assert classify_stop("operator stop", "STOPPING", we_stopped=True) is Outcome.STOPPED
+    assert classify_stop("link lost", "FAULT") is Outcome.FAULT
+    assert classify_stop("bumper hit: front 2", "STOPPING") is Outcome.STOPPED
+
+
+async def test_guard_sentences() -> None:
+    g = {"enabled": True, "limited": True, "v_max_fwd": 0.0, "reason_fwd": "obstacle", "free_fwd_m": 0.26}
+    g |= {"nearest_m": 0.43, "nearest_sonar": 3}
+    text = guard_hold(g, 0.5)
+    assert text is not None and "ahead" in text and "0.43 m" in text and "sonar 3" in text
+    assert guard_hold(g, -0.2) is None  # reversing is not held by what is ahead
+    assert guard_hold({**g, "limited": False}, 0.5) is None
+    assert guard_disabled({"service": {"config": {"safety": {"collision": {"enabled": False}}}}})
+    assert guard_disabled({"safety": {"collision_enabled": False}})
+    assert not guard_disabled({"service": {"safety": {"collision": {"enabled": True}}}})
+    st = {"service": {"safety": {"collision": {"enabled": True, "front": {"limit_m_s": 0.0, "reason": "obstacle"}}}}}
+    assert guard_status_hold(st) == "obstacle ahead"
