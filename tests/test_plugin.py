@@ -145,7 +145,7 @@ def test_same_file_over_tcp_skips_the_fake_only_tests(user_files: pytest.Pyteste
     res = user_files.runpytest_subprocess("-p", "no:cacheprovider", "-rs", "--p3dx-port", fake_robot_tcp, "test_user.py")
     res.assert_outcomes(passed=4, skipped=3)
     out = res.stdout.str()
-    assert out.count("p3dx_fake_only: runs on the fake robot only") == 3, out
+    assert "SKIPPED [3]" in out and "p3dx_fake_only: runs on the fake robot only (--p3dx-port is tcp://" in out
 
 
 @pytest.mark.slow
