@@ -1,5 +1,6 @@
 """The project's import graph: no cycles (lazy, function-level imports included) and layers that point
-inward only (services -> drivers -> p3dx_rt core)."""
+inward only (testing -> sdk, services -> drivers -> p3dx_rt core; the SDK sits beside services: it
+wraps `services.remote`, and the CLI's client commands are built on it)."""
 
 from __future__ import annotations
 
@@ -7,12 +8,23 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGES = {"p3dx_rt": REPO / "p3dx_rt", "p3dx_rt.drivers": REPO / "drivers", "p3dx_rt.services": REPO / "services"}
+PACKAGES = {
+    "p3dx_rt": REPO / "p3dx_rt",
+    "p3dx_rt.drivers": REPO / "drivers",
+    "p3dx_rt.services": REPO / "services",
+    "p3dx_rt.sdk": REPO / "sdk",
+    "p3dx_rt.testing": REPO / "testing",
+}
 
 #: Edges still allowed although they close a cycle, each with the reason. The fake robot imports
 #: `Transport` from the dispatcher module; once it imports `p3dx_rt.drivers.link` instead (the base
 #: every backend uses) this entry goes.
 ALLOWED_BACK_EDGES: set[tuple[str, str]] = set()
+
+#: The one outward edge allowed: `p3dx_rt/__init__.py` re-exports the SDK's names (`from p3dx_rt
+#: import connect`) through a module `__getattr__`, loaded on first use, so `import p3dx_rt` (and
+#: with it every core module) stays free of Zenoh. Nothing else in the core may name the SDK.
+ALLOWED_OUTWARD: set[tuple[str, str]] = {("p3dx_rt", "p3dx_rt.sdk")}
 
 
 def _modules() -> dict[str, Path]:
@@ -116,7 +128,9 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def _layer(mod: str) -> int:
-    if mod.startswith("p3dx_rt.services"):
+    if mod.startswith("p3dx_rt.testing"):
+        return 3
+    if mod.startswith(("p3dx_rt.services", "p3dx_rt.sdk")):
         return 2
     if mod.startswith("p3dx_rt.drivers"):
         return 1
@@ -145,8 +159,30 @@ def test_cycle_detector_finds_a_planted_cycle() -> None:
 
 
 def test_dependencies_point_inward() -> None:
-    bad = sorted((m, d) for m, deps in _graph().items() for d in deps if _layer(d) > _layer(m))
+    bad = sorted(
+        (m, d) for m, deps in _graph().items() for d in deps if _layer(d) > _layer(m) and (m, d) not in ALLOWED_OUTWARD
+    )
     assert bad == []
+
+
+def test_the_facade_is_the_only_outward_edge_and_stays_lazy() -> None:
+    """`import p3dx_rt` and the core import no Zenoh; `from p3dx_rt import connect` then works."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, p3dx_rt, p3dx_rt.schemas, p3dx_rt.trajectories, p3dx_rt.safety\n"
+        "assert 'zenoh' not in sys.modules and 'p3dx_rt.sdk' not in sys.modules, 'eager'\n"
+        "from p3dx_rt import connect, connect_sync, Circle, Line, Figure8, Waypoints\n"
+        "from p3dx_rt import RobotError, RobotRefused, RobotLost, MotionStopped\n"
+        "assert issubclass(RobotRefused, RobotError) and issubclass(MotionStopped, RobotError)\n"
+        "import p3dx_rt.sdk as sdk; assert connect is sdk.connect and Circle is sdk.Circle\n"
+        "try:\n    p3dx_rt.no_such_name\nexcept AttributeError:\n    pass\nelse:\n    raise SystemExit('no error')\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    g = _graph()
+    core_to_sdk = [m for m, deps in g.items() if _layer(m) == 0 and any(_layer(d) > 0 for d in deps)]
+    assert core_to_sdk == ["p3dx_rt"]
 
 
 def test_backends_do_not_import_the_dispatcher() -> None:

@@ -34,9 +34,13 @@ def test_wheel_has_only_the_p3dx_rt_top_level(tmp_path: Path) -> None:
     assert "p3dx_rt/drivers/__init__.py" in names
     assert "p3dx_rt/services/__init__.py" in names
     assert "p3dx_rt/services/cli.py" in names
+    # the SDK and the pytest plugin, typed, with the plugin's entry point
+    assert {"p3dx_rt/sdk/__init__.py", "p3dx_rt/sdk/py.typed", "p3dx_rt/py.typed"} <= set(names)
+    assert {"p3dx_rt/testing/__init__.py", "p3dx_rt/testing/plugin.py"} <= set(names)
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert "p3dx-rt = p3dx_rt.services.cli:main" in text
+    assert "[pytest11]" in text and "p3dx = p3dx_rt.testing.plugin" in text
 
 
 def test_console_script_runs() -> None:
