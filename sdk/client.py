@@ -281,6 +281,7 @@ class Robot:
         self.latest_telemetry: dict[str, Any] | None = None
         self.last_events: collections.deque[dict[str, Any]] = collections.deque(maxlen=20)
         self._alive: bool | None = None
+        self._found = False  # anything heard from the service yet (staleness counts only after)
         self._seen = time.monotonic()
         self._loop = asyncio.get_running_loop()
         self._subs: dict[str, list[Subscription[Any]]] = {k: [] for k in ("telemetry", "odom", "state", "events")}
@@ -305,7 +306,7 @@ class Robot:
         except zenoh.ZError as exc:
             raise RobotLost(f"Zenoh session failed: {exc}") from exc
         if out is not None:
-            self._seen = time.monotonic()
+            self._seen, self._found = time.monotonic(), True
         return out
 
     async def _until(self, ev: asyncio.Event) -> None:
@@ -340,7 +341,9 @@ class Robot:
 
     def _set_alive(self, alive: bool) -> None:
         self._alive = alive
-        if not alive:
+        if alive:
+            self._found, self._seen = True, time.monotonic()
+        elif self._found:
             self._mark_lost(
                 f"robot service {self.robot_id!r} is gone (its liveliness token {self.remote.keys.alive} vanished)"
             )
@@ -362,7 +365,7 @@ class Robot:
     }
 
     def _dispatch(self, kind: str, d: dict[str, Any]) -> None:
-        self._seen = time.monotonic()
+        self._seen, self._found = time.monotonic(), True
         m = self._motion
         if kind == "telemetry":
             self.latest_telemetry = d
@@ -392,7 +395,7 @@ class Robot:
         while self.lost is None:
             await asyncio.sleep(0.1)
             now = time.monotonic()
-            if now - self._seen > self.stale_s:
+            if self._found and now - self._seen > self.stale_s:
                 self._mark_lost(
                     f"no telemetry or answer from robot {self.robot_id!r} for {now - self._seen:.1f} s "
                     "(service, its host or the Zenoh router is gone)"
@@ -403,17 +406,19 @@ class Robot:
                 reason = str(last.get("message") or f"robot now {self.state}")
                 m._finish(classify_stop(reason, self.state, we_stopped=m.we_stopped), reason)
 
-    async def _open(self) -> None:
+    async def _open(self, require_service: bool = True) -> None:
         r, sess = self.remote, self.remote.session
+        if self.robot_id == "*":  # watching every robot: no one liveness, no owner token
+            return
         self._zenoh.append(sess.liveliness().declare_subscriber(r.keys.alive, self._on_alive, history=True))
         for kind in ("telemetry", "odom", "state", "events"):
             self._zenoh.append(sess.declare_subscriber(getattr(r.keys, kind), self._from_zenoh(kind)))
         r.declare_token()
-        st = await self._call(r.status)
-        if st is None:
-            raise RobotLost(self._no_answer())
-        self.state = st.get("state")
-        self._status_cache = st
+        if require_service:
+            st = await self._call(r.status)
+            if st is None:
+                raise RobotLost(self._no_answer())
+            self.state = st.get("state")
         self._spawn(self._watchdog())
 
     async def _close(self) -> None:
@@ -493,7 +498,8 @@ class Robot:
             await asyncio.sleep(0.05)
         raise RobotLost(f"e-stop sent to {self.robot_id!r} but not confirmed (no status answer in ESTOP)")
 
-    def _heartbeat_s(self, st: Mapping[str, Any] | None, wanted: float = 0.2) -> float:
+    def _heartbeat_s(self, st: Mapping[str, Any] | None, wanted: float | None = None) -> float:
+        wanted = 0.2 if wanted is None else wanted
         try:
             lease = float(st["service"]["config"]["timeouts"]["lease_s"])  # type: ignore[index]
         except (KeyError, TypeError, ValueError):
@@ -512,7 +518,9 @@ class Robot:
             await self.arm()
         return st
 
-    async def start(self, spec: Any, duration: float | None = None, *, arm: bool = True) -> Run:
+    async def start(
+        self, spec: Any, duration: float | None = None, *, arm: bool = True, heartbeat_s: float | None = None
+    ) -> Run:
         """Start a trajectory (`Circle`, `Line`, `Figure8`, `Waypoints`, or its dict) as its owner.
 
         Arms first unless `arm=False`. `duration` stops it after that many seconds (outcome
@@ -526,7 +534,7 @@ class Robot:
             raise RobotLost(self._no_answer())
         if not reply.ok:
             raise RobotRefused("start", reply.reason)
-        run = Run(self, reply, self._heartbeat_s(st), duration)
+        run = Run(self, reply, self._heartbeat_s(st, heartbeat_s), duration)
         self.state = "RUNNING"
         self._motion = run
         run._start_heartbeat()
@@ -574,15 +582,17 @@ async def connect(
     zenoh_config: str | os.PathLike[str] | None = None,
     timeout: float = 3.0,
     stale_s: float = STALE_S,
+    require_service: bool = True,
 ) -> AsyncIterator[Robot]:
     """`async with connect(robot="r1", connect="tcp/127.0.0.1:7447") as r:` a `Robot`.
 
     `connect`: endpoint(s) (tcp/HOST:PORT; default tcp/127.0.0.1:7447, or the `zenoh_config` file's).
-    Raises `RobotLost` when no session opens or the service does not answer, `ValueError` for a bad
+    Raises `RobotLost` when no session opens or the service does not answer (with `require_service`;
+    without it the robot may come later, and `robot="*"` watches every robot), `ValueError` for a bad
     robot id, owner or config file."""
     from p3dx_rt.services.zenoh_config import ZenohConfigError
 
-    if not _ID.fullmatch(robot):
+    if not _ID.fullmatch(robot) and not (robot == "*" and not require_service):
         raise ValueError(f"robot id {robot!r}: letters, digits, _ . - only (max 64)")
     owner = owner or default_owner()
     if not _ID.fullmatch(owner):
@@ -602,7 +612,7 @@ async def connect(
     remote = RemoteRobot(session, robot, owner=owner, timeout=timeout, owns_session=True)
     r = Robot(remote, stale_s=stale_s)
     try:
-        await r._open()
+        await r._open(require_service)
     except BaseException:
         await r._close()
         raise

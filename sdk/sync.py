@@ -101,6 +101,21 @@ class SyncTeleop:
     def hold(self) -> str | None:
         return self.t.hold
 
+    @property
+    def done(self) -> bool:
+        return self.t.done
+
+    @property
+    def sent(self) -> bool:
+        return self.t.sent
+
+    @property
+    def cause(self) -> str | None:
+        """The stop's cause as a sentence once the motion ended (None while it runs)."""
+        from p3dx_rt.sdk.models import describe_stop
+
+        return describe_stop(self.t.outcome, self.t.reason) if self.t.outcome is not None else None
+
 
 async def _make(fn: Any) -> Any:
     return fn()
@@ -116,6 +131,20 @@ class SyncRobot:
     @property
     def state(self) -> str | None:
         return self.robot.state
+
+    @property
+    def lost(self) -> str | None:
+        """Why the service is gone (None while it is there)."""
+        return self.robot.lost
+
+    @property
+    def remote(self) -> Any:
+        """The underlying `RemoteRobot` (its Zenoh session: recording, fleet queries)."""
+        return self.robot.remote
+
+    @property
+    def latest_telemetry(self) -> dict[str, Any] | None:
+        return self.robot.latest_telemetry
 
     def status(self) -> S.Status:
         return self._p.call(self.robot.status())
@@ -141,8 +170,10 @@ class SyncRobot:
     def estop(self, source: str | None = None, *, confirm: bool = True) -> str | None:
         return self._p.call(self.robot.estop(source, confirm=confirm))
 
-    def start(self, spec: Any, duration: float | None = None, *, arm: bool = True) -> SyncRun:
-        return SyncRun(self._p, self._p.call(self.robot.start(spec, duration, arm=arm)))
+    def start(
+        self, spec: Any, duration: float | None = None, *, arm: bool = True, heartbeat_s: float | None = None
+    ) -> SyncRun:
+        return SyncRun(self._p, self._p.call(self.robot.start(spec, duration, arm=arm, heartbeat_s=heartbeat_s)))
 
     @contextlib.contextmanager
     def teleop(self, *, arm: bool = True) -> Iterator[SyncTeleop]:
@@ -196,8 +227,15 @@ def connect_sync(
     zenoh_config: str | None = None,
     timeout: float = 3.0,
     stale_s: float = C.STALE_S,
+    require_service: bool = True,
 ) -> _SyncConnection:
     """`with connect_sync(robot="r1", connect="tcp/127.0.0.1:7447") as robot:` a `SyncRobot`."""
     return _SyncConnection(
-        robot=robot, connect=connect, owner=owner, zenoh_config=zenoh_config, timeout=timeout, stale_s=stale_s
+        robot=robot,
+        connect=connect,
+        owner=owner,
+        zenoh_config=zenoh_config,
+        timeout=timeout,
+        stale_s=stale_s,
+        require_service=require_service,
     )

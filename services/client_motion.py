@@ -1,24 +1,25 @@
 """`p3dx-rt client` motion subcommands: trajectories (circle, line, figure8, waypoints, start) and vel.
 
-The client owns what it starts through the lease in the reply: it declares its owner token, sends
-heartbeat *queries* carrying the lease, and watches the service (its token, its telemetry, its
-answers). It exits with a code that says how the motion ended (see `EXIT_CODES`), within ~1.5 s
-of the service, its host or the router going away.
+Built on the SDK (`p3dx_rt.sdk`, blocking API): the SDK's `Run` / `Teleop` hold the lease, send
+the heartbeats and watch the service (its token, its telemetry, its answers); this module prints
+progress and says how the motion ended with an exit code (see `EXIT_CODES`), within ~1.5 s of the
+service, its host or the router going away. Every stop names its cause (`sdk.models`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
-import os
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from p3dx_rt.services.remote import RemoteRobot, Reply
+from p3dx_rt.sdk import MotionStopped, RobotError, RobotLost, RobotRefused, SyncRobot
+from p3dx_rt.sdk.client import default_owner
+from p3dx_rt.sdk.models import Outcome, describe_stop
 
 # exit codes (documented in docs/zenoh.md and `p3dx-rt client --help`)
 OK, REFUSED, USAGE, NO_ROBOT, STOPPED, INTERRUPTED = 0, 1, 2, 3, 4, 130
@@ -38,9 +39,9 @@ class Interrupted(Exception):
     """SIGTERM: leave like Ctrl-C does (stop the robot, withdraw the token)."""
 
 
-def no_robot(r: RemoteRobot, why: str | None = None) -> int:
+def no_robot(r: SyncRobot, why: str | None = None) -> int:
     print(
-        f"p3dx-rt client: {why or f'no answer from robot {r.robot!r} on {r.keys.prefix}/'}"
+        f"p3dx-rt client: {why or f'no answer from robot {r.robot_id!r} on {r.remote.keys.prefix}/'}"
         + ("" if why else " (is `p3dx-rt run` up, with the same --robot id and Zenoh config?)"),
         file=sys.stderr,
     )
@@ -132,23 +133,6 @@ def build_spec(args: argparse.Namespace, status: dict[str, Any] | None) -> dict[
     raise ValueError(args.sub)
 
 
-def ensure_armed(r: RemoteRobot, status: dict[str, Any] | None, no_arm: bool) -> int | None:
-    """Arm (also the explicit re-arm that clears a latched stop), after a STOPPING has settled."""
-    if no_arm:
-        return None
-    t0 = time.monotonic()
-    while (status or {}).get("state") == "STOPPING" and time.monotonic() - t0 < 5.0:
-        time.sleep(0.1)
-        status = r.status()
-    reply = r.simple("arm")
-    if reply is None:
-        return no_robot(r)
-    if not reply.ok:
-        print(f"cannot arm: {reply.reason}", file=sys.stderr)
-        return REFUSED
-    return None
-
-
 def heartbeat_period(wanted: float, status: dict[str, Any] | None) -> float:
     """At least four heartbeats per service lease, whatever the lease is configured to."""
     try:
@@ -156,50 +140,6 @@ def heartbeat_period(wanted: float, status: dict[str, Any] | None) -> float:
     except (KeyError, TypeError, ValueError):
         return wanted
     return max(0.02, min(wanted, lease / 4.0))
-
-
-class Heartbeat(threading.Thread):
-    """Renews the lease with queries; it stops when the process stops (or is frozen), and so does
-    the robot. Records the service's last answer and a refusal (the lease is gone)."""
-
-    def __init__(self, r: RemoteRobot, period: float) -> None:
-        super().__init__(name="p3dx-heartbeat", daemon=True)
-        self.r, self.period = r, period
-        self.halt = threading.Event()
-        self.refused: str | None = None
-
-    def run(self) -> None:
-        seq = 0
-        while not self.halt.wait(self.period):
-            seq += 1
-            try:
-                reply = self.r.heartbeat(seq, timeout=min(1.0, 4 * self.period))
-            except Exception:  # noqa: BLE001 - the session is closing
-                return
-            if reply is not None and not reply.ok:
-                self.refused = reply.reason
-
-
-def ended(r: RemoteRobot, hb: Heartbeat | None, started: float, duration: float | None) -> tuple[int, str] | None:
-    """How the motion ended, if it did: (exit code, message)."""
-    live = r.live
-    gone = r.gone(time.monotonic(), STALE_S)
-    if gone:
-        return NO_ROBOT, gone
-    state = live.state
-    if state in (None, "RUNNING") or time.monotonic() - started < 0.3:
-        if hb is not None and hb.refused:
-            return STOPPED, f"the robot no longer takes this client's lease: {hb.refused}"
-        return None
-    last = (live.events or [{}])[-1]
-    why = last.get("message") or last.get("kind") or ""
-    if state == "ESTOP":
-        return STOPPED, f"stopped by an e-stop ({why})" if why else "stopped by an e-stop"
-    if state in ("FAULT", "DISCONNECTED", "CONNECTING"):
-        return STOPPED, f"stopped by a fault: robot now {state} ({why})"
-    if duration is not None and time.monotonic() - started >= duration - 0.5:
-        return OK, f"trajectory finished (robot now {state})"
-    return STOPPED, f"motion stopped (robot now {state}){': ' + why if why else ''}"
 
 
 def progress_line(d: dict[str, Any], t0: float, fmt_pose: Any) -> str:
@@ -211,54 +151,56 @@ def progress_line(d: dict[str, Any], t0: float, fmt_pose: Any) -> str:
     )
 
 
-def _leave(r: RemoteRobot, started: bool) -> None:
-    """Give the robot back (a stop) if this client still holds it; then withdraw the token."""
-    if started:
-        try:
-            rep = r.release()
-            if rep is not None and rep.ok:
-                print(f"robot stopped (state {rep.body.get('state')})", flush=True)
-            elif rep is not None and "not supported" in rep.reason:
-                r.simple("stop")
-        except Exception:  # noqa: BLE001 - the token going away stops it anyway
-            pass
+def _end_message(run: Any) -> tuple[int, str]:
+    """(exit code, sentence) for a run that ended."""
+    res = run.run.result()
+    if res.outcome is Outcome.FINISHED:
+        return OK, f"trajectory finished (robot now {run.run.robot.state})"
+    return STOPPED, describe_stop(res.outcome, res.reason)
+
+
+def _leave_run(robot: SyncRobot, run: Any) -> None:
+    """Give the robot back if this client still holds it (release = a stop on the wire)."""
+    if run is None or run.done:
+        return
     try:
-        r.withdraw_token()
-    except Exception:  # noqa: BLE001
+        run.cancel()
+        print(f"robot stopped (state {robot.state})", flush=True)
+    except RobotError:  # the token going away stops it anyway
         pass
 
 
-def drive(args: argparse.Namespace, r: RemoteRobot, fmt_pose: Any) -> int:
-    """Arm, start, stay attached as owner, stop on the way out."""
-    r.declare_token()
-    r.watch()
-    hb: Heartbeat | None = None
-    started = False
+def _start_failed(args: argparse.Namespace, robot: SyncRobot, exc: RobotError) -> int:
+    if isinstance(exc, RobotLost):
+        return no_robot(robot)
+    assert isinstance(exc, RobotRefused)
+    if exc.command == "arm":
+        print(f"cannot arm: {exc.reason}", file=sys.stderr)
+    else:
+        print(f"{args.sub} refused: {exc.reason}", file=sys.stderr)
+    return REFUSED
+
+
+def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
+    """Arm, start, stay attached as owner (the SDK's `Run`), stop on the way out."""
+    run = None
     try:
-        status = r.status()
-        if status is None:
-            return no_robot(r)
+        try:
+            status = robot.status_dict()
+        except RobotLost:
+            return no_robot(robot)
         try:
             spec = build_spec(args, status)
         except (OSError, ValueError) as exc:
             print(f"p3dx-rt client {args.sub}: {exc}", file=sys.stderr)
             return USAGE
-        rc = ensure_armed(r, status, args.no_arm)
-        if rc is not None:
-            return rc
-        reply = r.start_trajectory(spec)
-        if reply is None:
-            return no_robot(r)
-        if not reply.ok:
-            print(f"{args.sub} refused: {reply.reason}", file=sys.stderr)
-            return REFUSED
-        started = True
-        r.live.state = "RUNNING"
-        hb = Heartbeat(r, heartbeat_period(args.heartbeat, status))
-        hb.start()
-        dur = reply.result.get("duration_s")
+        try:
+            run = robot.start(spec, arm=not args.no_arm, heartbeat_s=heartbeat_period(args.heartbeat, status))
+        except RobotError as exc:
+            return _start_failed(args, robot, exc)
+        dur = run.run.planned_s
         print(
-            f"{args.sub} started on {r.robot} as owner {r.owner}"
+            f"{args.sub} started on {robot.robot_id} as owner {robot.owner}"
             f" ({'endless' if dur is None else f'{dur:.1f} s'}"
             f"{'' if args.duration is None else f', stopping after {args.duration:.1f} s'}); Ctrl-C stops",
             flush=True,
@@ -268,17 +210,20 @@ def drive(args: argparse.Namespace, r: RemoteRobot, fmt_pose: Any) -> int:
         while True:
             time.sleep(0.05)
             now = time.monotonic()
-            tel = r.live.telemetry
+            tel = robot.latest_telemetry
             if now >= next_print and tel and not args.quiet:
                 print(progress_line(tel, t0, fmt_pose), flush=True)
                 next_print += 1.0
-            end = ended(r, hb, t0, dur)
-            if end is not None:
-                code, msg = end
+            if robot.lost is not None:
+                print(robot.lost, file=sys.stderr, flush=True)
+                return NO_ROBOT  # nothing to stop: it is not there
+            if run.done:
+                code, msg = _end_message(run)
                 print(msg, file=sys.stderr if code else sys.stdout, flush=True)
-                if code == NO_ROBOT:
-                    started = False  # nothing to stop: it is not there
                 return code
+            if run.run.heartbeat_refused and now - t0 > 0.3:
+                print(f"the robot no longer takes this client's lease: {run.run.heartbeat_refused}", file=sys.stderr)
+                return STOPPED
             if args.duration is not None and now - t0 >= args.duration:
                 print(f"duration {args.duration:.1f} s elapsed", flush=True)
                 return OK
@@ -286,88 +231,105 @@ def drive(args: argparse.Namespace, r: RemoteRobot, fmt_pose: Any) -> int:
         print("interrupted", flush=True)
         return INTERRUPTED
     finally:
-        if hb is not None:
-            hb.halt.set()
-            hb.join(1.0)
-        _leave(r, started)
+        if robot.lost is None:
+            _leave_run(robot, run)
 
 
-def teleop(args: argparse.Namespace, r: RemoteRobot, keys_cls: Any, apply_key: Any, fmt_pose: Any) -> int:
+def _vel_line(
+    t: Any, now: float, t0: float, args: argparse.Namespace, v: float, w: float, robot: SyncRobot, fmt_pose: Any
+) -> str:
+    total = "" if args.duration is None else f"/{args.duration:.1f}"
+    tel = robot.latest_telemetry or {}
+    hold = t.hold if t is not None else None
+    what = f"HELD: {hold}" if hold else f"{robot.state or '?':<8} pose={fmt_pose(tel.get('pose'))}"
+    return f"t={now - t0:5.1f}{total} s  v={v:+.2f} m/s  w={w:+.2f} rad/s  {what}"
+
+
+def teleop(args: argparse.Namespace, robot: SyncRobot, keys_cls: Any, apply_key: Any, fmt_pose: Any) -> int:
+    """Setpoints through the SDK's `Teleop`; says at once why the robot does not move (the guard's
+    hold, repeated while it lasts) and why it stopped."""
     interactive = args.v is None and args.w is None
     if interactive and not sys.stdin.isatty():
         print("vel: give --v/--w (no terminal for arrow keys)", file=sys.stderr)
         return USAGE
-    r.declare_token()
-    r.watch()
     v, w = args.v or 0.0, args.w or 0.0
-    sent = False
-    hb: Heartbeat | None = None
     try:
-        status = r.status()
-        if status is None:
-            return no_robot(r)
-        rc = ensure_armed(r, status, args.no_arm)
-        if rc is not None:
-            return rc
-        period = 1.0 / max(1.0, min(50.0, args.rate))
-        t0 = time.monotonic()
-        next_print = t0 + 1.0
-        seq = 0
-        keys = keys_cls() if interactive else None
-        if keys:
-            print("arrows: up/down speed, left/right turn, space: zero, q: quit", flush=True)
         try:
-            while args.duration is None or time.monotonic() - t0 < args.duration:
-                if keys:
-                    k = keys.read(period)
-                    if k == "q":
-                        break
-                    v, w = apply_key(k, v, w)
-                    print(f"\rv={v:+.2f} m/s  w={w:+.2f} rad/s  {r.live.state or '?':<8}", end="", flush=True)
-                else:
-                    time.sleep(period)
-                seq += 1
-                reply = r.teleop(v, w, seq)
-                if reply is None:
-                    return no_robot(r, r.gone(time.monotonic(), 0.0))
-                if not reply.ok:
-                    if not sent:
-                        print(f"vel refused: {reply.reason}", file=sys.stderr)
-                        return REFUSED
-                    print(f"\nvel: the robot stopped taking setpoints: {reply.reason}", file=sys.stderr)
-                    return STOPPED
-                if not sent:
-                    sent = True
-                    r.live.state = "RUNNING"
-                    hb = Heartbeat(r, heartbeat_period(0.2, status))
-                    hb.start()
-                now = time.monotonic()
-                end = ended(r, hb, t0, None)
-                if end is not None:
-                    print(("\n" if keys else "") + end[1], file=sys.stderr, flush=True)
-                    if end[0] == NO_ROBOT:
-                        sent = False
-                    return end[0]
-                if not keys and now >= next_print:
-                    total = "" if args.duration is None else f"/{args.duration:.1f}"
-                    print(
-                        f"t={now - t0:5.1f}{total} s  v={v:+.2f} m/s  w={w:+.2f} rad/s  "
-                        f"{r.live.state or '?':<8} pose={fmt_pose(r.live.telemetry.get('pose'))}",
-                        flush=True,
-                    )
-                    next_print += 1.0
+            robot.status_dict()
+        except RobotLost:
+            return no_robot(robot)
+        try:
+            cm = robot.teleop(arm=not args.no_arm)
+            t = cm.__enter__()
+        except RobotError as exc:
+            return _start_failed(args, robot, exc)
+        try:
+            return _teleop_loop(args, robot, t, (keys_cls, apply_key, fmt_pose), v, w, interactive)
         finally:
-            if keys:
-                keys.restore()
-                print()
-        return OK
+            if robot.lost is None:
+                with contextlib.suppress(RobotError):
+                    cm.__exit__(None, None, None)
     except (KeyboardInterrupt, Interrupted):
         return INTERRUPTED
+
+
+def _teleop_loop(
+    args: argparse.Namespace,
+    robot: SyncRobot,
+    t: Any,
+    ui: tuple[Any, Any, Any],
+    v: float,
+    w: float,
+    interactive: bool,
+) -> int:
+    keys_cls, apply_key, fmt_pose = ui
+    period = 1.0 / max(1.0, min(50.0, args.rate))
+    t0 = time.monotonic()
+    next_print = t0 + 1.0
+    said_hold: str | None = None
+    keys = keys_cls() if interactive else None
+    if keys:
+        print("arrows: up/down speed, left/right turn, space: zero, q: quit", flush=True)
+    try:
+        while args.duration is None or time.monotonic() - t0 < args.duration:
+            if keys:
+                k = keys.read(period)
+                if k == "q":
+                    break
+                v, w = apply_key(k, v, w)
+                print(f"\r{_vel_line(t, time.monotonic(), t0, args, v, w, robot, fmt_pose)}", end="", flush=True)
+            else:
+                time.sleep(period)
+            try:
+                t.send(v, w)
+            except RobotRefused as exc:
+                print(f"vel refused: {exc.reason}", file=sys.stderr)
+                return REFUSED
+            except MotionStopped as exc:
+                print(("\n" if keys else "") + exc.cause, file=sys.stderr, flush=True)
+                return STOPPED
+            except RobotLost as exc:
+                print(("\n" if keys else "") + f"p3dx-rt client: {exc}", file=sys.stderr, flush=True)
+                return NO_ROBOT
+            now = time.monotonic()
+            if robot.lost is not None:
+                print(("\n" if keys else "") + robot.lost, file=sys.stderr, flush=True)
+                return NO_ROBOT
+            if t.done:
+                print(("\n" if keys else "") + (t.cause or "motion stopped"), file=sys.stderr, flush=True)
+                return STOPPED
+            hold = t.hold
+            if hold and hold != said_hold and not keys:  # at once, not at the next progress line
+                print(f"vel: {hold}", file=sys.stderr, flush=True)
+            said_hold = hold
+            if not keys and now >= next_print:
+                print(_vel_line(t, now, t0, args, v, w, robot, fmt_pose), flush=True)
+                next_print += 1.0
     finally:
-        if hb is not None:
-            hb.halt.set()
-            hb.join(1.0)
-        _leave(r, sent)
+        if keys:
+            keys.restore()
+            print()
+    return OK
 
 
 def owner_line(svc: dict[str, Any]) -> str:
@@ -380,20 +342,24 @@ def owner_line(svc: dict[str, Any]) -> str:
     return f"{o['name']} ({o.get('kind', '?')}, for {age:.1f} s)" if isinstance(age, (int, float)) else str(o["name"])
 
 
-def default_owner() -> str:
-    import re
-    import socket
-
-    raw = f"{socket.gethostname()}-{os.getpid()}"
-    clean = re.sub(r"[^A-Za-z0-9_.-]", "-", raw).lstrip("-_.") or "client"
-    return clean[:64]
-
-
-def result_reply(name: str, reply: Reply | None, r: RemoteRobot) -> int:
-    if reply is None:
-        return no_robot(r)
-    if reply.ok:
-        print(f"{name}: ok, state {reply.body.get('state')}  {json.dumps(reply.result)}")
+def result_reply(name: str, robot: SyncRobot, as_json: bool = False) -> int:
+    """A simple command as a sentence (its JSON only with --json)."""
+    try:
+        res = getattr(robot, name.replace("-", "_"))()
+    except RobotLost:
+        return no_robot(robot)
+    except RobotRefused as exc:
+        print(f"{name} refused: {exc.reason}", file=sys.stderr)
+        return REFUSED
+    if as_json:
+        print(json.dumps(res.model_dump(mode="json"), sort_keys=True))
         return OK
-    print(f"{name} refused: {reply.reason}", file=sys.stderr)
-    return REFUSED
+    extra = ""
+    cleared = res.result.get("cleared")
+    if cleared:
+        extra = f"; cleared the latched stop ({cleared})"
+    pose = res.result.get("previous_pose")
+    if isinstance(pose, dict):
+        extra += f"; the pose was ({pose.get('x', 0):+.3f}, {pose.get('y', 0):+.3f})"
+    print(f"{name}: ok, state {res.state or res.result.get('state') or '?'}{extra}")
+    return OK

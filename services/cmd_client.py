@@ -28,6 +28,7 @@ from p3dx_rt.services.client_motion import (
     NO_ROBOT,
     OK,
     REFUSED,
+    STALE_S,
     USAGE,
     Interrupted,
     build_spec,
@@ -39,6 +40,8 @@ from p3dx_rt.services.client_motion import (
     result_reply,
     teleop,
 )
+from p3dx_rt.sdk import RobotLost, SyncRobot, connect_sync
+from p3dx_rt.sdk.models import guard_disabled, guard_status_hold
 from p3dx_rt.services.client_watch import fmt_pose, watch
 from p3dx_rt.services.remote import RemoteRobot
 from p3dx_rt.services.remote import fleet as remote_fleet
@@ -118,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("reset", "clear an e-stop / fault at rest (-> IDLE)"),
         ("odometry-reset", "reset the odometry to (0, 0, 0) (at rest, not RUNNING)"),
     ):
-        sub.add_parser(name, help=helptext)
+        sub.add_parser(name, help=helptext).add_argument("--json", action="store_true", help="the reply as JSON")
     p = sub.add_parser("estop", help="emergency stop (a put: lowest latency), then confirm")
     p.add_argument("--source", default="client")
     p = sub.add_parser("status", help="print the robot's status")
@@ -207,25 +210,21 @@ class _Keys:
 # ---------------------------------------------------------------------------- simple commands
 
 
-def estop(args: argparse.Namespace, remote: RemoteRobot) -> int:
-    remote.estop(args.source)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < remote.timeout:
-        st = remote.status()
-        if st is None:
-            break
-        if st.get("state") == "ESTOP":
-            print("e-stop engaged (state ESTOP); `reset` at rest to clear", flush=True)
-            return OK
-        time.sleep(0.05)
-    print("e-stop sent but not confirmed (no status answer in ESTOP)", file=sys.stderr)
-    return NO_ROBOT
+def estop(args: argparse.Namespace, robot: SyncRobot) -> int:
+    try:
+        robot.estop(args.source)
+    except RobotLost:
+        print("e-stop sent but not confirmed (no status answer in ESTOP)", file=sys.stderr)
+        return NO_ROBOT
+    print("e-stop engaged (state ESTOP); `reset` at rest to clear", flush=True)
+    return OK
 
 
-def status_cmd(args: argparse.Namespace, remote: RemoteRobot) -> int:
-    st = remote.status()
-    if st is None:
-        return no_robot(remote)
+def status_cmd(args: argparse.Namespace, robot: SyncRobot) -> int:
+    try:
+        st = robot.status_dict()
+    except RobotLost:
+        return no_robot(robot)
     if args.json:
         print(json.dumps(st, indent=2, sort_keys=True))
         return OK
@@ -243,7 +242,16 @@ def status_cmd(args: argparse.Namespace, remote: RemoteRobot) -> int:
     print(f"  owner     {owner_line(svc)}")
     print(f"  loop      T={loop.get('period_s')} s  ticks={loop.get('ticks', '-')}  misses={loop.get('misses', '-')}")
     print(f"  clients   {', '.join(st.get('owners', [])) or '-'}")
+    print(f"  guard     {_guard_line(st)}")
     return OK
+
+
+def _guard_line(st: dict[str, Any]) -> str:
+    """The collision guard in one line: off, holding the robot (and why), or clear."""
+    if guard_disabled(st):
+        return "OFF (disabled in the config: nothing stops the robot short of an obstacle)"
+    hold = guard_status_hold(st)
+    return f"HOLDING: {hold}" if hold else "on, clear"
 
 
 # ---------------------------------------------------------------------------- watch / record / fleet
@@ -328,6 +336,15 @@ def fleet_estop_cmd(args: argparse.Namespace, remote: RemoteRobot) -> int:
             t = res.confirmed.get(rid)
             print(f"  {rid:<20} {'ESTOP latched in %.0f ms' % (1e3 * t) if t is not None else 'NOT CONFIRMED'}")
         print(f"fleet e-stop: {len(res.confirmed)} of {len(res.robots)} robot(s) confirmed within {args.bound:g} s")
+    missing = [rid for rid in res.robots if rid not in res.confirmed]
+    if missing:
+        print(
+            f"p3dx-rt client fleet-estop: the e-stop was NOT delivered to {', '.join(missing)}: they are alive but "
+            f"did not latch it within {args.bound:g} s. The likely reason is the Zenoh access rules (ACL): this "
+            "client's identity may not put on p3dx/*/cmd/estop (a viewer role). Stop them another way now "
+            "(their own `client estop` with an allowed identity, or the red button), then fix the ACL.",
+            file=sys.stderr,
+        )
     if not res.robots:
         print("p3dx-rt client fleet-estop: no robot visible on this network (the put was sent anyway)", file=sys.stderr)
         return NO_ROBOT
@@ -382,40 +399,41 @@ def _run(args: argparse.Namespace) -> int:
     bad = _checked(args)
     if bad is not None:
         return bad
-    from p3dx_rt.services.zenoh_config import ZenohConfigError
-
     try:
-        remote = RemoteRobot.open(
-            args.robot,
-            zenoh_config=args.zenoh_config,
+        conn = connect_sync(
+            robot=args.robot,
             connect=args.connect,
             owner=args.owner or default_owner(),
+            zenoh_config=args.zenoh_config,
             timeout=args.timeout,
+            stale_s=STALE_S,
+            require_service=False,  # each command says "no answer" itself; watch/fleet/record wait for robots
         )
-    except ZenohConfigError as exc:
+    except ValueError as exc:
         print(f"p3dx-rt client: {exc}", file=sys.stderr)
         return USAGE
-    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: nothing to connect to
+    except RobotLost as exc:
         print(
-            f"p3dx-rt client: cannot open a Zenoh session: {str(exc).split(' at /')[0]}\n"
-            "  (is `p3dx-rt run` or the router up? same --zenoh-config / --connect?)",
+            f"p3dx-rt client: {exc}\n  (is `p3dx-rt run` or the router up? same --zenoh-config / --connect?)",
             file=sys.stderr,
         )
         return NO_ROBOT
+    robot = conn.robot
+    remote = robot.remote
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         if args.sub in ("circle", "line", "figure8", "waypoints", "start", "excite"):
-            return drive(args, remote, fmt_pose)
+            return drive(args, robot, fmt_pose)
         if args.sub == "vel":
-            return teleop(args, remote, _Keys, _apply_key, fmt_pose)
+            return teleop(args, robot, _Keys, _apply_key, fmt_pose)
         if args.sub in ("arm", "disarm", "stop", "reset", "odometry-reset"):
-            return result_reply(args.sub, remote.simple(args.sub.replace("-", "_")), remote)
+            return result_reply(args.sub, robot, args.json)
         if args.sub == "estop":
-            return estop(args, remote)
+            return estop(args, robot)
         if args.sub == "status":
-            return status_cmd(args, remote)
+            return status_cmd(args, robot)
         if args.sub == "watch":
-            return watch(args, remote)
+            return watch(args, robot)
         if args.sub == "record":
             return record(args, remote)
         if args.sub == "fleet":
@@ -428,4 +446,4 @@ def _run(args: argparse.Namespace) -> int:
         return INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, old)
-        remote.close()
+        conn.close()
