@@ -406,9 +406,11 @@ class Robot:
                 reason = str(last.get("message") or f"robot now {self.state}")
                 m._finish(classify_stop(reason, self.state, we_stopped=m.we_stopped), reason)
 
-    async def _open(self, require_service: bool = True) -> None:
+    async def _open(self, require_service: bool = True, streams: bool = True) -> None:
         r, sess = self.remote, self.remote.session
-        if self.robot_id == "*":  # watching every robot: no one liveness, no owner token
+        if self.robot_id == "*" or not streams:  # commands only (or every robot): no liveness, no token
+            if require_service and (await self._call(r.status)) is None:
+                raise RobotLost(self._no_answer())
             return
         self._zenoh.append(sess.liveliness().declare_subscriber(r.keys.alive, self._on_alive, history=True))
         for kind in ("telemetry", "odom", "state", "events"):
@@ -583,13 +585,15 @@ async def connect(
     timeout: float = 3.0,
     stale_s: float = STALE_S,
     require_service: bool = True,
+    streams: bool = True,
 ) -> AsyncIterator[Robot]:
     """`async with connect(robot="r1", connect="tcp/127.0.0.1:7447") as r:` a `Robot`.
 
     `connect`: endpoint(s) (tcp/HOST:PORT; default tcp/127.0.0.1:7447, or the `zenoh_config` file's).
     Raises `RobotLost` when no session opens or the service does not answer (with `require_service`;
     without it the robot may come later, and `robot="*"` watches every robot), `ValueError` for a bad
-    robot id, owner or config file."""
+    robot id, owner or config file. `streams=False`: commands and queries only (no subscriptions,
+    no owner token, no liveness watch), for one-shot tools."""
     from p3dx_rt.services.zenoh_config import ZenohConfigError
 
     if not _ID.fullmatch(robot) and not (robot == "*" and not require_service):
@@ -612,7 +616,7 @@ async def connect(
     remote = RemoteRobot(session, robot, owner=owner, timeout=timeout, owns_session=True)
     r = Robot(remote, stale_s=stale_s)
     try:
-        await r._open(require_service)
+        await r._open(require_service, streams)
     except BaseException:
         await r._close()
         raise

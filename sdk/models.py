@@ -96,13 +96,17 @@ def describe_stop(outcome: Outcome, reason: str) -> str:
     return f"motion stopped: {r}"
 
 
+#: a speed cap at or below this is a hold (the robot stands), above it a slow-down
+HOLD_M_S = 0.02
+
+
 def _num(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
 
 def guard_hold(guard: Mapping[str, Any] | None, v_cmd: float) -> str | None:
-    """Why the collision guard holds a command of speed `v_cmd` back (telemetry's `guard`), or None
-    when it lets it through (at least half of it)."""
+    """Why the collision guard holds a command of speed `v_cmd` back (telemetry's `guard`): "holds"
+    when it stands the robot, "slows" when it caps it below half the command; None otherwise."""
     if not guard or not guard.get("enabled", True) or not guard.get("limited"):
         return None
     fwd = v_cmd >= 0
@@ -113,7 +117,8 @@ def guard_hold(guard: Mapping[str, Any] | None, v_cmd: float) -> str | None:
     why = guard.get("reason_fwd" if fwd else "reason_rev") or "obstacle"
     free = _num(guard.get("free_fwd_m" if fwd else "free_rev_m"))
     near, sonar = _num(guard.get("nearest_m")), guard.get("nearest_sonar")
-    parts = [f"collision guard holds the robot: {str(why).replace('_', ' ')} {side}"]
+    verb = "holds the robot" if cap <= HOLD_M_S else "slows the robot"
+    parts = [f"collision guard {verb}: {str(why).replace('_', ' ')} {side}"]
     if free is not None:
         parts.append(f"free {free:.2f} m")
     if near is not None:
@@ -159,7 +164,7 @@ def guard_status_hold(status: Mapping[str, Any] | None) -> str | None:
         if not isinstance(d, Mapping):
             continue
         cap, why = _num(d.get("limit_m_s")), d.get("reason")
-        if why in (None, "clear", "guard_off") or cap is None or cap > 0.02:
+        if why in (None, "clear", "guard_off") or cap is None or cap > HOLD_M_S:
             continue
         free = _num(d.get("free_m"))
         txt = f"{str(why).replace('_', ' ')} {name}"

@@ -228,6 +228,7 @@ def connect_sync(
     timeout: float = 3.0,
     stale_s: float = C.STALE_S,
     require_service: bool = True,
+    streams: bool = True,
 ) -> _SyncConnection:
     """`with connect_sync(robot="r1", connect="tcp/127.0.0.1:7447") as robot:` a `SyncRobot`."""
     return _SyncConnection(
@@ -238,4 +239,5 @@ def connect_sync(
         timeout=timeout,
         stale_s=stale_s,
         require_service=require_service,
+        streams=streams,
     )

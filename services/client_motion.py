@@ -241,7 +241,8 @@ def _vel_line(
     total = "" if args.duration is None else f"/{args.duration:.1f}"
     tel = robot.latest_telemetry or {}
     hold = t.hold if t is not None else None
-    what = f"HELD: {hold}" if hold else f"{robot.state or '?':<8} pose={fmt_pose(tel.get('pose'))}"
+    label = "HELD" if hold and "holds" in hold else "LIMITED"
+    what = f"{label}: {hold}" if hold else f"{robot.state or '?':<8} pose={fmt_pose(tel.get('pose'))}"
     return f"t={now - t0:5.1f}{total} s  v={v:+.2f} m/s  w={w:+.2f} rad/s  {what}"
 
 
@@ -319,9 +320,10 @@ def _teleop_loop(
                 print(("\n" if keys else "") + (t.cause or "motion stopped"), file=sys.stderr, flush=True)
                 return STOPPED
             hold = t.hold
-            if hold and hold != said_hold and not keys:  # at once, not at the next progress line
+            kind = hold.split(",")[0] if hold else None  # what holds it and where, not the distances
+            if kind and kind != said_hold and not keys:  # at once, not at the next progress line
                 print(f"vel: {hold}", file=sys.stderr, flush=True)
-            said_hold = hold
+            said_hold = kind
             if not keys and now >= next_print:
                 print(_vel_line(t, now, t0, args, v, w, robot, fmt_pose), flush=True)
                 next_print += 1.0

@@ -387,6 +387,10 @@ def run(args: argparse.Namespace) -> int:
         return USAGE
 
 
+#: subcommands that watch the robot while they run (its liveness, telemetry and state)
+_STREAMING = frozenset({"circle", "line", "figure8", "waypoints", "start", "excite", "vel", "watch"})
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.sub == "plot":
         return plot(args)
@@ -408,6 +412,7 @@ def _run(args: argparse.Namespace) -> int:
             timeout=args.timeout,
             stale_s=STALE_S,
             require_service=False,  # each command says "no answer" itself; watch/fleet/record wait for robots
+            streams=args.sub in _STREAMING,  # one-shot commands need no subscriptions
         )
     except ValueError as exc:
         print(f"p3dx-rt client: {exc}", file=sys.stderr)
