@@ -116,6 +116,7 @@ class _Motion:
         self.heartbeat_refused: str | None = None
         self._hb: asyncio.Task[None] | None = None
         self._errs: list[float] = []
+        self.guard_note: str | None = None  # the collision guard's last hold during the motion
 
     @property
     def done(self) -> bool:
@@ -139,6 +140,8 @@ class _Motion:
     def _finish(self, outcome: Outcome, reason: str) -> None:
         if self.done:
             return
+        if self.guard_note and outcome is not Outcome.FINISHED and "collision guard" not in reason:
+            reason = f"{reason}; the cause: {self.guard_note}"  # the obstacle, not just its effect
         self.outcome, self.reason = outcome, reason
         self.ended.set()
         if self._hb is not None:
@@ -147,6 +150,11 @@ class _Motion:
             self.robot._motion = None
 
     def _on_telemetry(self, d: Mapping[str, Any]) -> None:
+        g = d.get("guard")
+        if isinstance(g, Mapping) and g.get("limited"):
+            held = guard_hold(g, 1e-9) or guard_hold(g, -1e-9)
+            if held and "holds" in held:
+                self.guard_note = held
         err = d.get("position_error_m")
         if isinstance(err, (int, float)) and math.isfinite(err):
             self._errs.append(float(err))

@@ -111,6 +111,16 @@ async def test_vel_into_a_box_says_the_guard_holds_it_at_once_and_while_it_lasts
         assert zs.robot.true_pose[0] < x + 0.5 - 0.17
 
 
+async def test_a_line_into_a_box_ends_naming_the_obstacle() -> None:
+    """The guard blocks the path: the run's end names the guard and the obstacle, not only the tracking error."""
+    async with service("vline") as zs:
+        x, y, _ = zs.robot.true_pose
+        zs.robot.world.set_box("b", 1e3 * x + 450, 1e3 * y - 300, 1e3 * x + 900, 1e3 * y + 300)
+        rc, out, err = await cli(zs, "line", "--length", "1.5", "--speed", "0.3")
+        assert rc == 4, out + err
+        assert "collision guard holds the robot: obstacle ahead" in err, out + err
+
+
 async def test_a_circle_stopped_by_a_fleet_estop_names_it() -> None:
     async with service("vfleet") as zs:
         circle = await start(zs, "--owner", "alice", "circle", "--radius", "0.5")
