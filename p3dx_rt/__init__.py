@@ -66,4 +66,23 @@ def __dir__() -> list[str]:
     return sorted({*globals(), *_SDK_NAMES, *_SPEC_NAMES})
 
 
-__all__ = ["__version__", *sorted(_SDK_NAMES), *sorted(_SPEC_NAMES)]
+__all__ = [
+    "__version__",
+    "Circle",
+    "Figure8",
+    "Line",
+    "MotionStopped",
+    "Outcome",
+    "Robot",
+    "RobotError",
+    "RobotLost",
+    "RobotRefused",
+    "Run",
+    "RunResult",
+    "Teleop",
+    "VelocityMode",
+    "Waypoints",
+    "connect",
+    "connect_sync",
+]
+assert set(__all__) == {"__version__", *_SDK_NAMES, *_SPEC_NAMES}

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from p3dx_rt.sdk import MotionStopped, RobotError, RobotLost, RobotRefused, SyncRobot
-from p3dx_rt.sdk.client import default_owner
 from p3dx_rt.sdk.models import Outcome, describe_stop
 
 # exit codes (documented in docs/zenoh.md and `p3dx-rt client --help`)

@@ -22,6 +22,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from p3dx_rt.sdk import RobotLost, SyncRobot, connect_sync
+from p3dx_rt.sdk.client import default_owner
+from p3dx_rt.sdk.models import guard_disabled, guard_status_hold
 from p3dx_rt.services.client_motion import (
     EXIT_CODES,
     INTERRUPTED,
@@ -32,7 +35,6 @@ from p3dx_rt.services.client_motion import (
     USAGE,
     Interrupted,
     build_spec,
-    default_owner,
     drive,
     heartbeat_period,
     no_robot,
@@ -40,8 +42,6 @@ from p3dx_rt.services.client_motion import (
     result_reply,
     teleop,
 )
-from p3dx_rt.sdk import RobotLost, SyncRobot, connect_sync
-from p3dx_rt.sdk.models import guard_disabled, guard_status_hold
 from p3dx_rt.services.client_watch import fmt_pose, watch
 from p3dx_rt.services.remote import RemoteRobot
 from p3dx_rt.services.remote import fleet as remote_fleet

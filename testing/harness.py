@@ -245,7 +245,7 @@ class FakeHandle:
 
     def truth(self) -> tuple[float, float, float]:
         """True pose (x m, y m, theta rad) in the map frame (not the odometry the robot reports)."""
-        return self._s.on_loop(lambda: tuple(self._robot.true_pose))  # type: ignore[return-value]
+        return self._s.on_loop(lambda: tuple(self._robot.true_pose))
 
     def min_clearance(self) -> float:
         """Smallest distance (m) between the body and anything solid over this test so far (from the

@@ -12,7 +12,7 @@ and wake-lateness p99; a failing test's report carries the service's log. See do
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Generator, Iterator
 from typing import Any
 
 import pytest
@@ -134,14 +134,14 @@ def p3dx_fake(request: pytest.FixtureRequest) -> FakeHandle:
     return FakeHandle(svc)
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
-    outcome = yield
-    rep: pytest.TestReport = outcome.get_result()
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None, Any, Any]:
+    rep = yield
     svc = item.stash.get(_USED, None)
     if svc is not None and rep.failed:
         lines = svc.log_lines()
         rep.sections.append(("p3dx service log", "\n".join(lines[-400:]) or "(no log lines during this test)"))
+    return rep
 
 
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:

@@ -13,7 +13,7 @@ import pytest
 pytest_plugins = ["pytester"]
 
 # What a lab would write: motion through the SDK, truth and faults through p3dx_fake.
-USER_TESTS = '''
+USER_TESTS = """
 import math
 import pytest
 from p3dx_rt import Line, MotionStopped, RobotRefused
@@ -90,13 +90,13 @@ def test_refused_while_owned(p3dx_robot_sync, p3dx_service):
 @pytest.mark.p3dx_hil
 def test_only_on_a_real_port(p3dx_robot_sync):
     assert p3dx_robot_sync.status().state == "IDLE"
-'''
+"""
 
-FAILING = '''
+FAILING = """
 def test_fails_after_arming(p3dx_robot_sync):
     p3dx_robot_sync.arm()
     assert p3dx_robot_sync.status().state == "RUNNING", "deliberately wrong"
-'''
+"""
 
 
 @pytest.fixture
@@ -142,7 +142,9 @@ def test_user_file_on_the_fake(user_files: pytest.Pytester) -> None:
 
 @pytest.mark.slow
 def test_same_file_over_tcp_skips_the_fake_only_tests(user_files: pytest.Pytester, fake_robot_tcp: str) -> None:
-    res = user_files.runpytest_subprocess("-p", "no:cacheprovider", "-rs", "--p3dx-port", fake_robot_tcp, "test_user.py")
+    res = user_files.runpytest_subprocess(
+        "-p", "no:cacheprovider", "-rs", "--p3dx-port", fake_robot_tcp, "test_user.py"
+    )
     res.assert_outcomes(passed=4, skipped=3)
     out = res.stdout.str()
     assert "SKIPPED [3]" in out and "p3dx_fake_only: runs on the fake robot only (--p3dx-port is tcp://" in out
@@ -152,7 +154,7 @@ def test_same_file_over_tcp_skips_the_fake_only_tests(user_files: pytest.Pyteste
 def test_map_and_config_options(pytester: pytest.Pytester) -> None:
     cfg = pytester.makefile(".toml", svc="[loop]\nperiod_s = 0.05\n")
     pytester.makepyfile(
-        test_opts=f'''
+        test_opts=f"""
 import math
 
 def test_options_reach_the_service(p3dx_fake, p3dx_robot_sync, p3dx_service):
@@ -163,7 +165,7 @@ def test_options_reach_the_service(p3dx_fake, p3dx_robot_sync, p3dx_service):
     c = p3dx_fake.min_clearance()
     assert 0.5 < c < 1.0, c
     assert {str(cfg)!r}
-'''
+"""
     )
     res = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--p3dx-map", "room_box", "--p3dx-config", str(cfg))
     res.assert_outcomes(passed=1)

@@ -65,7 +65,10 @@ class Lines:
     def __init__(self, proc: asyncio.subprocess.Process) -> None:
         self.proc = proc
         self.lines: list[tuple[float, str, str]] = []
-        self._tasks = [asyncio.create_task(self._read(proc.stdout, "out")), asyncio.create_task(self._read(proc.stderr, "err"))]
+        self._tasks = [
+            asyncio.create_task(self._read(proc.stdout, "out")),
+            asyncio.create_task(self._read(proc.stderr, "err")),
+        ]
 
     async def _read(self, stream: Any, name: str) -> None:
         while line := await stream.readline():
