@@ -114,6 +114,7 @@ class ServiceHandle:
                     "(and --p3dx-map FILE for a world)"
                 )
             cfg = fr.FakeRobotConfig(map_path=self.map_path) if self.map_path else fr.FakeRobotConfig()
+            self._fake_config = cfg
             self.server = fr.FakeRobotServer(fr.FakeRobot(cfg))
             fr.register(self.robot_id, self.server)
             self.port = f"fake://{self.robot_id}"
@@ -222,6 +223,10 @@ class ServiceHandle:
 
     def _clear_faults(self) -> None:
         r = self.server.robot
+        if r.config.battery_dv != self._fake_config.battery_dv:
+            r.set_battery(self._fake_config.battery_dv / 10)
+        if r.config.sonar_dropout != self._fake_config.sonar_dropout:
+            r.set_sonar_dropout(self._fake_config.sonar_dropout)
         r.set_bumpers(0, 0)
         r.set_stall(False, False)
         r.faults.sips_paused = False

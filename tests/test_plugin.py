@@ -77,6 +77,15 @@ def test_stall_battery_dropout_cut(p3dx_fake, p3dx_robot_sync):
             break
 
 
+@pytest.mark.p3dx_fake_only
+def test_nothing_leaks_from_the_last_test(p3dx_fake, p3dx_robot_sync):
+    assert p3dx_fake.min_clearance() == math.inf  # the box of an earlier test is gone
+    for tel in p3dx_robot_sync.telemetry():
+        if tel.battery_v is not None:
+            assert abs(tel.battery_v - 13.0) < 0.05  # the battery is back
+            break
+
+
 def test_refused_while_owned(p3dx_robot_sync, p3dx_service):
     from p3dx_rt import connect_sync
     run = p3dx_robot_sync.start(line_from(p3dx_robot_sync.status(), length=1.0))
@@ -127,7 +136,7 @@ def fake_robot_tcp() -> Iterator[str]:
 @pytest.mark.slow
 def test_user_file_on_the_fake(user_files: pytest.Pytester) -> None:
     res = user_files.runpytest_subprocess("-p", "no:cacheprovider", "-rs", "test_user.py", "test_failing.py")
-    res.assert_outcomes(passed=6, skipped=1, failed=1)
+    res.assert_outcomes(passed=7, skipped=1, failed=1)
     out = res.stdout.str()
     assert "p3dx_hil: needs a real port" in out  # the skip says why
     # the failing test's report carries the service's log (its arm, from the service's own logger)
@@ -136,7 +145,7 @@ def test_user_file_on_the_fake(user_files: pytest.Pytester) -> None:
     # one line per test at the end with misses and lateness
     assert "p3dx service loop per test" in out
     lines = [ln for ln in out.splitlines() if "deadline misses" in ln and "wake lateness p99" in ln]
-    assert len(lines) == 7, lines
+    assert len(lines) == 8, lines
     assert any("test_drive_a_line: ticks" in ln for ln in lines)
 
 
@@ -145,9 +154,9 @@ def test_same_file_over_tcp_skips_the_fake_only_tests(user_files: pytest.Pyteste
     res = user_files.runpytest_subprocess(
         "-p", "no:cacheprovider", "-rs", "--p3dx-port", fake_robot_tcp, "test_user.py"
     )
-    res.assert_outcomes(passed=4, skipped=3)
+    res.assert_outcomes(passed=4, skipped=4)
     out = res.stdout.str()
-    assert "SKIPPED [3]" in out and "p3dx_fake_only: runs on the fake robot only (--p3dx-port is tcp://" in out
+    assert "SKIPPED [4]" in out and "p3dx_fake_only: runs on the fake robot only (--p3dx-port is tcp://" in out
 
 
 @pytest.mark.slow
