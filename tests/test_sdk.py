@@ -166,6 +166,65 @@ async def test_an_exception_inside_connect_stops_the_robot_on_the_wire(zs: Zenoh
     assert t0 is not None and t0 - t_raise < LEASE_S, t0
 
 
+USER_PROGRAM = """
+import asyncio, math, sys
+import p3dx_rt
+
+async def main(robot_id, ep, mode):
+    async with p3dx_rt.connect(robot=robot_id, connect=ep, owner="prog") as robot:
+        p = (await robot.status()).service["pose"]
+        r = 0.4
+        spec = p3dx_rt.Circle(center_x=p["x"] - r * math.sin(p["theta"]), center_y=p["y"] + r * math.cos(p["theta"]),
+                              radius=r, omega=0.3, phase=math.remainder(p["theta"] - math.pi / 2, 2 * math.pi))
+        await robot.start(spec)
+        await asyncio.sleep(0.5)
+        print("moving", flush=True)
+        if mode == "raise":
+            raise RuntimeError("the user's bug")
+        await asyncio.sleep(60)
+
+asyncio.run(main(*sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("mode", ["raise", "kill"])
+async def test_a_user_program_that_raises_or_dies_leaves_the_robot_stopped(zs: ZenohService, mode: str) -> None:
+    """Its own process: an uncaught exception inside `connect`, or SIGKILL; VEL 0 within the lease."""
+    import sys
+
+    await wait_telemetry_ok(zs)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-c",
+        USER_PROGRAM,
+        zs.name,
+        zs.ep,
+        mode,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stdout is not None
+    line = await asyncio.wait_for(proc.stdout.readline(), 20)
+    assert line.strip() == b"moving", (line, await proc.stderr.read() if proc.stderr else b"")
+    t_event = time.monotonic()
+    assert not zs.robot.standing_still
+    if mode == "kill":
+        proc.kill()
+    rc = await asyncio.wait_for(proc.wait(), 10)
+    assert rc != 0
+    t_end = time.monotonic() + LEASE_S + 1
+    while first_zero_after(zs.robot, t_event) is None and time.monotonic() < t_end:
+        await asyncio.sleep(0.01)
+    t0 = first_zero_after(zs.robot, t_event)
+    assert t0 is not None and t0 - t_event < LEASE_S + 0.2, (t0, t_event)  # the lease bound, plus one tick
+
+
+async def wait_telemetry_ok(zs: ZenohService) -> None:
+    t_end = time.monotonic() + 5
+    while zs.svc.state not in (ServiceState.IDLE, ServiceState.READY) and time.monotonic() < t_end:
+        await asyncio.sleep(0.02)
+
+
 async def test_teleop_moves_and_stops_when_the_block_ends(zs: ZenohService) -> None:
     async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
         await wait_telemetry(robot)
