@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 
 import pytest
 import pytest_asyncio
-from support import free_port
+from support import free_port, wait_for
 from support.zenoh_service import ZenohService, first_zero_after, zenoh_service
 
 import p3dx_rt
@@ -155,8 +155,7 @@ async def test_an_exception_inside_connect_stops_the_robot_on_the_wire(zs: Zenoh
         async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
             await wait_telemetry(robot)
             await robot.start(circle_here(robot))
-            await asyncio.sleep(0.5)  # let it move
-            assert not zs.robot.standing_still
+            await wait_for(lambda: not zs.robot.standing_still, timeout=5)  # it moves
             t_raise = time.monotonic()
             _ = 1 / 0
     t_end = time.monotonic() + LEASE_S + 1
@@ -177,7 +176,9 @@ async def main(robot_id, ep, mode):
         spec = p3dx_rt.Circle(center_x=p["x"] - r * math.sin(p["theta"]), center_y=p["y"] + r * math.cos(p["theta"]),
                               radius=r, omega=0.3, phase=math.remainder(p["theta"] - math.pi / 2, 2 * math.pi))
         await robot.start(spec)
-        await asyncio.sleep(0.5)
+        async for tel in robot.telemetry():
+            if tel.velocity is not None and tel.velocity.v > 0.02:
+                break
         print("moving", flush=True)
         if mode == "raise":
             raise RuntimeError("the user's bug")
