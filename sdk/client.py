@@ -312,7 +312,10 @@ class Robot:
         `finished`). Raises `RobotRefused` with the service's reason (nothing moved)."""
         if duration is not None and not (0 < duration < 1e7):
             raise ValueError(f"duration {duration!r}: a positive number of seconds")
-        body = spec.model_dump(mode="json") if isinstance(spec, BaseModel) else dict(spec)
+        from p3dx_rt.trajectories import parse_trajectory
+
+        parsed = spec if isinstance(spec, BaseModel) else parse_trajectory(spec)  # a bad spec: ValueError, unsent
+        body = parsed.model_dump(mode="json")
         st = await self._ready(arm)
         reply: Reply | None = await self._call(self.remote.start_trajectory, body)
         if reply is None:

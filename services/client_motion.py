@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from p3dx_rt.sdk import MotionStopped, RobotError, RobotLost, RobotRefused, SyncRobot
 from p3dx_rt.sdk.models import Outcome, describe_stop
 
@@ -169,6 +171,13 @@ def _leave_run(robot: SyncRobot, run: Any) -> None:
         pass
 
 
+def _errors(exc: ValueError) -> str:
+    """A validation error in one line: each field's path and what is wrong with it."""
+    if isinstance(exc, ValidationError):
+        return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())[:600]
+    return str(exc)
+
+
 def _start_failed(args: argparse.Namespace, robot: SyncRobot, exc: RobotError) -> int:
     if isinstance(exc, RobotLost):
         return no_robot(robot)
@@ -197,6 +206,9 @@ def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
             run = robot.start(spec, arm=not args.no_arm, heartbeat_s=heartbeat_period(args.heartbeat, status))
         except RobotError as exc:
             return _start_failed(args, robot, exc)
+        except ValueError as exc:  # the spec failed its schema here: nothing was sent
+            print(f"p3dx-rt client {args.sub}: invalid trajectory, nothing sent: {_errors(exc)}", file=sys.stderr)
+            return USAGE
         dur = run.run.planned_s
         print(
             f"{args.sub} started on {robot.robot_id} as owner {robot.owner}"

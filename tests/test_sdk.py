@@ -261,6 +261,22 @@ async def test_teleop_after_a_stop_raises_with_the_cause(zs: ZenohService) -> No
         await alice.reset()
 
 
+async def test_bad_specs_and_setpoints_are_refused_before_sending(zs: ZenohService) -> None:
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        before = zs.svc.state
+        for bad in ({"type": "circle", "radius": -1.0}, {"type": "warp"}, {"type": "line", "speed": float("nan")}):
+            with pytest.raises(ValueError):
+                await robot.start(bad)
+        assert zs.svc.state is before  # not even armed
+        async with robot.teleop() as t:
+            await t.send(0.1, 0.0)
+            for v, w in ((float("nan"), 0.0), (5.0, 0.0), (0.0, 1e9)):
+                with pytest.raises(ValueError, match="refused before sending"):
+                    await t.send(v, w)
+            await t.send(0.1, 0.0)  # the stream goes on
+            assert not t.done
+
+
 async def test_events_and_odometry_are_typed(zs: ZenohService) -> None:
     async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
         odo = robot.odometry()

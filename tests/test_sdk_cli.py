@@ -185,6 +185,13 @@ async def test_replies_read_as_sentences_json_only_with_the_flag() -> None:
         assert rc == 1 and out == "" and err.startswith("reset refused: "), out + err
 
 
+async def test_an_invalid_trajectory_is_refused_before_sending() -> None:
+    async with service("vbad") as zs:
+        rc, out, err = await cli(zs, "start", '{"type": "circle", "radius": -1}')
+        assert rc == 2 and "invalid trajectory, nothing sent" in err and "radius" in err, out + err
+        assert "Traceback" not in err and zs.svc.state is ServiceState.IDLE
+
+
 def test_fleet_estop_help_and_exit_codes_unchanged() -> None:
     import subprocess
 
