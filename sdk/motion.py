@@ -166,7 +166,8 @@ class Teleop(_Motion):
     async def send(self, v: float, w: float = 0.0) -> None:
         """One setpoint (m/s, rad/s). Raises `RobotRefused` for the first, `MotionStopped` (with the
         cause) once the robot stopped taking them, `RobotLost` if the service is gone."""
-        if not (math.isfinite(v) and math.isfinite(w) and abs(v) <= S.MAX_SPEED_M_S and abs(w) <= S.MAX_TURN_RATE_RAD_S):
+        finite = math.isfinite(v) and math.isfinite(w)
+        if not (finite and abs(v) <= S.MAX_SPEED_M_S and abs(w) <= S.MAX_TURN_RATE_RAD_S):
             raise ValueError(
                 f"setpoint v={v!r} m/s, w={w!r} rad/s refused before sending: finite, |v| <= {S.MAX_SPEED_M_S} "
                 f"and |w| <= {S.MAX_TURN_RATE_RAD_S:.3g} (the robot keeps the last good setpoint until the dead-man)"
