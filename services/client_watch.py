@@ -195,16 +195,17 @@ def watch(args: argparse.Namespace, robot: Any) -> int:
             pass
     t0 = time.monotonic()
 
+    noted: list[bool] = [False]
+
     def liveness() -> str | None:
-        """The one robot's loss (the SDK's view), else per-robot staleness for `*`."""
-        now = time.monotonic()
-        if one:
-            if robot.lost is not None:
-                with latest.lock:
-                    latest.gone[args.robot] = robot.lost
-                return str(robot.lost)
-            return None
-        latest.check_stale(now)
+        """The one robot's loss as the SDK saw it (once: fresh telemetry clears GONE on the
+        dashboard), and per-robot staleness."""
+        if one and robot.lost is not None and not noted[0]:
+            noted[0] = True
+            with latest.lock:
+                latest.gone[args.robot] = robot.lost
+            return str(robot.lost)
+        latest.check_stale(time.monotonic())
         return None
 
     try:

@@ -176,8 +176,24 @@ def test_options_reach_the_service(p3dx_fake, p3dx_robot_sync, p3dx_service):
     assert {str(cfg)!r}
 """
     )
+    pytester.makepyfile(
+        test_fresh="""
+import pytest
+ids = []
+
+def test_first(p3dx_service):
+    ids.append(p3dx_service.robot_id)
+
+def test_same(p3dx_service):
+    assert p3dx_service.robot_id == ids[0]  # shared by the session
+
+@pytest.mark.p3dx_fresh
+def test_fresh(p3dx_service):
+    assert p3dx_service.robot_id != ids[0] and p3dx_service.state == "IDLE"
+"""
+    )
     res = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--p3dx-map", "room_box", "--p3dx-config", str(cfg))
-    res.assert_outcomes(passed=1)
+    res.assert_outcomes(passed=4)
 
 
 def test_a_bad_map_is_a_usage_error(pytester: pytest.Pytester) -> None:
