@@ -5,9 +5,10 @@ Parts: this module (the connection, commands, liveness), `motion` (`Run`, `Teleo
 
 Built on `p3dx_rt.services.remote` (keys, queries, the lease, the owner token): the SDK adds the
 asyncio side, typed messages and exceptions. Zenoh callbacks run on Zenoh threads; each sample is
-decoded there and handed to the loop with `call_soon_threadsafe`. Every subscriber queue is bounded
-(`queue_size`, default 256): when a consumer falls behind, the *oldest* sample is dropped and
-`Subscription.dropped` counts it. Blocking Zenoh queries run in the loop's default executor.
+decoded there and handed to the loop with `call_soon_threadsafe`, at most 64 per key in flight
+(a blocked loop: newer samples are dropped on the Zenoh thread, `Robot.dropped_on_handoff`). Every
+subscriber queue is bounded (`queue_size`, default 256): when a consumer falls behind, the *oldest*
+sample is dropped and `Subscription.dropped` counts it. Blocking Zenoh queries run in the loop's default executor.
 
 Leaving `connect`'s block (normally or by an exception), cancelling the task, or the process dying
 stops whatever this client started: the first two release the lease (a stop on the wire at once),
@@ -22,6 +23,7 @@ import contextlib
 import os
 import re
 import socket
+import threading
 import time
 from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from typing import Any
@@ -41,6 +43,8 @@ __all__ = ["connect", "Robot", "Run", "Teleop", "Subscription", "default_owner",
 
 #: no telemetry and no answer for this long = the service is gone
 STALE_S = 1.5
+#: samples of one key on their way from a Zenoh thread to the loop (see `Robot._from_zenoh`)
+_HANDOFF = 64
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
@@ -73,6 +77,11 @@ class Robot:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._lost_event = asyncio.Event()
         self.invalid = 0
+        # samples handed to the loop but not yet dispatched, per key: at most _HANDOFF each; beyond
+        # that (a blocked loop) new samples are dropped on the Zenoh thread and counted here
+        self._pending = dict.fromkeys(self._subs, 0)
+        self._pending_lock = threading.Lock()
+        self.dropped_on_handoff = 0
 
     # ------------------------------------------------------------------ plumbing
     def _spawn(self, coro: Any) -> None:
@@ -111,6 +120,11 @@ class Robot:
 
     def _from_zenoh(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: decode here, hand over, never block
+            with self._pending_lock:
+                if self._pending[kind] >= _HANDOFF:
+                    self.dropped_on_handoff += 1
+                    return
+                self._pending[kind] += 1
             d = loads(sample.payload.to_bytes())
             with contextlib.suppress(RuntimeError):  # the loop closed under a late sample
                 self._loop.call_soon_threadsafe(self._dispatch, kind, d)
@@ -148,6 +162,8 @@ class Robot:
     }
 
     def _dispatch(self, kind: str, d: dict[str, Any]) -> None:
+        with self._pending_lock:
+            self._pending[kind] -= 1
         self._seen, self._found = time.monotonic(), True
         m = self._motion
         if kind == "telemetry":

@@ -336,6 +336,37 @@ async def test_connect_sync_same_api(zs: ZenohService) -> None:
     assert state in ("IDLE", "READY") and outcome is Outcome.STOPPED and ts == sorted(ts)
 
 
+async def test_the_handoff_from_zenoh_threads_is_bounded(zs: ZenohService) -> None:
+    """A blocked loop: at most 64 samples per key wait for it; newer ones are dropped and counted."""
+    import json
+
+    class _Payload:
+        def __init__(self, seq: int) -> None:
+            self.data = json.dumps({"kind": "info", "message": f"m{seq}", "robot_id": zs.name, "t": 1.0}).encode()
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    class _Sample:
+        def __init__(self, seq: int) -> None:
+            self.payload = _Payload(seq)
+
+    async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+        cb = robot._from_zenoh("events")
+        async with robot.events() as ev:
+            base = robot.dropped_on_handoff
+            for k in range(100):  # the loop does not run between these: it is "blocked"
+                cb(_Sample(k))  # type: ignore[arg-type]
+            assert robot.dropped_on_handoff - base >= 100 - 64
+            got = []
+            while len(got) < 64:
+                e = await asyncio.wait_for(ev.__anext__(), 3)
+                if e.message.startswith("m"):
+                    got.append(int(e.message[1:]))
+            assert got == list(range(64))  # those in flight were kept, the newest dropped
+            assert robot._pending["events"] <= 1
+
+
 async def test_a_full_queue_drops_the_oldest() -> None:
     class _R:
         lost = None
