@@ -136,6 +136,35 @@ async def test_a_circle_stopped_by_a_fleet_estop_names_it() -> None:
         assert "unknown command" not in circle.text()
 
 
+async def test_vel_stopped_by_an_estop_says_so_at_once() -> None:
+    async with service("vestop") as zs:
+        vel = await start(zs, "--owner", "alice", "vel", "--v", "0.1", "--duration", "20")
+        await wait_for(lambda: zs.svc.state is ServiceState.RUNNING, timeout=15)
+        rc, out, err = await cli(zs, "--owner", "bob", "estop", "--source", "bob-panel")
+        assert rc == 0, out + err
+        t_estop = time.monotonic()
+        assert await vel.wait() == 4, vel.text()
+        line = vel.find("stopped by an e-stop from")
+        assert line and "bob-panel" in line[0][2] and line[0][0] - t_estop < 1.5, vel.text()
+
+
+def test_the_dashboard_shows_gone_and_a_disabled_guard() -> None:
+    from rich.console import Console
+
+    from p3dx_rt.services.client_watch import _dashboard, _Latest
+
+    latest = _Latest()
+    latest.telemetry = {"r1": {"state": "RUNNING", "guard": {"enabled": True}}, "r2": {"state": "READY"}}
+    latest.state = {"r1": "RUNNING", "r2": "READY"}
+    latest.gone["r1"] = "robot service 'r1' is gone (its liveliness token vanished)"
+    latest.guard_off.add("r2")
+    console = Console(record=True, width=200)
+    console.print(_dashboard(latest, time.monotonic()))
+    text = console.export_text()
+    assert "GONE" in text and "RUNNING" not in text and "is gone" in text
+    assert "OFF (disabled)" in text
+
+
 async def test_fleet_estop_not_delivered_says_the_acl_is_the_likely_reason() -> None:
     """A robot is alive (its token) but never latches the e-stop: as when the ACL drops the put."""
     async with service("vacl") as zs:
@@ -151,7 +180,6 @@ async def test_fleet_estop_not_delivered_says_the_acl_is_the_likely_reason() -> 
         assert f"{ghost}" in out and "NOT CONFIRMED" in out
         assert f"NOT delivered to {ghost}" in err and "access rules (ACL)" in err, err
         assert zs.svc.state is ServiceState.ESTOP  # the real robot got it
-        zs.svc.reset()
 
 
 async def test_watch_plain_shows_a_dead_service_gone_and_exits_3() -> None:
