@@ -193,6 +193,9 @@ class SyncRobot:
     def events(self, queue_size: int = 256) -> _SyncIter[S.Event]:
         return _SyncIter(self._p, self._p.call(_make(lambda: self.robot.events(queue_size))))
 
+    def states(self, queue_size: int = 64) -> _SyncIter[S.StateChange]:
+        return _SyncIter(self._p, self._p.call(_make(lambda: self.robot.states(queue_size))))
+
 
 class _SyncConnection:
     """`with connect_sync(...) as robot:` (or `robot = connect_sync(...)` ... `robot.close()`)."""
