@@ -65,6 +65,10 @@ def _start(config: pytest.Config) -> ServiceHandle:
         raise pytest.UsageError(f"--p3dx-map: {exc}") from exc
     if mp is not None and not port.startswith("fake:"):
         raise pytest.UsageError(f"--p3dx-map is for the fake robot; --p3dx-port is {port}")
+    if port.startswith("fake:") and port not in ("fake:", "fake://", "fake://?"):
+        raise pytest.UsageError(
+            f"--p3dx-port {port}: the plugin runs its own fake robot; give plain fake:// (and --p3dx-map FILE)"
+        )
     return ServiceHandle(port, map_path=mp, config_path=config.getoption("--p3dx-config")).start()
 
 

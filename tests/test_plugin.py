@@ -203,6 +203,12 @@ def test_a_bad_map_is_a_usage_error(pytester: pytest.Pytester) -> None:
     assert "no such file, and not an example map" in res.stdout.str() + res.stderr.str()
 
 
+def test_a_fake_url_with_options_is_a_usage_error(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_x="def test_x(p3dx_service):\n    pass\n")
+    res = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--p3dx-port", "fake://?map=corridor")
+    assert res.ret != 0 and "give plain fake://" in res.stdout.str() + res.stderr.str()
+
+
 def test_options_are_in_help(pytester: pytest.Pytester) -> None:
     res = pytester.runpytest_subprocess("--help")
     out = res.stdout.str()
