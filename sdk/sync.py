@@ -31,6 +31,10 @@ class _Portal:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
     def close(self) -> None:
+        # wait for the executor's threads (a Zenoh query in flight, e.g. a heartbeat's): a thread
+        # still inside Zenoh when the interpreter exits aborts the process
+        with contextlib.suppress(Exception):
+            asyncio.run_coroutine_threadsafe(self.loop.shutdown_default_executor(), self.loop).result(10)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(5.0)
         if not self._thread.is_alive():

@@ -144,6 +144,7 @@ class ServiceHandle:
             return
         try:
             self.call(self._stop(), 15)
+            self.call(self._loop.shutdown_default_executor(), 10)  # no thread left inside Zenoh at exit
         finally:
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(5)
