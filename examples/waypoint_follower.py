@@ -1,6 +1,6 @@
 """Follow waypoints from a file, starting where the robot stands; print how well it tracked.
 
-    python examples/waypoint_follower.py --robot r1 --connect tcp/127.0.0.1:7447 examples/square.json
+    python examples/waypoint_follower.py --robot r1 --connect tcp/127.0.0.1:7447 examples/corner.json
 
 The file is JSON: `[[x, y], ...]` or `{"points": [[x, y], ...], "speed": 0.3}` (metres, relative to
 the robot's pose at the start unless `--absolute`). Exit status 0 when the path was driven to its

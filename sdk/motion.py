@@ -35,13 +35,14 @@ class _Motion:
         self.robot = robot
         self.heartbeat_s = heartbeat_s
         self.started_at = time.monotonic()
+        self.ended_at: float | None = None
         self.ended = asyncio.Event()
         self.outcome: Outcome | None = None
         self.reason = ""
         self.we_stopped = False
         self.heartbeat_refused: str | None = None
         self._hb: asyncio.Task[None] | None = None
-        self._errs: list[float] = []
+        self._n, self._sum_sq, self._max = 0, 0.0, 0.0  # running error figures: no list for endless runs
         self.guard_note: str | None = None  # the collision guard's last hold during the motion
 
     @property
@@ -69,6 +70,7 @@ class _Motion:
         if self.guard_note and outcome is not Outcome.FINISHED and "collision guard" not in reason:
             reason = f"{reason}; the cause: {self.guard_note}"  # the obstacle, not just its effect
         self.outcome, self.reason = outcome, reason
+        self.ended_at = time.monotonic()
         self.ended.set()
         if self._hb is not None:
             self._hb.cancel()
@@ -83,17 +85,19 @@ class _Motion:
                 self.guard_note = held
         err = d.get("position_error_m")
         if isinstance(err, (int, float)) and math.isfinite(err):
-            self._errs.append(float(err))
+            self._n += 1
+            self._sum_sq += float(err) ** 2
+            self._max = max(self._max, float(err))
 
     def result(self) -> RunResult:
-        errs = self._errs
+        n = self._n
         return RunResult(
             outcome=self.outcome or Outcome.STOPPED,
             reason=self.reason,
-            duration_s=time.monotonic() - self.started_at,
-            rms_position_error_m=math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else None,
-            max_position_error_m=max(errs) if errs else None,
-            samples=len(errs),
+            duration_s=(self.ended_at or time.monotonic()) - self.started_at,
+            rms_position_error_m=math.sqrt(self._sum_sq / n) if n else None,
+            max_position_error_m=self._max if n else None,
+            samples=n,
         )
 
     async def _release(self) -> None:

@@ -46,13 +46,13 @@ async def run(zs: ZenohService, script: str, *args: str, timeout: float = 60) ->
 
 async def test_waypoint_follower_drives_the_file(zs: ZenohService) -> None:
     x0, y0, th0 = zs.robot.true_pose
-    rc, out, err = await run(zs, "waypoint_follower.py", str(EXAMPLES / "square.json"))
+    rc, out, err = await run(zs, "waypoint_follower.py", str(EXAMPLES / "corner.json"))
     assert rc == 0, out + err
     assert "finished: trajectory finished" in out and "position error rms" in out, out
-    # it ended at the file's last point, in the frame of the start pose: (0, 0.5) ahead-left
+    # it ended at the file's last point, in the frame of the start pose: (1.0, 0.3) ahead-left
     x, y, _ = zs.robot.true_pose
-    gx = x0 + 0.0 * math.cos(th0) - 0.5 * math.sin(th0)
-    gy = y0 + 0.0 * math.sin(th0) + 0.5 * math.cos(th0)
+    gx = x0 + 1.0 * math.cos(th0) - 0.3 * math.sin(th0)
+    gy = y0 + 1.0 * math.sin(th0) + 0.3 * math.cos(th0)
     assert math.hypot(x - gx, y - gy) < 0.1, ((x, y), (gx, gy))
 
 

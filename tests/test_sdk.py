@@ -93,6 +93,7 @@ async def test_a_line_finishes_with_its_errors(zs: ZenohService) -> None:
     assert res.rms_position_error_m is not None and res.max_position_error_m is not None
     assert 0 <= res.rms_position_error_m <= res.max_position_error_m < 0.1
     assert 1.0 < res.duration_s < 15
+    assert (await run.wait()).duration_s == res.duration_s  # the run's length, not the time until asked
 
 
 async def test_refusal_names_the_owner_and_changes_nothing(zs: ZenohService) -> None:
