@@ -7,6 +7,7 @@ import asyncio
 import math
 import time
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import pytest
 import pytest_asyncio
@@ -318,6 +319,23 @@ async def test_bad_arguments_are_refused_before_connecting() -> None:
         with pytest.raises(ValueError):
             async with p3dx_rt.connect(**kw):  # type: ignore[arg-type]
                 pass
+
+
+async def test_a_zenoh_config_file_or_a_bad_one(zs: ZenohService, tmp_path: Path) -> None:
+    cfg = tmp_path / "client.json5"
+    cfg.write_text(
+        '{mode: "client", connect: {endpoints: ["%s"]}, scouting: {multicast: {enabled: false}}}' % zs.ep
+    )
+    async with p3dx_rt.connect(robot=zs.name, zenoh_config=cfg, owner="filecfg") as robot:
+        assert (await robot.status()).robot_id == zs.name
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{mode: ")
+    with pytest.raises(ValueError):
+        async with p3dx_rt.connect(robot=zs.name, zenoh_config=bad):
+            pass
+    with pytest.raises(ValueError):
+        async with p3dx_rt.connect(robot=zs.name, zenoh_config=tmp_path / "missing.json5"):
+            pass
 
 
 async def test_connect_sync_same_api(zs: ZenohService) -> None:
