@@ -323,9 +323,7 @@ async def test_bad_arguments_are_refused_before_connecting() -> None:
 
 async def test_a_zenoh_config_file_or_a_bad_one(zs: ZenohService, tmp_path: Path) -> None:
     cfg = tmp_path / "client.json5"
-    cfg.write_text(
-        '{mode: "client", connect: {endpoints: ["%s"]}, scouting: {multicast: {enabled: false}}}' % zs.ep
-    )
+    cfg.write_text('{mode: "client", connect: {endpoints: ["' + zs.ep + '"]}, scouting: {multicast: {enabled: false}}}')
     async with p3dx_rt.connect(robot=zs.name, zenoh_config=cfg, owner="filecfg") as robot:
         assert (await robot.status()).robot_id == zs.name
     bad = tmp_path / "bad.json5"
