@@ -126,11 +126,28 @@ async def _make(fn: Any) -> Any:
 
 
 class SyncRobot:
-    """Blocking view of a `Robot` (same methods, same exceptions)."""
+    """Blocking view of a `Robot` (same methods, same exceptions). A context manager; or call
+    `close()` yourself (a notebook: `robot = connect_sync(...)` ... `robot.close()`)."""
 
-    def __init__(self, portal: _Portal, robot: C.Robot) -> None:
-        self._p, self.robot = portal, robot
+    def __init__(self, portal: _Portal, robot: C.Robot, acm: Any = None) -> None:
+        self._p, self.robot, self._acm = portal, robot, acm
         self.robot_id, self.owner = robot.robot_id, robot.owner
+
+    def close(self, *exc: Any) -> None:
+        """Stop what this client started, close the session and the portal (idempotent)."""
+        acm, self._acm = self._acm, None
+        if acm is None:
+            return
+        try:
+            self._p.call(acm.__aexit__(*(exc or (None, None, None))), timeout=30)
+        finally:
+            self._p.close()
+
+    def __enter__(self) -> SyncRobot:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close(*exc)
 
     @property
     def state(self) -> str | None:
@@ -201,31 +218,6 @@ class SyncRobot:
         return _SyncIter(self._p, self._p.call(_make(lambda: self.robot.states(queue_size))))
 
 
-class _SyncConnection:
-    """`with connect_sync(...) as robot:` (or `robot = connect_sync(...)` ... `robot.close()`)."""
-
-    def __init__(self, **kw: Any) -> None:
-        self._p = _Portal()
-        try:
-            self._acm = self._p.call(_make(lambda: C.connect(**kw)))
-            self.robot = SyncRobot(self._p, self._p.call(self._acm.__aenter__()))
-        except BaseException:
-            self._p.close()
-            raise
-
-    def close(self, *exc: Any) -> None:
-        try:
-            self._p.call(self._acm.__aexit__(*(exc or (None, None, None))), timeout=30)
-        finally:
-            self._p.close()
-
-    def __enter__(self) -> SyncRobot:
-        return self.robot
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close(*exc)
-
-
 def connect_sync(
     robot: str = "p3dx",
     connect: str | list[str] | None = None,
@@ -236,9 +228,10 @@ def connect_sync(
     stale_s: float = C.STALE_S,
     require_service: bool = True,
     streams: bool = True,
-) -> _SyncConnection:
-    """`with connect_sync(robot="r1", connect="tcp/127.0.0.1:7447") as robot:` a `SyncRobot`."""
-    return _SyncConnection(
+) -> SyncRobot:
+    """`with connect_sync(robot="r1", connect="tcp/127.0.0.1:7447") as robot:` a `SyncRobot` (or
+    `robot = connect_sync(...)` and `robot.close()` at the end). Same arguments as `connect`."""
+    kw: dict[str, Any] = dict(
         robot=robot,
         connect=connect,
         owner=owner,
@@ -248,3 +241,10 @@ def connect_sync(
         require_service=require_service,
         streams=streams,
     )
+    portal = _Portal()
+    try:
+        acm = portal.call(_make(lambda: C.connect(**kw)))
+        return SyncRobot(portal, portal.call(acm.__aenter__()), acm)
+    except BaseException:
+        portal.close()
+        raise

@@ -404,7 +404,7 @@ def _run(args: argparse.Namespace) -> int:
     if bad is not None:
         return bad
     try:
-        conn = connect_sync(
+        robot = connect_sync(
             robot=args.robot,
             connect=args.connect,
             owner=args.owner or default_owner(),
@@ -423,7 +423,6 @@ def _run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return NO_ROBOT
-    robot = conn.robot
     remote = robot.remote
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
@@ -451,4 +450,4 @@ def _run(args: argparse.Namespace) -> int:
         return INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, old)
-        conn.close()
+        robot.close()

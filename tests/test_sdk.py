@@ -352,6 +352,16 @@ async def test_connect_sync_same_api(zs: ZenohService) -> None:
     state, outcome, ts = await asyncio.to_thread(script)
     assert state in ("IDLE", "READY") and outcome is Outcome.STOPPED and ts == sorted(ts)
 
+    def notebook() -> str:
+        robot = p3dx_rt.connect_sync(robot=zs.name, connect=zs.ep, owner="nb")  # no `with`
+        try:
+            return robot.status().state
+        finally:
+            robot.close()
+            robot.close()  # twice is harmless
+
+    assert await asyncio.to_thread(notebook) in ("IDLE", "READY", "STOPPING")
+
 
 async def test_the_handoff_from_zenoh_threads_is_bounded(zs: ZenohService) -> None:
     """A blocked loop: at most 64 samples per key wait for it; newer ones are dropped and counted."""
