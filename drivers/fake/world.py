@@ -29,6 +29,7 @@ from p3dx_rt.geometry import (
     point_distance,
     ray_distance,
     rectangle,
+    rectangle_clearance,
 )
 
 #: what a P3-DX sonar reports when nothing echoes (mm)
@@ -347,6 +348,10 @@ class World:
                     out.rear |= 1 << k
             out.segments.append(seg)
         return out
+
+    def clearance(self, x: float, y: float, th: float) -> float:
+        """Distance (mm) from the footprint at this pose to the nearest segment; 0 in contact, inf if none."""
+        return rectangle_clearance((x, y, th), self.segments, BODY_FRONT_MM, BODY_REAR_MM, BODY_WIDTH_MM / 2)
 
     def touching(self, x: float, y: float, th: float, within: float = 0.5) -> list[Segment]:
         """Segments crossing, within ``within`` mm of, or inside the footprint (no bumper work: the hot path)."""
