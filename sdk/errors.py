@@ -10,7 +10,9 @@ import re
 
 __all__ = ["RobotError", "RobotRefused", "RobotLost", "MotionStopped"]
 
-_OWNER = re.compile(r"owned by '([^']+)'")
+#: the owner as the service's refusals name it: the safety supervisor's lease ("owned by 'alice'") or
+#: the authority rules' principal key ("driven by zenoh:alice", "driven by ros2:<node>")
+_OWNER = re.compile(r"owned by '([^']+)'|driven by (?:[a-z0-9]+):([^,;\s]+)")
 
 
 class RobotError(Exception):
@@ -25,8 +27,8 @@ class RobotRefused(RobotError):
         self.command = command
         self.reason = reason
         m = _OWNER.search(reason)
-        self.owner = owner if owner is not None else (m.group(1) if m else None)
-        super().__init__(f"{command} refused: {reason}")
+        self.owner = owner if owner is not None else (next(g for g in m.groups() if g) if m else None)
+        super().__init__(reason if reason.startswith(f"{command} refused") else f"{command} refused: {reason}")
 
 
 class RobotLost(RobotError):

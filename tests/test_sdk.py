@@ -137,7 +137,10 @@ async def test_an_estop_says_who_sent_it(zs: ZenohService) -> None:
         assert await bob.estop("bob-panel") == "ESTOP"
         res = await run.wait(timeout=5)
         assert res.outcome is Outcome.ESTOPPED and "bob-panel" in res.reason
-        await alice.reset()
+        with pytest.raises(RobotRefused) as refused:  # the default policy: only who latched it resets it
+            await alice.reset()
+        assert "latched by zenoh 'bob'" in refused.value.reason
+        await bob.reset()
 
 
 async def test_a_frozen_client_is_stopped_by_the_deadman(zs: ZenohService) -> None:
@@ -260,7 +263,7 @@ async def test_teleop_after_a_stop_raises_with_the_cause(zs: ZenohService) -> No
             with pytest.raises(MotionStopped) as exc:
                 await t.send(0.1, 0.0)
             assert exc.value.outcome == "estopped" and "bob-panel" in exc.value.cause
-        await alice.reset()
+        await bob.reset()
 
 
 async def test_bad_specs_and_setpoints_are_refused_before_sending(zs: ZenohService) -> None:

@@ -18,7 +18,7 @@ from support import free_port, wait_for
 from support.zenoh_service import ZenohService, client_argv
 
 from p3dx_rt.config import load_config
-from p3dx_rt.drivers import fake_robot as fr
+from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.robot_service import RobotService
@@ -114,14 +114,17 @@ async def test_vel_into_a_box_says_the_guard_holds_it_at_once_and_while_it_lasts
         assert zs.robot.true_pose[0] < x + 0.5 - 0.17
 
 
-async def test_a_line_into_a_box_ends_naming_the_obstacle() -> None:
-    """The guard blocks the path: the run's end names the guard and the obstacle, not only the tracking error."""
+async def test_a_line_into_a_box_is_refused_naming_the_obstacle() -> None:
+    """The guard blocks the path from the start: the start is refused naming the guard and the obstacle
+    (not accepted and ended later by a tracking error), and nothing moved."""
     async with service("vline") as zs:
         x, y, _ = zs.robot.true_pose
         zs.robot.world.set_box("b", 1e3 * x + 450, 1e3 * y - 300, 1e3 * x + 900, 1e3 * y + 300)
         rc, out, err = await cli(zs, "line", "--length", "1.5", "--speed", "0.3")
-        assert rc == 4, out + err
-        assert "collision guard holds the robot: obstacle ahead" in err, out + err
+        assert rc == 1, out + err
+        assert "collision guard blocks the trajectory's first segment" in out + err, out + err
+        assert "obstacle" in out + err and "sonar" in out + err, out + err
+        assert zs.svc.state is ServiceState.READY
 
 
 async def test_a_circle_stopped_by_a_fleet_estop_names_it() -> None:
