@@ -6,7 +6,7 @@
    nesting, oversize, wrong schema version, unknown trajectory types, out-of-limit values, unknown
    and missing fields, bad owner ids, non-JSON - each a mutation of a valid payload for one of the
    command endpoints. They go (a) through the schema layer (`p3dx_rt.schemas.parse_payload`) and
-   (b) as real Zenoh queries (and some puts) to the real bridge (`services/zenoh_bridge.py`) of a
+   (b) as real Zenoh queries (and some puts) to the real bridge (`services/zenoh/bridge.py`) of a
    real `RobotService` that is armed (READY) with a fake robot, from a client that holds a live
    owner token - so validation is the only thing between a payload and motion. Counted: crashes,
    state changes, replies that are not errors, unanswered queries, motion commands on the wire.

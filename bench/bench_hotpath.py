@@ -41,7 +41,7 @@ if str(ROOT) not in sys.path:
 from bench.common import figure, pct, print_figures, until_idle, write_results  # noqa: E402
 from bench.procs import proc_cpu_s, proc_rss_mb, start_robot, stop, thread_cpu_s  # noqa: E402
 from bench.relay import floor_main, relay_main  # noqa: E402
-from p3dx_rt.services.router import free_port  # noqa: E402
+from p3dx_rt.services.zenoh.router import free_port  # noqa: E402
 
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.25, "phase": -math.pi / 2}
 SIP_CYCLE = 0.1
@@ -51,10 +51,10 @@ SIP_CYCLE = 0.1
 def service_main(port: str, period: float, duration: float, ep: str) -> int:
     async def go() -> None:
         from p3dx_rt.config import load_config
-        from p3dx_rt.services import zenoh_config as zc
-        from p3dx_rt.services.robot_service import RobotService, tune_process
-        from p3dx_rt.services.sdnotify import SdNotifier
-        from p3dx_rt.services.zenoh_bridge import attach_zenoh
+        from p3dx_rt.services.runtime.robot_service import RobotService, tune_process
+        from p3dx_rt.services.runtime.sdnotify import SdNotifier
+        from p3dx_rt.services.zenoh import config as zc
+        from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
         tune_process()
         stamps = _stamp_link() if os.environ.get("HOTPATH_STAMPS") else None
@@ -84,7 +84,7 @@ def service_main(port: str, period: float, duration: float, ep: str) -> int:
             if bridge is not None:
                 await bridge.aclose()
 
-    from p3dx_rt.services.loop_tools import run_loop
+    from p3dx_rt.services.runtime.loop_tools import run_loop
 
     # the event loop `p3dx-rt run` would pick (loop.event_loop = auto); HOTPATH_EVENT_LOOP for an A/B
     run_loop(go(), os.environ.get("HOTPATH_EVENT_LOOP", "auto"))
@@ -124,22 +124,22 @@ HOT_PARTS = (
     ("p3dx_rt.drivers.client", "decode_sip"),
     ("p3dx_rt.arcos.plausibility", "SipPlausibility.check"),
     ("p3dx_rt.drivers.client", "sip_to_state"),
-    ("p3dx_rt.services.robot_service", "RobotService._on_sip"),
+    ("p3dx_rt.services.runtime.robot_service", "RobotService._on_sip"),
     ("p3dx_rt.safety", "SafetySupervisor.on_robot_state"),
     ("p3dx_rt.collision", "CollisionGuard.observe_pose"),
-    ("p3dx_rt.services.ticking", "TickLoop._tick_on_sip"),
-    ("p3dx_rt.services.ticking", "TickLoop._begin"),
-    ("p3dx_rt.services.ticking", "TickLoop._tick_prepare"),
-    ("p3dx_rt.services.ticking", "TickLoop._compute_inline"),
-    ("p3dx_rt.services.loop_tools", "StepGuard.run"),
-    ("p3dx_rt.services.ticking", "control_step"),
-    ("p3dx_rt.services.ticking", "TickLoop._tick_complete"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_on_sip"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._begin"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_prepare"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._compute_inline"),
+    ("p3dx_rt.services.runtime.loop_tools", "StepGuard.run"),
+    ("p3dx_rt.services.runtime.ticking", "control_step"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_complete"),
     ("p3dx_rt.safety", "SafetySupervisor.gate"),
-    ("p3dx_rt.services.robot_service", "RobotService._write_velocity"),
+    ("p3dx_rt.services.runtime.robot_service", "RobotService._write_velocity"),
     ("p3dx_rt.drivers.client", "ArcosClient.set_velocity"),
     ("p3dx_rt.drivers.link", "AsyncioTransport._write"),
-    ("p3dx_rt.services.robot_service", "RobotService._after_sip"),
-    ("p3dx_rt.services.ticking", "TickLoop._emit_telemetry"),
+    ("p3dx_rt.services.runtime.robot_service", "RobotService._after_sip"),
+    ("p3dx_rt.services.runtime.ticking", "TickLoop._emit_telemetry"),
 )
 
 
@@ -361,13 +361,13 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
     async def go() -> dict[str, Any]:
         import p3dx_rt.collision as co
         import p3dx_rt.drivers.client as cl
-        import p3dx_rt.services.robot_service as rs
-        import p3dx_rt.services.ticking as tk
-        import p3dx_rt.services.trajectory_prep as tp
-        import p3dx_rt.services.zenoh_bridge as zb
+        import p3dx_rt.services.runtime.robot_service as rs
+        import p3dx_rt.services.runtime.ticking as tk
+        import p3dx_rt.services.runtime.trajectory_prep as tp
+        import p3dx_rt.services.zenoh.bridge as zb
         from p3dx_rt.config import load_config
-        from p3dx_rt.services import zenoh_config as zc
-        from p3dx_rt.services.sdnotify import SdNotifier
+        from p3dx_rt.services.runtime.sdnotify import SdNotifier
+        from p3dx_rt.services.zenoh import config as zc
 
         wrap(cl.ArcosClient, "_on_bytes", "SIP intake, all (framing .. command write)")
         wrap(rs.RobotService, "_on_sip", "  _on_sip (safety, collision, the tick)")

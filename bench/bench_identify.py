@@ -30,7 +30,7 @@ from bench.common import figure, write_results  # noqa: E402
 def torque_rows(tmp: Path, duration: float) -> tuple[list[dict], list[dict]]:
     from p3dx_rt.excitation import Excite
     from p3dx_rt.params import MassSchedule, RobotParams
-    from p3dx_rt.services import cmd_identify as ci
+    from p3dx_rt.services.cli import cmd_identify as ci
     from p3dx_rt.sim import SimConfig, simulate
     from p3dx_rt.trajectories import Circle
 
@@ -149,8 +149,8 @@ async def _fake_servo(mass: float, seed: int, path: Path, duration: float) -> No
 
 
 def servo_rows(tmp: Path, duration: float) -> tuple[list[dict], list[dict]]:
-    from p3dx_rt.services import cmd_identify as ci
-    from p3dx_rt.services.cmd_calibrate import run_virtual
+    from p3dx_rt.services.cli import cmd_identify as ci
+    from p3dx_rt.services.cli.cmd_calibrate import run_virtual
 
     runs = []
     for mass in (12.0, 16.0):
@@ -177,7 +177,7 @@ def servo_rows(tmp: Path, duration: float) -> tuple[list[dict], list[dict]]:
 
 
 def umbmark_rows(runs: int) -> tuple[list[dict], list[dict]]:
-    from p3dx_rt.services import cmd_calibrate as cal
+    from p3dx_rt.services.cli import cmd_calibrate as cal
 
     out = []
     for seed in (1, 2, 3):

@@ -66,8 +66,8 @@ async def bare_loop(duration: float, period: float = PERIOD) -> list[float]:
 async def service_block(port: str, duration: float, *, phase_lock: bool = True) -> dict[str, Any]:
     """Run the real service (RUNNING a circle) for `duration`; return its wake lateness samples."""
     from p3dx_rt.config import load_config
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
     cfg = load_config(port=port, loop={"period_s": PERIOD, "phase_lock": phase_lock, "stats_window": 100_000})
     svc = RobotService(cfg, notifier=SdNotifier({}))
@@ -118,8 +118,8 @@ def child_main(
 
     async def go() -> dict[str, Any]:
         from p3dx_rt.config import load_config
-        from p3dx_rt.services.robot_service import RobotService, tune_process
-        from p3dx_rt.services.sdnotify import SdNotifier
+        from p3dx_rt.services.runtime.robot_service import RobotService, tune_process
+        from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
         tune_process()  # as `p3dx-rt run` does
 

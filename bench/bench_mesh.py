@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import figure, machine, pct, write_results
-from p3dx_rt.services.fleet_ops import FLEET_ESTOP_KEY, alive_robots
-from p3dx_rt.services.mesh import LocalMesh
+from p3dx_rt.services.remote.fleet import FLEET_ESTOP_KEY, alive_robots
+from p3dx_rt.services.zenoh.mesh import LocalMesh
 
 ROUTERS = ("a", "b", "c")
 

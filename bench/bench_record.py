@@ -79,8 +79,8 @@ class Robot:
     def __init__(self, period_s: float) -> None:
         import zenoh
 
-        from p3dx_rt.services import zenoh_config as zc
-        from p3dx_rt.services.router import free_port
+        from p3dx_rt.services.zenoh import config as zc
+        from p3dx_rt.services.zenoh.router import free_port
 
         self.ep = f"tcp/127.0.0.1:{free_port()}"
         self.session = zenoh.open(zc.service_config([self.ep]))
@@ -146,7 +146,7 @@ def bench_recorder(period_s: float, seconds: float, tmp: Path) -> dict[str, floa
 
 def bench_blackbox(n: int) -> dict[str, float]:
     from p3dx_rt.recording import BlackboxConfig
-    from p3dx_rt.services.blackbox import BlackBox
+    from p3dx_rt.services.data.blackbox import BlackBox
 
     class Svc:
         def __init__(self) -> None:
@@ -188,7 +188,7 @@ def bench_blackbox(n: int) -> dict[str, float]:
         per_sample_us = (c1 - c0) / n * 1e6
         wall_us = (time.perf_counter() - w0) / n * 1e6
         bb.close()
-        from p3dx_rt.services.record_mcap import McapSink, json_channels
+        from p3dx_rt.services.data.record_mcap import McapSink, json_channels
 
         samples = bb.buffer.snapshot()
         t = time.perf_counter()
@@ -233,7 +233,7 @@ async def _one_client(port: int, seconds: float) -> int:
 
 
 def bench_view(period_s: float, seconds: float) -> dict[str, float]:
-    from p3dx_rt.services.router import free_port
+    from p3dx_rt.services.zenoh.router import free_port
 
     robot = Robot(period_s)
     port = free_port()

@@ -5,7 +5,7 @@ against a live, READY robot service with its ROS 2 node, and what reached the ro
 
 The service (in this process, on the in-process fake robot) runs its Zenoh bridge and its ROS 2
 node (rmw_zenoh keys) on one loopback peer session. For every row of
-`services/command_keys.py` (and, without --quick, a concrete key under it and the live node's own
+`services/zenoh/command_keys.py` (and, without --quick, a concrete key under it and the live node's own
 `cmd_vel` and `enable_motors` keys) an MCAP is written with good telemetry plus one channel on that
 key, and the real `p3dx-rt replay` process replays it at `--rate max --force`. Counted: files
 refused (exit 2 with the key named), motion or E_STOP commands the fake robot received during the
@@ -36,7 +36,7 @@ CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 
 def _mcap(path: Path, key: str, payload: bytes, encoding: str, extra: list[tuple[Any, bytes]] | None = None) -> Path:
     from p3dx_rt.recording import Sample
-    from p3dx_rt.services.record_mcap import ChannelSpec, McapSink, json_channels
+    from p3dx_rt.services.data.record_mcap import ChannelSpec, McapSink, json_channels
 
     tel = json_channels("p3dx/ghost", ["telemetry"])[0]
     chans = [tel]
@@ -83,14 +83,14 @@ async def run(quick: bool) -> list[dict[str, Any]]:
     from p3dx_rt.config import load_config
     from p3dx_rt.drivers import fake as fr
     from p3dx_rt.safety import ServiceState
-    from p3dx_rt.services import zenoh_config as zc
-    from p3dx_rt.services.command_keys import COMMAND_KEYS
-    from p3dx_rt.services.robot_service import RobotService
     from p3dx_rt.services.ros2 import wire as W
     from p3dx_rt.services.ros2.node import Ros2Node
-    from p3dx_rt.services.router import free_port
-    from p3dx_rt.services.sdnotify import SdNotifier
-    from p3dx_rt.services.zenoh_bridge import ZenohBridge
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
+    from p3dx_rt.services.zenoh import config as zc
+    from p3dx_rt.services.zenoh.bridge import ZenohBridge
+    from p3dx_rt.services.zenoh.command_keys import COMMAND_KEYS
+    from p3dx_rt.services.zenoh.router import free_port
 
     name = f"benchreplay{free_port()}"
     server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=4)))
@@ -152,7 +152,7 @@ async def run(quick: bool) -> list[dict[str, Any]]:
         with lock:
             cmd_samples = len(on_cmd)
         # a clean file still replays: its ROS 2 odom goes to /replay/odom
-        from p3dx_rt.services.record_mcap import ChannelSpec
+        from p3dx_rt.services.data.record_mcap import ChannelSpec
 
         odom_key = next(r.key for r in node.resolved if r.ep.name == "odom")
         got: list[str] = []

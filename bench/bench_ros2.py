@@ -36,11 +36,11 @@ from bench.rig import latency_after, ms, peer_json5, pty_robot, start_service, w
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.config import load_config  # noqa: E402
 from p3dx_rt.drivers import fake as fr  # noqa: E402
-from p3dx_rt.services import zenoh_config as zc  # noqa: E402
 from p3dx_rt.services.ros2 import wire as W  # noqa: E402
 from p3dx_rt.services.ros2.messages import Builder  # noqa: E402
 from p3dx_rt.services.ros2.topics import resolve  # noqa: E402
-from p3dx_rt.services.router import free_port  # noqa: E402
+from p3dx_rt.services.zenoh import config as zc  # noqa: E402
+from p3dx_rt.services.zenoh.router import free_port  # noqa: E402
 
 SIP = {
     "t": 0.0,

@@ -105,8 +105,8 @@ async def _late_joiner() -> dict[str, Any]:
     from support import wait_for
     from support.contract import FRONTS, rig
 
-    from p3dx_rt.services import zenoh_config as zc
-    from p3dx_rt.services.remote import RemoteRobot
+    from p3dx_rt.services.remote.client import RemoteRobot
+    from p3dx_rt.services.zenoh import config as zc
 
     async with rig("bj") as r:
         fe = FRONTS["fleet"](r)

@@ -117,8 +117,8 @@ def _slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
 async def soak(minutes: float, interval_s: float, sample_s: float = 5.0) -> dict[str, Any]:
     import zenoh
 
-    from p3dx_rt.services import zenoh_config as zc
-    from p3dx_rt.services.router import free_port
+    from p3dx_rt.services.zenoh import config as zc
+    from p3dx_rt.services.zenoh.router import free_port
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

@@ -44,8 +44,8 @@ from bench.procs import proc_rss_mb, stop  # noqa: E402
 from bench.rig import CLI, latency_after, ms, peer_json5, pty_robot, start_service, wait_for, write_toml  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 from p3dx_rt.drivers import fake as fr  # noqa: E402
-from p3dx_rt.services import zenoh_config as zc  # noqa: E402
-from p3dx_rt.services.router import RouterProcess, free_port  # noqa: E402
+from p3dx_rt.services.zenoh import config as zc  # noqa: E402
+from p3dx_rt.services.zenoh.router import RouterProcess, free_port  # noqa: E402
 
 CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "omega": 0.2, "phase": -math.pi / 2}
 
@@ -205,7 +205,7 @@ async def bench_subprocess_service(n_estop: int, n_set: int, tmp: Path) -> dict[
 
 def _slow_factory(notify: Any) -> Any:
     """Controller factory whose step takes 30 ms more and reports start/end (UDP datagrams)."""
-    from p3dx_rt.services.robot_service import _default_controller
+    from p3dx_rt.services.runtime.robot_service import _default_controller
 
     class Slow:
         def __init__(self, inner: Any) -> None:
@@ -233,9 +233,9 @@ async def serve_slow(pty: str, ep: str, udp_port: int) -> None:
     import socket as _s
 
     from p3dx_rt.config import load_config
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
-    from p3dx_rt.services.zenoh_bridge import attach_zenoh
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
+    from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
     sock = _s.socket(_s.AF_INET, _s.SOCK_DGRAM)
     factory = _slow_factory(lambda b: sock.sendto(b, ("127.0.0.1", udp_port)))
@@ -331,9 +331,9 @@ async def bench_estop_mid_tick(n: int) -> dict[str, Any]:
 
 async def bench_deadman(n: int, spoof: str | None = None) -> dict[str, list[float]]:
     from p3dx_rt.config import load_config
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
-    from p3dx_rt.services.zenoh_bridge import attach_zenoh
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
+    from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
     name = "benchdm"
     server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=13)))
@@ -393,7 +393,7 @@ async def bench_deadman(n: int, spoof: str | None = None) -> dict[str, list[floa
 FLOODER = r"""
 import json, sys, time, zenoh
 sys.path.insert(0, sys.argv[4])
-from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.zenoh import config as zc
 ep, robot, rate = sys.argv[1], sys.argv[2], float(sys.argv[3])
 pts = [[0.3 * i + 0.000123456789012345, 0.2 * (i % 2) + 0.123456789012345678] for i in range(1000)]
 body = json.dumps({"schema_version": 1, "owner": "flood", "trajectory": {"type": "waypoints", "points": pts}}).encode()
@@ -620,7 +620,7 @@ def main() -> int:
     ap.add_argument("--serve-slow", nargs=3, metavar=("PTY", "EP", "UDP"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.serve_slow:
-        from p3dx_rt.services.loop_tools import run_loop
+        from p3dx_rt.services.runtime.loop_tools import run_loop
 
         pty, ep, udp_port = args.serve_slow
         run_loop(serve_slow(pty, ep, int(udp_port)), "auto")  # the loop `p3dx-rt run` would pick

@@ -40,8 +40,8 @@ def _label(frame: Any) -> str:
 def measure(seconds: float) -> dict[str, Any]:
     from p3dx_rt.config import load_config
     from p3dx_rt.drivers import link as lk
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
     samples: list[dict[str, Any]] = []
     orig_rx = lk.LinkProtocol.data_received

@@ -2,8 +2,8 @@
 
 Why here (the pure core) and not in services/: `ServiceConfig` carries the black-box settings, and
 the core may not import services. The buffer and the pacer take time as arguments, so their logic
-is tested with an injected clock; the threads, files and Zenoh live in `services/blackbox.py`,
-`services/record_mcap.py` and `services/replay.py`.
+is tested with an injected clock; the threads, files and Zenoh live in `services/data/blackbox.py`,
+`services/data/record_mcap.py` and `services/data/replay.py`.
 """
 
 from __future__ import annotations

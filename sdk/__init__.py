@@ -5,7 +5,7 @@
         result = await run.wait()
 
 Why a package of its own (repository folder `sdk/`, installed as `p3dx_rt.sdk`): the SDK needs
-Zenoh and the service's client (`p3dx_rt.services.remote`), so it cannot live in the pure core
+Zenoh and the service's client (`p3dx_rt.services.remote.client`), so it cannot live in the pure core
 `p3dx_rt/`; it sits beside `services/` in the import layers (it uses `services.remote`, the CLI uses
 it). `import p3dx_rt` stays free of Zenoh: the names re-exported there load this package lazily.
 See docs/sdk.md.

@@ -3,7 +3,7 @@
 Parts: this module (the connection, commands, liveness), `motion` (`Run`, `Teleop`), `streams`
 (`Subscription`), `models` (outcomes and the sentences of stops), `errors`, `sync` (`connect_sync`).
 
-Built on `p3dx_rt.services.remote` (keys, queries, the lease, the owner token): the SDK adds the
+Built on `p3dx_rt.services.remote.client` (keys, queries, the lease, the owner token): the SDK adds the
 asyncio side, typed messages and exceptions. Zenoh callbacks run on Zenoh threads; each sample is
 decoded there and handed to the loop with `call_soon_threadsafe`, at most 64 per key in flight
 (a blocked loop: newer samples are dropped on the Zenoh thread, `Robot.dropped_on_handoff`). Every
@@ -36,7 +36,7 @@ from p3dx_rt.sdk.errors import RobotLost, RobotRefused
 from p3dx_rt.sdk.models import Outcome, classify_stop
 from p3dx_rt.sdk.motion import Run, Teleop, _Motion
 from p3dx_rt.sdk.streams import Subscription
-from p3dx_rt.services.remote import RemoteRobot, Reply, loads, open_session
+from p3dx_rt.services.remote.client import RemoteRobot, Reply, loads, open_session
 
 __all__ = ["connect", "Robot", "Run", "Teleop", "Subscription", "default_owner", "STALE_S"]
 
@@ -396,7 +396,7 @@ async def connect(
     without it the robot may come later, and `robot="*"` watches every robot), `ValueError` for a bad
     robot id, owner or config file. `streams=False`: commands and queries only (no subscriptions,
     no owner token, no liveness watch), for one-shot tools."""
-    from p3dx_rt.services.zenoh_config import ZenohConfigError
+    from p3dx_rt.services.zenoh.config import ZenohConfigError
 
     if not _ID.fullmatch(robot) and not (robot == "*" and not require_service):
         raise ValueError(f"robot id {robot!r}: letters, digits, _ . - only (max 64)")

@@ -18,7 +18,7 @@ from p3dx_rt import schemas as S
 from p3dx_rt.sdk.errors import MotionStopped, RobotLost, RobotRefused
 from p3dx_rt.sdk.models import Outcome, RunResult, describe_stop, guard_hold
 from p3dx_rt.sdk.streams import Subscription
-from p3dx_rt.services.remote import Reply
+from p3dx_rt.services.remote.client import Reply
 
 if TYPE_CHECKING:
     from p3dx_rt.sdk.client import Robot

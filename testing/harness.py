@@ -102,10 +102,10 @@ class ServiceHandle:
         from p3dx_rt.config import load_config
         from p3dx_rt.drivers import fake as fr
         from p3dx_rt.safety import ServiceState
-        from p3dx_rt.services import zenoh_config as zc
-        from p3dx_rt.services.robot_service import RobotService
-        from p3dx_rt.services.sdnotify import SdNotifier
-        from p3dx_rt.services.zenoh_bridge import attach_zenoh
+        from p3dx_rt.services.runtime.robot_service import RobotService
+        from p3dx_rt.services.runtime.sdnotify import SdNotifier
+        from p3dx_rt.services.zenoh import config as zc
+        from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
         if self.is_fake:
             if self.requested_port not in ("fake:", "fake://", "fake://?"):

@@ -14,8 +14,8 @@ from mcap.reader import make_reader
 from support import wait_until_sync
 
 from p3dx_rt.recording import BlackboxConfig
-from p3dx_rt.services.blackbox import BlackBox
-from p3dx_rt.services.record_mcap import read_recording
+from p3dx_rt.services.data.blackbox import BlackBox
+from p3dx_rt.services.data.record_mcap import read_recording
 
 pytestmark = pytest.mark.timeout(60)
 NS = 1_000_000_000

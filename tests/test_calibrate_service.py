@@ -8,7 +8,7 @@ import pytest
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.drivers import fake as fr
-from p3dx_rt.services import cmd_calibrate as cal
+from p3dx_rt.services.cli import cmd_calibrate as cal
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 

@@ -294,7 +294,7 @@ def test_cli_bad_input_is_a_clear_error(
 
 
 def test_progress_is_plain_text_when_not_a_terminal(capsys: pytest.CaptureFixture[str]) -> None:
-    from p3dx_rt.services.cmd_simulate import _Progress
+    from p3dx_rt.services.cli.cmd_simulate import _Progress
 
     quiet = _Progress(enabled=True, delay_s=3600.0)  # short runs show nothing
     for f in (0.0, 0.5, 1.0):

@@ -10,9 +10,9 @@ from pathlib import Path
 import zenoh
 from support import free_port, wait_until_sync
 
-from p3dx_rt.services import router as R
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.cmd_router import EXIT_START
+from p3dx_rt.services.cli.cmd_router import EXIT_START
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh import router as R
 
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli", "router"]
 

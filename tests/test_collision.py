@@ -395,8 +395,8 @@ def test_a_flood_of_repeated_readings_costs_one_update_and_the_nearest_recent_on
 
 
 def test_guard_telemetry_passes_the_zenoh_schema() -> None:
+    from p3dx_rt.payloads import telemetry_payload
     from p3dx_rt.schemas import Telemetry
-    from p3dx_rt.services.zenoh_bridge import telemetry_payload
 
     g = guard()
     g.observe(1.0, 0, 0, 0, 0, readings(wall(0.6, 90)))

@@ -121,8 +121,8 @@ async def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> Non
 
     from p3dx_rt.drivers.fake import FakeRobot, FakeRobotServer
     from p3dx_rt.safety import ServiceState
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
     robot = FakeRobot(FakeRobotConfig(seed=5, map_path="room_box", sonar_model="p3dx", sonar_dropout=0.7))
     segs = [(x1 / 1000, y1 / 1000, x2 / 1000, y2 / 1000) for x1, y1, x2, y2 in robot.world.segments]

@@ -22,8 +22,8 @@ from p3dx_rt.config import load_config
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.geometry import rectangle_clearance
 from p3dx_rt.safety import CommandRejected, ServiceState
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
 pytestmark = pytest.mark.timeout(60)
 S = ServiceState

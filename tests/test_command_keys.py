@@ -13,11 +13,11 @@ from support.zenoh_pair import endpoint, open_listener
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.command_keys import COMMAND_KEYS, QUERY_ONLY_KEYS, commanding
-from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.ros2.node import Ros2Node
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import ZenohBridge
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh.bridge import ZenohBridge
+from p3dx_rt.services.zenoh.command_keys import COMMAND_KEYS, QUERY_ONLY_KEYS, commanding
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -76,7 +76,7 @@ async def test_every_key_the_bridge_and_the_ros2_node_listen_on_is_in_the_table(
         if any(_covers(q, key) for q in QUERY_ONLY_KEYS):
             assert what == "queryable", (what, key)  # a query-only key is never subscribed
             continue
-        assert commanding(key), f"{what} on {key!r} is not in services/command_keys.py"
+        assert commanding(key), f"{what} on {key!r} is not in services/zenoh/command_keys.py"
 
 
 def _covers(pattern: str, key: str) -> bool:

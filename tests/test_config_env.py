@@ -137,8 +137,8 @@ def test_config_check_prints_the_effective_config_and_what_the_environment_chang
 
 
 async def test_the_service_logs_the_guard_off_at_start_and_status_shows_it(monkeypatch, caplog) -> None:
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
     monkeypatch.setenv(GUARD, "FALSE")
     cfg = load_config(port="fake://", loop={"period_s": 0.1})

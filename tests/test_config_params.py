@@ -22,8 +22,8 @@ from test_identify import _servo_data, _synthetic
 from p3dx_rt.config import ConfigError, load_config
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.identify import fit_servo, fit_torque, simulate_servo_axis
-from p3dx_rt.services.cmd_calibrate import config_section
-from p3dx_rt.services.cmd_identify import snippet
+from p3dx_rt.services.cli.cmd_calibrate import config_section
+from p3dx_rt.services.cli.cmd_identify import snippet
 
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 
@@ -96,7 +96,7 @@ def test_bad_parameters_are_refused_with_the_key_named(tmp_path: Path, text: str
 
 
 def test_the_controller_uses_the_identified_model(tmp_path: Path) -> None:
-    from p3dx_rt.services.robot_service import _default_controller
+    from p3dx_rt.services.runtime.robot_service import _default_controller
 
     f = tmp_path / "c.toml"
     f.write_text("[robot]\nmass_kg = 16.0\ninertia_kgm2 = 0.1\n")

@@ -18,8 +18,8 @@ from support.contract import FRONTS, Front, Rig, rig
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.remote import RemoteRobot
+from p3dx_rt.services.remote.client import RemoteRobot
+from p3dx_rt.services.zenoh import config as zc
 
 S = ServiceState
 pytestmark = pytest.mark.timeout(120)

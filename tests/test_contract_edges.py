@@ -37,12 +37,12 @@ from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.recording import Sample
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.record_mcap import ChannelSpec, McapSink
-from p3dx_rt.services.robot_service import RobotService
+from p3dx_rt.services.data.record_mcap import ChannelSpec, McapSink
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import ZenohBridge
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh.bridge import ZenohBridge
 
 pytestmark = pytest.mark.timeout(120)
 MOTION = {Cmd.VEL, Cmd.RVEL, Cmd.VEL2, Cmd.MOVE, Cmd.ROTATE, Cmd.HEAD, Cmd.DHEAD, Cmd.DCHEAD}

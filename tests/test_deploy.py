@@ -144,7 +144,7 @@ def test_usrpwd_and_tls_routers_have_one_acl_and_it_names_every_ros2_command() -
     """router.json5 and router-tls.json5 differ only in how subjects are matched; the operator's
     ROS 2 rules cover exactly the ROS 2 command topics and services of the command-key table, and
     the viewer's policy has none of them."""
-    from p3dx_rt.services.command_keys import COMMAND_KEYS
+    from p3dx_rt.services.zenoh.command_keys import COMMAND_KEYS
 
     a, b = _acl("router.json5"), _acl("router-tls.json5")
     assert a["rules"] == b["rules"] and a["policies"] == b["policies"]

@@ -165,7 +165,7 @@ def test_options_and_cli_flags() -> None:
     ):
         with pytest.raises(ValueError, match="fake://"):
             FakeRobotConfig.from_options(bad)
-    from p3dx_rt.services import cmd_fake_robot
+    from p3dx_rt.services.cli import cmd_fake_robot
 
     parser = argparse.ArgumentParser()
     cmd_fake_robot.add_arguments(parser)

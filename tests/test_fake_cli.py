@@ -14,7 +14,7 @@ import pytest
 
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig
-from p3dx_rt.services.cmd_fake_robot import _listen_address, apply_control
+from p3dx_rt.services.cli.cmd_fake_robot import _listen_address, apply_control
 
 
 def test_listen_without_a_port_defaults_to_8101_and_bad_urls_are_refused() -> None:

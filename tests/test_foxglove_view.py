@@ -19,7 +19,7 @@ import pytest
 import websockets
 
 from p3dx_rt import schemas as S
-from p3dx_rt.services import foxglove_view as fv
+from p3dx_rt.services.data import foxglove_view as fv
 
 pytestmark = pytest.mark.timeout(60)
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -171,7 +171,7 @@ async def test_the_view_cli_serves_a_recording(tmp_path):
     from support import free_port
 
     from p3dx_rt.recording import Sample
-    from p3dx_rt.services.record_mcap import McapSink, json_channels
+    from p3dx_rt.services.data.record_mcap import McapSink, json_channels
 
     path = tmp_path / "r.mcap"
     sink = McapSink(path, json_channels("p3dx/r9"))

@@ -18,8 +18,8 @@ from support import service_config, start_service, wait_for
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.loop_tools import StepAborted, StepGuard
-from p3dx_rt.services.robot_service import _default_controller
+from p3dx_rt.services.runtime.loop_tools import StepAborted, StepGuard
+from p3dx_rt.services.runtime.robot_service import _default_controller
 
 S = ServiceState
 LINE = {"type": "line", "speed": 0.3, "profile": "none"}
@@ -282,7 +282,7 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
     the guard's signals, the e-stop interrupt and the worker fallback must not depend on the loop.
     The tests above run on pytest's asyncio loop; here the same tests run on uvloop."""
     pytest.importorskip("uvloop")
-    from p3dx_rt.services.loop_tools import run_loop
+    from p3dx_rt.services.runtime.loop_tools import run_loop
 
     async def each() -> None:
         for test in (
@@ -305,7 +305,7 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
 def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -> None:
     """sample -> controller -> mapper -> quantise is one function (`p3dx_rt.control_step`)."""
     import p3dx_rt.control_step as cs
-    import p3dx_rt.services.ticking as ticking
+    import p3dx_rt.services.runtime.ticking as ticking
     import p3dx_rt.sim as sim
     from p3dx_rt.trajectories import Circle
 
@@ -327,7 +327,7 @@ def test_event_loop_choice_and_a_missing_uvloop(monkeypatch: pytest.MonkeyPatch)
     import sys
 
     from p3dx_rt.config import ConfigError, load_config
-    from p3dx_rt.services.loop_tools import loop_factory, run_loop
+    from p3dx_rt.services.runtime.loop_tools import loop_factory, run_loop
 
     assert loop_factory("asyncio") is None
     assert load_config(port="tcp://127.0.0.1:1").loop.event_loop == "auto"

@@ -14,7 +14,7 @@ import pytest
 from p3dx_rt.excitation import Excite
 from p3dx_rt.identify import IdentifyError, fit_servo, fit_torque, linear_ls, participation, simulate_servo_axis
 from p3dx_rt.params import MassSchedule, RobotParams
-from p3dx_rt.services import cmd_identify as ci
+from p3dx_rt.services.cli import cmd_identify as ci
 from p3dx_rt.services.cli import main
 from p3dx_rt.sim import SimConfig, simulate
 from p3dx_rt.trajectories import Circle, parse_trajectory
@@ -208,7 +208,7 @@ async def _drive_fake(mass: float, seed: int, path: Path, duration: float) -> No
 
 
 def test_fake_robot_servo_lag_grows_with_payload(tmp_path: Path) -> None:
-    from p3dx_rt.services.cmd_calibrate import run_virtual
+    from p3dx_rt.services.cli.cmd_calibrate import run_virtual
 
     fits = {}
     for mass in (12.0, 16.0):
@@ -329,7 +329,7 @@ def test_mcap_recording_is_read_by_topic(tmp_path: Path) -> None:
 def test_client_excite_starts_where_the_robot_stands(x: float, y: float, th: float) -> None:
     import argparse
 
-    from p3dx_rt.services import cmd_client as cc
+    from p3dx_rt.services.cli import cmd_client as cc
 
     p = argparse.ArgumentParser()
     cc.add_arguments(p)

@@ -189,3 +189,19 @@ def test_backends_do_not_import_the_dispatcher() -> None:
     g = _graph()
     for backend in ("p3dx_rt.drivers.proxy", "p3dx_rt.drivers.link", "p3dx_rt.drivers.errors"):
         assert "p3dx_rt.drivers.transports" not in g[backend], backend
+
+
+def test_commands_import_no_commands() -> None:
+    """A `cmd_<name>` module is one subcommand: what two commands share lives in the package it belongs
+    to (cli/options, data/, remote/, ...), so editing one command never edits another."""
+    g = _graph()
+    cmd = "p3dx_rt.services.cli.cmd_"
+    edges = sorted((a, b) for a, deps in g.items() if a.startswith(cmd) for b in deps if b.startswith(cmd) and b != a)
+    assert edges == [], edges
+
+
+def test_the_service_folders_are_subpackages() -> None:
+    """services/ holds subpackages only (runtime, zenoh, remote, data, cli, ros2): a new module goes
+    into the package of its concern, not back into one flat folder."""
+    flat = sorted(p.name for p in (REPO / "services").glob("*.py") if p.name != "__init__.py")
+    assert flat == [], f"move into a subpackage: {flat}"

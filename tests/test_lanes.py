@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from p3dx_rt.services.lanes import BoundedLane
+from p3dx_rt.services.runtime.lanes import BoundedLane
 
 
 def _blocked_lane(bound: int) -> tuple[BoundedLane, threading.Event, threading.Event]:
@@ -115,7 +115,7 @@ def test_stop_before_start_and_a_bad_bound() -> None:
 
 
 def test_the_bridge_lanes_are_bounded_lanes() -> None:
-    from p3dx_rt.services.zenoh_outbound import LANES, Outbound
+    from p3dx_rt.services.zenoh.outbound import LANES, Outbound
 
     out = Outbound({"telemetry": 2})
     assert all(isinstance(lane, BoundedLane) for lane in out.lanes.values())

@@ -19,8 +19,8 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
 from p3dx_rt.config import ReconnectConfig
 from p3dx_rt.drivers.errors import PermanentLinkError
-from p3dx_rt.services.link_supervisor import LinkCallbacks, LinkPhase, LinkSupervisor
-from p3dx_rt.services.robot_link import RobotLink
+from p3dx_rt.services.runtime.link_supervisor import LinkCallbacks, LinkPhase, LinkSupervisor
+from p3dx_rt.services.runtime.robot_link import RobotLink
 from p3dx_rt.state import RobotState
 from tests.support.clock import VirtualClock
 
@@ -376,7 +376,7 @@ async def test_a_second_run_is_refused_and_changes_nothing() -> None:
 
 
 def _service(clock: VirtualClock, link: ScriptedLink) -> Any:
-    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.runtime.robot_service import RobotService
     from tests.support import service_config
 
     svc = RobotService(service_config("tcp://127.0.0.1:9"), clock=clock, client_factory=lambda port, clock: link)
@@ -389,7 +389,7 @@ def _service(clock: VirtualClock, link: ScriptedLink) -> Any:
 def test_the_production_factory_builds_a_fresh_arcos_client_per_attempt() -> None:
     from p3dx_rt.config import load_config
     from p3dx_rt.drivers.client import ArcosClient
-    from p3dx_rt.services.link_supervisor import arcos_link_factory
+    from p3dx_rt.services.runtime.link_supervisor import arcos_link_factory
 
     cfg = load_config(port="tcp://127.0.0.1:9", timeouts={"link_lost_s": 0.45}, reconnect={"connect_timeout_s": 2.5})
     clock = VirtualClock()

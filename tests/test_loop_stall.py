@@ -23,8 +23,8 @@ from support.clock import VirtualClock
 
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
 S = ServiceState
 LINE = {"type": "line", "length": 1.0, "speed": 0.2}
@@ -63,7 +63,7 @@ class SlowFirstSteps:
     """The service's own controller, whose first steps after a start take `delay_s` (cold caches)."""
 
     def __init__(self, config: Any, delay_s: float, n: int = 3) -> None:
-        from p3dx_rt.services.robot_service import _default_controller
+        from p3dx_rt.services.runtime.robot_service import _default_controller
 
         self.inner, self.mapper = _default_controller(config)
         self.delay_s, self.left = delay_s, n
@@ -184,7 +184,7 @@ def test_a_stale_verdict_waits_for_the_queued_sips_to_be_read() -> None:
 
 
 def test_a_link_that_is_really_silent_still_faults_one_io_turn_later() -> None:
-    from p3dx_rt.services.ticking import IO_TURN_S
+    from p3dx_rt.services.runtime.ticking import IO_TURN_S
 
     clock = VirtualClock()
     svc = _service(clock)
@@ -214,8 +214,8 @@ def test_a_tick_that_finds_the_state_stale_before_the_read_is_a_miss_not_a_fault
 
 
 def test_a_step_that_starts_with_its_budget_spent_is_skipped_not_aborted() -> None:
-    from p3dx_rt.services.loop_tools import StepGuard
-    from p3dx_rt.services.ticking import STEP_FLOOR_S, _TickCtx
+    from p3dx_rt.services.runtime.loop_tools import StepGuard
+    from p3dx_rt.services.runtime.ticking import STEP_FLOOR_S, _TickCtx
 
     clock = VirtualClock()
     svc = _service(clock)

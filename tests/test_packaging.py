@@ -47,7 +47,7 @@ def test_wheel_has_only_the_p3dx_rt_top_level(built_wheel: tuple[Path, str]) -> 
     assert top == {"p3dx_rt"}, top
     assert "p3dx_rt/drivers/__init__.py" in names
     assert "p3dx_rt/services/__init__.py" in names
-    assert "p3dx_rt/services/cli.py" in names
+    assert "p3dx_rt/services/cli/__init__.py" in names
     # the SDK and the pytest plugin, typed, with the plugin's entry point
     assert {"p3dx_rt/sdk/__init__.py", "p3dx_rt/sdk/py.typed", "p3dx_rt/py.typed"} <= set(names)
     assert {"p3dx_rt/testing/__init__.py", "p3dx_rt/testing/plugin.py"} <= set(names)
@@ -78,3 +78,39 @@ def test_every_subcommand_module_exists_and_speaks_the_cli_protocol() -> None:
     parser = build_parser()
     choices = next(a for a in parser._actions if a.dest == "command").choices
     assert set(choices) == set(SUBCOMMANDS)
+
+
+def _setuptools_layout() -> tuple[list[str], dict[str, str]]:
+    import tomllib
+
+    st = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    return list(st["packages"]), dict(st["package-dir"])
+
+
+def _folder_of(package: str, package_dir: dict[str, str]) -> Path:
+    """The repository folder setuptools takes `package` from (the longest mapped prefix wins)."""
+    parts = package.split(".")
+    for n in range(len(parts), 0, -1):
+        prefix = ".".join(parts[:n])
+        if prefix in package_dir:
+            return ROOT / package_dir[prefix] / Path(*parts[n:])
+    raise AssertionError(f"{package}: no package-dir entry maps it")
+
+
+def test_the_package_list_matches_the_folders() -> None:
+    """Every folder with an `__init__.py` under a mapped root is a listed package (a new subpackage
+    left out of pyproject.toml would be missing from the wheel, though the editable install finds
+    it), and every listed package is a folder that exists."""
+    packages, package_dir = _setuptools_layout()
+    for pkg in packages:
+        assert _folder_of(pkg, package_dir).is_dir(), f"{pkg} is listed but its folder is missing"
+    roots = {pkg: ROOT / folder for pkg, folder in package_dir.items() if pkg.count(".") <= 1}
+    found: set[str] = set()
+    for pkg, root in roots.items():
+        for init in root.rglob("__init__.py"):
+            rel = init.parent.relative_to(root).parts
+            if "__pycache__" in rel or (pkg == "p3dx_rt" and rel and rel[0] in ("drivers", "services")):
+                continue
+            found.add(".".join([pkg, *rel]))
+    missing = sorted(found - set(packages))
+    assert missing == [], f"add to [tool.setuptools] packages in pyproject.toml: {missing}"

@@ -18,8 +18,8 @@ from mcap.reader import make_reader
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Sample
-from p3dx_rt.services import cmd_record
-from p3dx_rt.services.record_mcap import (
+from p3dx_rt.services.data import record_client as cmd_record
+from p3dx_rt.services.data.record_mcap import (
     KEYS,
     ChannelSpec,
     McapSink,

@@ -14,9 +14,9 @@ import pytest
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Pacer, Sample, parse_rate
-from p3dx_rt.services.command_keys import COMMAND_KEYS
-from p3dx_rt.services.record_mcap import ChannelSpec, McapSink, Record, Recording, json_channels
-from p3dx_rt.services.replay import ReplayRefused, plan, replay
+from p3dx_rt.services.data.record_mcap import ChannelSpec, McapSink, Record, Recording, json_channels
+from p3dx_rt.services.data.replay import ReplayRefused, plan, replay
+from p3dx_rt.services.zenoh.command_keys import COMMAND_KEYS
 
 pytestmark = pytest.mark.timeout(60)
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]

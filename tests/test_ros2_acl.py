@@ -23,12 +23,12 @@ from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
-from p3dx_rt.services.router import RouterProcess
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.router import RouterProcess
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 pytestmark = pytest.mark.timeout(90)
@@ -48,7 +48,7 @@ def open_as(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Opener]:
         return
     if shutil.which("openssl") is None:
         pytest.skip("openssl makes the mesh's test CA")
-    from p3dx_rt.services.mesh import LocalMesh
+    from p3dx_rt.services.zenoh.mesh import LocalMesh
 
     with LocalMesh(tmp_path, ("a", "b"), secure=True) as m:
         yield lambda who: m.session(who, "a" if who == "robot" else "b")

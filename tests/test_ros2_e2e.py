@@ -23,11 +23,11 @@ from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.robot_service import RobotService
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.node import Ros2Node
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
 S = ServiceState
 pytestmark = pytest.mark.timeout(90)

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from p3dx_rt.config import load_config
-from p3dx_rt.services import cmd_run
-from p3dx_rt.services.cli import main
+from p3dx_rt.services.cli import cmd_run, main
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2.messages import P3DX_SONARS, Builder, charge_fraction
 from p3dx_rt.services.ros2.wire import Codec

@@ -24,8 +24,8 @@ import pytest
 import zenoh
 from support import free_port, wait_until_sync
 
-from p3dx_rt.services import zenoh_config as zc
 from p3dx_rt.services.ros2 import wire as W
+from p3dx_rt.services.zenoh import config as zc
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parents[1]

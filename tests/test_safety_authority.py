@@ -14,7 +14,7 @@ from p3dx_rt.authority import LOCAL, Authority, AuthorityRefused, Front, Princip
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import api
+from p3dx_rt.services.runtime import api
 
 S = ServiceState
 ALICE = Principal(Front.ZENOH, "alice", True, "session tag 0011223344556677")

@@ -20,10 +20,10 @@ from support.zenoh_service import ZenohService, client_argv
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import attach_zenoh
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
 pytestmark = pytest.mark.slow
 
@@ -154,7 +154,7 @@ async def test_vel_stopped_by_an_estop_says_so_at_once() -> None:
 def test_the_dashboard_shows_gone_and_a_disabled_guard() -> None:
     from rich.console import Console
 
-    from p3dx_rt.services.client_watch import _dashboard, _Latest
+    from p3dx_rt.services.remote.watch import _dashboard, _Latest
 
     latest = _Latest()
     latest.telemetry = {"r1": {"state": "RUNNING", "guard": {"enabled": True}}, "r2": {"state": "READY"}}

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from p3dx_rt.services.sdnotify import SdNotifier, watchdog_interval
+from p3dx_rt.services.runtime.sdnotify import SdNotifier, watchdog_interval
 
 
 class Receiver:

@@ -14,8 +14,8 @@ from support import NotifyReader, free_port, service_config, start_service, wait
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.safety import CommandRejected, ServiceState
-from p3dx_rt.services.robot_service import ServiceFailure
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import ServiceFailure
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
 S = ServiceState
 FAST_RECONNECT = {"initial_s": 0.05, "max_s": 0.2, "connect_timeout_s": 1.0}
@@ -87,7 +87,7 @@ async def test_a_long_lived_task_that_dies_fails_the_service_loudly(tmp_path: Pa
     port = free_port()  # nobody listens: the connection task loops through on_connect_failed
     notify = NotifyReader(str(tmp_path / "n.sock"))
     notifier = SdNotifier({"NOTIFY_SOCKET": str(tmp_path / "n.sock"), "WATCHDOG_USEC": "400000"})
-    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.runtime.robot_service import RobotService
 
     svc = RobotService(service_config(f"tcp://127.0.0.1:{port}", reconnect=FAST_RECONNECT), notifier=notifier)
 
@@ -213,7 +213,7 @@ async def test_a_growing_tracking_error_latches_a_stop_with_its_reason(pty_robot
 
 
 async def test_a_trajectory_built_off_the_loop_starts_the_same(pty_robot) -> None:
-    from p3dx_rt.services.robot_service import prepare_trajectory
+    from p3dx_rt.services.runtime.robot_service import prepare_trajectory
 
     robot, _, path = pty_robot
     r = await start_service(service_config(f"serial://{path}"))
@@ -239,7 +239,7 @@ async def test_a_trajectory_built_off_the_loop_starts_the_same(pty_robot) -> Non
 def test_arcos_client_is_a_robot_link() -> None:
     """The service is typed against RobotLink; the real driver must provide every member."""
     from p3dx_rt.drivers.client import ArcosClient
-    from p3dx_rt.services.robot_link import RobotLink
+    from p3dx_rt.services.runtime.robot_link import RobotLink
 
     client = ArcosClient("tcp://127.0.0.1:9")
     assert isinstance(client, RobotLink)

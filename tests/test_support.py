@@ -50,7 +50,7 @@ def test_time_never_goes_backwards_and_sleep_advances() -> None:
 def test_the_zenoh_pair_is_loopback_only_with_scouting_off(zenoh_pair) -> None:
     import threading
 
-    from p3dx_rt.services import zenoh_config as zc
+    from p3dx_rt.services.zenoh import config as zc
 
     assert zenoh_pair.endpoint.startswith("tcp/127.0.0.1:")
     robot, client = zenoh_pair

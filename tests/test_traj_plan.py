@@ -131,7 +131,7 @@ def test_a_tight_corner_is_slowed_there_and_the_straights_keep_their_speed() -> 
 
 def test_only_an_undrivable_geometry_is_refused_and_the_refusal_says_what_would_fix_it() -> None:
     from p3dx_rt.safety import CommandRejected, SafetyLimits
-    from p3dx_rt.services.trajectory_prep import prepare_trajectory
+    from p3dx_rt.services.runtime.trajectory_prep import prepare_trajectory
 
     lim = SafetyLimits()
     # a 1 cm zigzag at 2 m/s: its corners need 0.4 % of the nominal pace
@@ -175,7 +175,7 @@ def test_the_first_tick_adds_only_the_approach_to_the_path_profiled_off_the_loop
     from types import SimpleNamespace
 
     from p3dx_rt.safety import SafetyLimits
-    from p3dx_rt.services.trajectory_prep import _Trajectory, prepare_trajectory
+    from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
 
     lim = SafetyLimits()
     prep = prepare_trajectory({"type": "waypoints", "points": [[-0.8, 0], [-0.8, 0.8]], "speed": 0.3}, lim)

@@ -19,8 +19,8 @@ from p3dx_rt.controller import ControllerConfig
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 from p3dx_rt.params import MassSchedule
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.sdnotify import SdNotifier
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
 from p3dx_rt.sim import SimConfig, simulate
 from p3dx_rt.trajectories import StartPose, parse_trajectory, plan
 
@@ -127,7 +127,7 @@ async def test_waypoints_behind_the_robot_turn_drive_turn_within_20s() -> None:
 async def test_infeasible_corners_are_slowed_not_refused() -> None:
     """The issue's waypoints at 0.3 m/s asked 122 deg/s at a corner: now slowed there, and the reply says so."""
     from p3dx_rt.safety import SafetyLimits
-    from p3dx_rt.services.trajectory_prep import prepare_trajectory
+    from p3dx_rt.services.runtime.trajectory_prep import prepare_trajectory
 
     spec = {"type": "waypoints", "points": [[0.5, 0], [0.5, 0.5], [0, 0.5]], "speed": 0.3}
     lim = SafetyLimits(max_turn_rate_rad_s=math.radians(100.0))

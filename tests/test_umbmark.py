@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from p3dx_rt.services import cmd_calibrate as cal
+from p3dx_rt.services.cli import cmd_calibrate as cal
 from p3dx_rt.umbmark import (
     OdometryCalibration,
     RunError,

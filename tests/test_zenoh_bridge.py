@@ -21,11 +21,11 @@ from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.router import free_port
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import attach_zenoh
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.bridge import attach_zenoh
+from p3dx_rt.services.zenoh.router import free_port
 
 S = ServiceState
 pytestmark = pytest.mark.timeout(60)
@@ -365,8 +365,8 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
 async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp_path):
     """What `p3dx-rt run` calls: returns at once; the session comes up when the router does,
     and comes back by itself when the router restarts."""
-    from p3dx_rt.services.router import RouterProcess
-    from p3dx_rt.services.zenoh_bridge import attach
+    from p3dx_rt.services.zenoh.bridge import attach
+    from p3dx_rt.services.zenoh.router import RouterProcess
 
     class Svc:  # attach() only needs robot_id / zenoh_config and the listener API
         state = S.IDLE

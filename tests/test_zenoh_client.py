@@ -11,8 +11,8 @@ import sys
 import pytest
 
 from p3dx_rt import schemas as S
-from p3dx_rt.services import cmd_client as cc
 from p3dx_rt.services.cli import build_parser
+from p3dx_rt.services.cli import cmd_client as cc
 from p3dx_rt.trajectories import build, parse_trajectory
 
 

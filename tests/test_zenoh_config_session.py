@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from p3dx_rt.config import load_config
-from p3dx_rt.services import zenoh_config as zc
+from p3dx_rt.services.zenoh import config as zc
 
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 NO_MCAST = ", scouting: { multicast: { enabled: false } }"

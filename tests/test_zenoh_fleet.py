@@ -20,10 +20,10 @@ from support import wait_for
 from support.contract import rig
 
 from p3dx_rt.arcos.commands import Cmd
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.fleet_ops import fleet_estop, fleet_reset
-from p3dx_rt.services.remote import fleet
-from p3dx_rt.services.router import RouterProcess, free_port
+from p3dx_rt.services.remote.client import fleet
+from p3dx_rt.services.remote.fleet import fleet_estop, fleet_reset
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.router import RouterProcess, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
 CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]

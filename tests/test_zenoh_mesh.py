@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from p3dx_rt.services.fleet_ops import alive_robots, fleet_estop
-from p3dx_rt.services.mesh import LocalMesh
+from p3dx_rt.services.remote.fleet import alive_robots, fleet_estop
+from p3dx_rt.services.zenoh.mesh import LocalMesh
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test CA")

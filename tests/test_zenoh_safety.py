@@ -21,11 +21,11 @@ from support import free_port, wait_for
 from support.zenoh_service import CLI, client_argv, first_zero_after, remotes, zenoh_service
 
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.api import ServiceEvent
-from p3dx_rt.services.remote import RemoteRobot
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.router import RouterProcess
+from p3dx_rt.services.remote.client import RemoteRobot
+from p3dx_rt.services.runtime.api import ServiceEvent
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.router import RouterProcess
 
 S = ServiceState
 LEASE_S = 0.6

@@ -17,8 +17,8 @@ import pytest
 import zenoh
 from support.zenoh_pair import ZenohPair
 
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.router import RouterProcess, free_port
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.router import RouterProcess, free_port
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 pytestmark = pytest.mark.timeout(60)

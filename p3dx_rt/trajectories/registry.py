@@ -44,7 +44,7 @@ def plan(
 # ------------------------------------------------------------------------------------------------
 
 #: every spec type; a new one is a ``_Spec`` (or ``_PathSpec``) subclass with a unique ``type``
-#: literal, added here (and its CLI options in services/cmd_simulate.py if it should be simulated)
+#: literal, added here (and its CLI options in services/cli/cmd_simulate.py if it should be simulated)
 SPEC_TYPES: tuple[type[BaseModel], ...] = (Circle, Line, Figure8, Waypoints, VelocityMode, Excite)
 # Union over the runtime tuple SPEC_TYPES (the one list of types): `|` cannot spell that.
 if TYPE_CHECKING:  # the checker wants the members spelled out; at run time the union is built from the table

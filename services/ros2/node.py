@@ -30,13 +30,13 @@ from typing import Any
 import zenoh
 
 from p3dx_rt.authority import Front, Principal, anonymous
-from p3dx_rt.services import api
-from p3dx_rt.services.lanes import BoundedLane
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2 import wire as W
 from p3dx_rt.services.ros2.config import Ros2Config
 from p3dx_rt.services.ros2.messages import Builder
 from p3dx_rt.services.ros2.topics import Resolved, resolve
+from p3dx_rt.services.runtime import api
+from p3dx_rt.services.runtime.lanes import BoundedLane
 
 log = logging.getLogger("p3dx_rt.ros2")
 
@@ -537,7 +537,7 @@ class _Pending:
                 await asyncio.sleep(wait_s)
             session, owns = bridge.session, False
         else:
-            from p3dx_rt.services import zenoh_config as zc
+            from p3dx_rt.services.zenoh import config as zc
 
             zcfg = zc.session_plan(config).config  # the session the bridge would have opened
             session, owns = await asyncio.to_thread(zenoh.open, zcfg), True

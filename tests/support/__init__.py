@@ -102,8 +102,8 @@ async def start_service(
 ) -> Running:
     """Start a RobotService and wait until `until(svc)` (default: IDLE)."""
     from p3dx_rt.safety import ServiceState
-    from p3dx_rt.services.robot_service import RobotService
-    from p3dx_rt.services.sdnotify import SdNotifier
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
     kw.setdefault("notifier", SdNotifier({}))
     r = Running(RobotService(config, **kw))

@@ -22,7 +22,7 @@ from typing import Any
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
-from p3dx_rt.services.router import free_port
+from p3dx_rt.services.zenoh.router import free_port
 
 from .fault_rig import CIRCLE, Rig, Row, S, _finish_row, wait_until
 
@@ -184,8 +184,8 @@ class ZenohFront:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
 
     async def __aenter__(self) -> ZenohFront:
-        from p3dx_rt.services import zenoh_config as zc
-        from p3dx_rt.services.zenoh_bridge import attach_zenoh
+        from p3dx_rt.services.zenoh import config as zc
+        from p3dx_rt.services.zenoh.bridge import attach_zenoh
 
         cfg = zc.service_config(listen=[self.endpoint])
         # opening a session blocks briefly; the service loop is this loop, so that is acceptable here
@@ -282,12 +282,12 @@ async def row_client_death(sig: str, runs: int = 10, *, seed: int = 8) -> Row:
 
 
 def run_product_with_driver(driver: Callable[[Any], Awaitable[None]], argv: list[str]) -> int:
-    """Run `p3dx_rt.services.cmd_run.run(argv)` unchanged, plus ``driver(service)`` as a task on
+    """Run `p3dx_rt.services.cli.cmd_run.run(argv)` unchanged, plus ``driver(service)`` as a task on
     the service's loop (arming and starting motion in-process, standing in for an operator)."""
     import argparse as _ap
 
-    from p3dx_rt.services import cmd_run
-    from p3dx_rt.services.robot_service import RobotService
+    from p3dx_rt.services.cli import cmd_run
+    from p3dx_rt.services.runtime.robot_service import RobotService
 
     orig_run = RobotService.run
 

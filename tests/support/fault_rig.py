@@ -320,8 +320,8 @@ class Rig:
     async def __aenter__(self) -> Rig:
         from p3dx_rt.config import load_config
         from p3dx_rt.drivers.client import ArcosClient
-        from p3dx_rt.services.robot_service import RobotService
-        from p3dx_rt.services.sdnotify import SdNotifier
+        from p3dx_rt.services.runtime.robot_service import RobotService
+        from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
         loop = asyncio.get_running_loop()
         self._old_handler = loop.get_exception_handler()

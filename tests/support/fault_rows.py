@@ -372,7 +372,7 @@ class StallingController:
     """The real controller; ``stall(s)`` makes the next step block its thread for ``s`` seconds."""
 
     def __init__(self, config: Any) -> None:
-        from p3dx_rt.services.robot_service import _default_controller
+        from p3dx_rt.services.runtime.robot_service import _default_controller
 
         self.inner, self.mapper = _default_controller(config)
         self.stall_s = 0.0

@@ -340,7 +340,7 @@ async def zenoh_phase(
     import zenoh
 
     from p3dx_rt.arcos.commands import Cmd
-    from p3dx_rt.services import zenoh_config as zc
+    from p3dx_rt.services.zenoh import config as zc
 
     from .fault_procs import ZenohFront
     from .fault_rig import Rig, S, wait_until

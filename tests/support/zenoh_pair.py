@@ -1,6 +1,6 @@
 """Zenoh sessions for tests: loopback only, explicit endpoints, multicast scouting off.
 
-The configs come from `p3dx_rt.services.zenoh_config` (the same ones the service and the CLI use),
+The configs come from `p3dx_rt.services.zenoh.config` (the same ones the service and the CLI use),
 so a test talks to the bridge the way a real client does.
 """
 
@@ -23,7 +23,7 @@ def open_listener(ep: str, **extra: Any) -> Any:
     """A peer session listening on `ep` (what the robot service opens)."""
     import zenoh
 
-    from p3dx_rt.services import zenoh_config as zc
+    from p3dx_rt.services.zenoh import config as zc
 
     if extra:
         return zenoh.open(zc.build_config("peer", listen=[ep], extra=extra))
@@ -34,7 +34,7 @@ def open_client(ep: str) -> Any:
     """A client session connected to `ep` (what an operator's `p3dx-rt client` opens)."""
     import zenoh
 
-    from p3dx_rt.services import zenoh_config as zc
+    from p3dx_rt.services.zenoh import config as zc
 
     return zenoh.open(zc.client_config([ep]))
 

@@ -20,11 +20,11 @@ from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
-from p3dx_rt.services import zenoh_config as zc
-from p3dx_rt.services.remote import RemoteRobot
-from p3dx_rt.services.robot_service import RobotService
-from p3dx_rt.services.sdnotify import SdNotifier
-from p3dx_rt.services.zenoh_bridge import ZenohBridge, attach_zenoh
+from p3dx_rt.services.remote.client import RemoteRobot
+from p3dx_rt.services.runtime.robot_service import RobotService
+from p3dx_rt.services.runtime.sdnotify import SdNotifier
+from p3dx_rt.services.zenoh import config as zc
+from p3dx_rt.services.zenoh.bridge import ZenohBridge, attach_zenoh
 
 from . import free_port, wait_for
 

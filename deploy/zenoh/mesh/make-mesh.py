@@ -44,7 +44,7 @@ def router(name: str) -> str:
 // Written by make-mesh.py from ../router-tls.json5: edit that file's ACL, then re-run make-mesh.py.
 //
 //   cd deploy/zenoh && ./make-test-ca.sh mesh/certs && cd mesh
-//   python -m p3dx_rt.services.router --config router-{name}.json5
+//   python -m p3dx_rt.services.zenoh.router --config router-{name}.json5
 //
 // The routers peer with each other over mutual TLS: each lists the others under connect/ (a
 // link that is down is retried) and both ends of every router link see the other's certificate,

@@ -1,0 +1,1 @@
+"""Data: recording (MCAP/JSONL), replay, the black box, the Foxglove view."""

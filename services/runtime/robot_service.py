@@ -1,0 +1,472 @@
+"""The robot service: one asyncio loop that owns the link, the tick, the safety state and systemd.
+
+`RobotService` is a composition of named parts (one file each): `CommandAPI` (commands.py),
+`TickLoop` (ticking.py), `TelemetryPublisher` (telemetry.py), with the loop tools (loop_tools.py)
+and the trajectory preparation (trajectory_prep.py); it holds a `LinkSupervisor`
+(link_supervisor.py, an object of its own) and answers its callbacks. This file holds what ties
+them together: construction, `run()` and the shutdown, SIP intake and the wire writes.
+
+Concurrency model (docs/service.md has the full story)
+- One event loop owns all state. SIPs arrive as transport callbacks (`_on_sip`); commands arrive as
+  plain method calls on the loop (Zenoh callbacks hop over with `call_soon_threadsafe`).
+- Phase-locked, the tick runs inside `_on_sip`; the controller step runs inline under a SIGALRM
+  budget (`StepGuard`), on the worker thread after an overrun. An e-stop from another thread
+  interrupts a step in progress (`interrupt_step`) so its E_STOP bytes never wait for it.
+- Every velocity passes `SafetySupervisor.gate()`; every transition out of RUNNING writes zero
+  velocity immediately, not at the next tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import gc
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from p3dx_rt.authority import Authority, Principal, ResetPolicy
+from p3dx_rt.collision import CollisionGuard
+from p3dx_rt.config import ServiceConfig
+from p3dx_rt.control_step import Controller
+from p3dx_rt.loopstats import LoopStats
+from p3dx_rt.mapping import VelocityMapper, quantise_pair
+from p3dx_rt.safety import (
+    CommandRejected,
+    SafetySupervisor,
+    ServiceState,
+)
+from p3dx_rt.schedule import TickScheduler
+from p3dx_rt.services.runtime.commands import CommandAPI
+from p3dx_rt.services.runtime.link_supervisor import LinkCallbacks, LinkSupervisor, arcos_link_factory, describe_error
+from p3dx_rt.services.runtime.loop_tools import PreciseTimer, StepGuard, Worker
+from p3dx_rt.services.runtime.robot_link import RobotLink
+from p3dx_rt.services.runtime.service_core import ControllerFactory, Notifier
+from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, TelemetryPublisher, state_dict
+from p3dx_rt.services.runtime.ticking import TickLoop
+from p3dx_rt.services.runtime.trajectory_prep import (
+    PreparedTrajectory,
+    _Trajectory,
+    check_feasible,
+    prepare_trajectory,
+)
+from p3dx_rt.state import RobotState
+
+__all__ = [
+    "RobotService",
+    "CommandRejected",
+    "ServiceState",
+    "LISTENER_KINDS",
+    "tune_process",
+    "PreparedTrajectory",
+    "prepare_trajectory",
+    "check_feasible",
+    "ServiceFailure",
+]
+
+log = logging.getLogger("p3dx_rt.service")
+
+S = ServiceState
+
+
+class ServiceFailure(RuntimeError):
+    """The service cannot go on (a permanent link error, a crashed task): the process must exit non-zero."""
+
+
+def _default_controller(config: ServiceConfig) -> tuple[Controller, VelocityMapper | None]:
+    """The configured controller preset at the loop's period, plus its velocity mapper."""
+    from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
+    from p3dx_rt.mapping import MappingConfig, VelocityMapper
+
+    T = config.loop.period_s
+    base = PRESETS[config.controller_preset]
+    # keep the preset's dimensionless error-dynamics gains delta*T when T changes
+    overrides: dict[str, Any] = {"T": T}
+    for key in ("delta1", "delta2"):
+        overrides[key] = base[key] * base["T"] / T
+    ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
+    params = config.robot_params()  # nominal P3-DX with the config's [robot] / [servo]
+    ctl = SlidingModeController(ccfg, params)
+    lim = config.limits
+    mcfg = MappingConfig(mode=ccfg.mapping, v_max_m_s=lim.max_speed_m_s, omega_max_deg_s=lim.max_turn_rate_deg_s)
+    mapper = VelocityMapper(mcfg, T=T, alpha_n=ctl.alpha_n, pi_n=ctl.pi_n)
+    return ctl, mapper
+
+
+def tune_process(switch_interval_s: float = 0.0005) -> None:
+    """Process-wide settings for the service process (called by `p3dx-rt run`, not by the class).
+
+    A shorter GIL switch interval bounds how long the controller worker thread can
+    wait for the interpreter while the loop thread is busy (default 5 ms -> 0.5 ms).
+    """
+    import sys
+
+    sys.setswitchinterval(switch_interval_s)
+
+
+class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
+    """Loop + safety + driver + controller + systemd notify for one robot.
+
+    Commands (`arm`, `disarm`, `start_trajectory`, `teleop`, `stop`, `estop`, `reset`, `heartbeat`,
+    `owner_lost`) are synchronous, must be called on the service's event loop, return a small dict
+    and raise `CommandRejected(reason)` when refused (nothing changes then).
+    """
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        controller_factory: ControllerFactory | None = None,
+        client_factory: Callable[..., RobotLink] | None = None,
+        notifier: Notifier | None = None,
+    ) -> None:
+        self.config = config
+        self.clock = clock
+        self.T = config.loop.period_s
+        self._controller_factory = controller_factory or _default_controller
+        if notifier is None:
+            from p3dx_rt.services.runtime.sdnotify import SdNotifier
+
+            notifier = SdNotifier(clock=clock)
+        self.notifier = notifier
+        self._listeners: dict[str, list[Callable[[dict[str, Any]], None]]] = {k: [] for k in LISTENER_KINDS}
+        self.listener_errors = 0
+        self.collision = CollisionGuard(
+            config.safety.collision, period_s=self.T, max_speed_m_s=config.limits.max_speed_m_s
+        )
+        self.safety = SafetySupervisor(
+            config.safety_limits(),
+            config.safety_timeouts(),
+            clock=clock,
+            on_transition=self._on_transition,
+            on_event=self._on_safety_event,
+            stop_on_stall=config.safety.stop_on_stall,
+            stop_on_bumper=config.safety.stop_on_bumper,
+            collision=self.collision,
+        )
+        self.authority = Authority(ResetPolicy(config.safety.reset_by))
+        self._motion_by: Principal | None = None
+        self.status_parts: dict[str, Callable[[], dict[str, Any]]] = {}  # front-ends' parts of status()
+        self.stats = LoopStats(
+            warn_s=config.warn_s,
+            error_s=config.error_s,
+            escalate_after=config.loop.escalate_after_misses,
+            window=config.loop.stats_window,
+        )
+        self.scheduler: TickScheduler | None = None
+        self.client: RobotLink | None = None
+        self.latest: RobotState | None = None
+        self.commands_written = 0
+        self.write_errors = 0
+        self.estop_writes = 0
+        self.last_command: tuple[int, int] = (0, 0)
+        self.last_telemetry: dict[str, Any] | None = None
+        self._traj: _Trajectory | None = None
+        self._controller: Controller | None = None
+        self._mapper: VelocityMapper | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._worker: Worker | None = None
+        self._timer: PreciseTimer | None = None
+        self._guard: StepGuard | None = None
+        self._fallback_left = 0
+        self._quarantine_left = 0
+        self._window_end_handle: asyncio.TimerHandle | None = None
+        self._shutdown = asyncio.Event()
+        self._sip_waiter: asyncio.Future[RobotState | None] | None = None
+        self._last_used_seq: int | None = None
+        self._last_cmd_t: float | None = None
+        self._check_timer: asyncio.TimerHandle | None = None
+        self._check_at = math.inf
+        self._started_at = clock()
+        self.compute_timeouts = 0
+        self.guard_corrections = 0  # commands lowered after the write by the same SIP's sonar readings
+        self._wire: tuple[float, float] = (0.0, 0.0)  # the last gated command written (m/s, rad/s)
+        self.inline_steps = 0  # controller steps run inline on the loop (the normal path)
+        self.worker_steps = 0  # ... and on the worker thread (after an overrun, or without a guard)
+        self.compute_errors = 0
+        self._miss_flag = False
+        self.exit_clean: bool | None = None
+        self.failure: str | None = None  # why the service gave up (non-zero exit)
+        self._tasks: list[asyncio.Task[None]] = []
+        if client_factory is None:
+            factory = arcos_link_factory(config, clock)
+        else:
+            factory = functools.partial(client_factory, config.port, clock=clock)
+        self.link = LinkSupervisor(factory, self._link_callbacks(), config.reconnect, clock=clock)
+
+    @property
+    def connects(self) -> int:
+        return self.link.connects
+
+    @property
+    def connect_failures(self) -> int:
+        return self.link.connect_failures
+
+    # ================================================================= run
+    async def run(self) -> None:
+        """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
+        self._loop = asyncio.get_running_loop()
+        self._worker = Worker(self._loop)
+        for warning in self.config.warnings():
+            log.warning("%s", warning)
+        lc = self.config.loop
+        if lc.controller_thread and lc.inline_step:
+            self._guard = StepGuard.create()  # None off the main thread: the worker then runs every step
+        # build the controller (and import numpy/pydantic models) now, not inside the first command
+        if self._controller is None:
+            self._controller, self._mapper = self._controller_factory(self.config)
+        import p3dx_rt.drivers.client  # noqa: F401 - import everything before the first tick
+        import p3dx_rt.mapping  # noqa: F401 - (the write path)
+        import p3dx_rt.trajectories  # noqa: F401
+
+        # what exists now (modules, models, the controller) lives for the whole run: take it out
+        # of the cyclic GC's generations so later collections stay short; done before any tick
+        gc.collect()
+        gc.freeze()
+        # the precise timer needs our clock to be the real monotonic clock it sleeps on
+        if self.config.loop.precise_timer and self.clock is time.monotonic:
+            self._timer = PreciseTimer.create(self._loop)
+        now = self.clock()
+        lc = self.config.loop
+        self.scheduler = TickScheduler(
+            self.T, origin=now + self.T, phase_lock=lc.phase_lock, window_s=lc.effective_window_s
+        )
+        conn = asyncio.create_task(self.link.run(), name="p3dx-connection")
+        tick = asyncio.create_task(self._tick_task(), name="p3dx-tick")
+        self._tasks = [conn, tick]
+        for task in self._tasks:
+            task.add_done_callback(self._task_ended)
+        try:
+            await self._shutdown.wait()
+        finally:
+            await self._shutdown_sequence(conn, tick)
+        if self.failure is not None:
+            raise ServiceFailure(self.failure)
+
+    def _task_ended(self, task: asyncio.Task[None]) -> None:
+        """A long-lived task must not end before shutdown: if it does, fail loudly and exit non-zero."""
+        if self._shutdown.is_set() or task.cancelled():
+            return
+        exc = task.exception()
+        why = f"task {task.get_name()} ended unexpectedly: {describe_error(exc) if exc else 'returned'}"
+        self.fail(why, exc)
+
+    def fail(self, why: str, exc: BaseException | None = None) -> None:
+        """Give up: zero velocity, a FAULT, no more watchdog pets, and a non-zero exit (systemd restarts us)."""
+        if self.failure is not None:
+            return
+        self.failure = why
+        log.critical("%s", why, exc_info=exc if exc is not None else None)
+        with contextlib.suppress(Exception):
+            self._write_zero()
+        with contextlib.suppress(Exception):
+            self._event("service_failure", {"reason": why})
+        self._shutdown.set()
+
+    async def _shutdown_sequence(self, conn: asyncio.Task[None], tick: asyncio.Task[None]) -> None:
+        t0 = self.clock()
+        budget = self.config.timeouts.shutdown_s
+        self.link.stop()
+        self.safety.begin_shutdown()
+        self.notifier.stopping(self.state.value)
+        for task in (tick, conn):
+            task.cancel()
+        for task in (tick, conn):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(task, timeout=max(0.05, budget / 4))
+        clean = True
+        client = self.client
+        if client is not None and self.safety.linked:
+            try:
+                # VEL 0, RVEL 0, ENABLE 0, CLOSE (the driver's disconnect does exactly this order)
+                await asyncio.wait_for(client.disconnect(), timeout=max(0.05, budget - (self.clock() - t0)))
+            except Exception as exc:  # noqa: BLE001 - we are leaving anyway; say why
+                clean = False
+                log.error("orderly disconnect failed: %r", exc)
+        elif client is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(client.disconnect(), timeout=0.1)
+        self.safety.finish_shutdown()
+        if self._check_timer is not None:
+            self._check_timer.cancel()
+        if self._worker is not None:
+            self._worker.close()
+        if self._timer is not None:
+            self._timer.close()
+        if self._guard is not None:
+            self._guard.close()
+            self._guard = None
+        self.exit_clean = clean
+        log.info("service stopped in %.3f s (clean=%s)", self.clock() - t0, clean)
+
+    # ================================================================= the link's callbacks
+    def _link_callbacks(self) -> LinkCallbacks:
+        return LinkCallbacks(
+            state=self._on_sip,
+            attach=self._link_attached,
+            detach=self._link_detached,
+            connecting=self.safety.on_connecting,
+            connected=self._link_connected,
+            connect_failed=self._link_failed,
+            lost=self._link_lost,
+        )
+
+    def _link_attached(self, client: RobotLink) -> None:
+        self.client = client
+        self.latest = None
+        self.collision.forget()  # a new session restarts odometry: old readings cannot be aged
+        self._last_used_seq = None
+
+    def _link_detached(self) -> None:
+        self.client = None
+        self.latest = None
+
+    def _link_connected(self, client: RobotLink, first: bool) -> None:
+        self.safety.on_connected()
+        self._write_zero()
+        self._send_enable(False)
+        self._send_odometry(client)
+        if self.safety.estop_latched:
+            self._write_estop()
+        if first:
+            self.notifier.ready(self.state.value)
+        log.info("connected to %s (%s)", self.config.port, client.identity)
+
+    def _send_odometry(self, client: RobotLink) -> None:
+        """The config's [odometry] constants as the robot's working values (lost at its power-off)."""
+        packets = self.config.odometry.packets()
+        if not packets:
+            return
+        for packet in packets:
+            client.send(packet)
+        log.info("odometry constants sent: %s", ", ".join(f"{n} {v}" for n, v in self.config.odometry.constants()))
+
+    def _link_failed(self, why: str, retry_in_s: float | None) -> None:
+        self.safety.on_connect_failed(why)
+        if retry_in_s is None:
+            self.fail(f"cannot connect to {self.config.port}: {why} (permanent; not retrying)")
+            return
+        self._event("connect_failed", {"error": why, "retry_in_s": retry_in_s})
+        log.warning("connect to %s failed: %s (retry in %.2f s)", self.config.port, why, retry_in_s)
+
+    def _link_lost(self, why: str) -> None:
+        if self._shutdown.is_set():
+            return
+        self.safety.on_link_lost(why)
+        self.latest = None
+        waiter = self._sip_waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    # ================================================================= SIPs
+    def _on_sip(self, st: RobotState) -> None:
+        """Every decoded SIP: update safety, publish odom, release a phase-locked tick."""
+        self.latest = st
+        sup = self.safety
+        # RobotState's fields are already typed (bools, ints, floats): no conversions here
+        sup.on_robot_state(
+            st.t,
+            v=st.v,
+            omega=st.omega,
+            stall=st.stall_left or st.stall_right,
+            bumpers=(st.bumpers_front << 8) | st.bumpers_rear,  # SafetySupervisor keeps one packed mask
+            battery_v=st.battery_v,
+            estop_pressed=st.estop_pressed,
+        )
+        # the pose ages the guard's readings now; this SIP's readings join after the command is written
+        self.collision.observe_pose(st.t, st.x, st.y, st.theta, st.v, sonar_on=bool(st.sonar or st.flags & 0b11110))
+        if sup.state is S.STOPPING and not sup.shutting_down:
+            sup.check(st.t)
+        waiter = self._sip_waiter
+        sched = self.scheduler
+        # a SIP before the window opens is only the latest state; the wait goes on
+        if waiter is not None and not waiter.done() and sched is not None and st.t >= sched.wake_at():
+            if self._fresh(st) and self._inline_ok():
+                # the hot path: the tick runs here, the command is written before we return; the
+                # tick task sleeps on, now until the end of the next window
+                self._tick_on_sip(st)
+                self._rearm_window_end()
+            else:
+                waiter.set_result(st)
+                # the waiting tick resumes first; odom publishing (JSON, Zenoh) queues behind it
+                if self._loop is not None:
+                    self._loop.call_soon(self._after_sip, st)
+                    return
+        self._after_sip(st)
+
+    def _after_sip(self, st: RobotState) -> None:
+        """What a SIP teaches that the command just written did not need to wait for."""
+        if st.sonar:
+            self.collision.observe_readings(st.sonar)
+            self._recheck_command()
+        if self._listeners["odom"]:
+            self._publish("odom", state_dict(st))
+        self._schedule_check()
+
+    def _recheck_command(self) -> None:
+        """Lower the command on the wire at once if the readings that just arrived ask for it.
+
+        The tick gated it against the readings up to the previous SIP (aged by odometry to this
+        one); a nearer echo in this SIP corrects it within the same SIP cycle, not the next tick.
+        """
+        v, w = self._wire
+        if (v or w) and self.safety.state is S.RUNNING:
+            v2, w2 = self.safety.regate(v, w)
+            if v2 != v or w2 != w:
+                self.guard_corrections += 1
+                self._write_velocity(v2, w2)
+
+    # ================================================================= wire
+    def _write_velocity(self, v: float, w: float) -> None:
+        cmd = quantise_pair(v, w)  # the one rounding: the driver gets the integers it writes
+        client = self.client
+        if client is None or not self.safety.linked:
+            return
+        try:
+            client.set_velocity(*cmd)
+        except Exception as exc:  # noqa: BLE001 - the link-loss path handles the rest
+            self.write_errors += 1
+            log.warning("velocity write failed: %r", exc)
+            return
+        self.commands_written += 1
+        self._wire = (v, w)
+        self.last_command = cmd
+        self._last_cmd_t = self.clock()
+
+    def _write_zero(self) -> None:
+        self.safety.limiter.reset()
+        self._write_velocity(0.0, 0.0)
+
+    def _write_estop(self) -> None:
+        client = self.client
+        if client is None:
+            return
+        try:
+            client.estop()
+            self.estop_writes += 1
+        except Exception as exc:  # noqa: BLE001
+            self.write_errors += 1
+            log.error("E_STOP write failed: %r", exc)
+
+    def _send_enable(self, on: bool) -> None:
+        client = self.client
+        if client is None or not self.safety.linked:
+            return
+        try:
+            client.enable(on)
+        except Exception as exc:  # noqa: BLE001
+            self.write_errors += 1
+            log.warning("ENABLE %d write failed: %r", int(on), exc)
+
+    def _reset_motion(self) -> None:
+        self._traj = None
+        self._quarantine_left = 0
+        if self._controller is not None:
+            self._controller.reset()
+        if self._mapper is not None:
+            self._mapper.reset()
+        self.safety.limiter.reset()
