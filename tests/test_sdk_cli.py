@@ -230,3 +230,29 @@ def test_fleet_estop_help_and_exit_codes_unchanged() -> None:
         [sys.executable, "-m", "p3dx_rt.services.cli", "client", "--help"], capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 0 and "exit codes:" in out.stdout and "130" in out.stdout
+
+
+async def test_a_dry_run_prints_the_plan_and_moves_nothing() -> None:
+    """`--dry-run` plans from the robot's pose inside the service's limits (segments, duration, the
+    limits that bind) and sends nothing: no ENABLE, no motion command, the robot stays IDLE."""
+    from p3dx_rt.arcos.commands import Cmd
+
+    async with service("vdry") as zs:
+        n0 = len(zs.robot.received_commands)
+        rc, out, err = await cli(zs, "waypoints", "--absolute", "--dry-run", str(_behind(zs)))
+        assert rc == 0, out + err
+        assert "nothing was sent" in out and "s" in out, out
+        assert "turn" in out.lower() or "rotate" in out.lower(), out  # a path behind the robot: it turns first
+        moved = [c for _, c in list(zs.robot.received_commands)[n0:] if c.cmd in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE)]
+        assert [c for c in moved if c.int_arg != 0] == [], moved
+        assert zs.svc.state is ServiceState.IDLE
+
+
+def _behind(zs: ZenohService) -> Any:
+    import tempfile
+    from pathlib import Path
+
+    x, y, _ = zs.robot.true_pose
+    f = Path(tempfile.mkdtemp()) / "behind.json"
+    f.write_text(json.dumps([[x - 0.8, y], [x - 0.8, y + 0.8]]))
+    return f

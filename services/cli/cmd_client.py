@@ -78,6 +78,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--heartbeat", type=float, default=0.2, metavar="S", help="heartbeat period (default 0.2 s)")
         p.add_argument("--no-arm", action="store_true", help="do not arm the robot if it is not armed")
         p.add_argument("--quiet", action="store_true", help="no progress lines")
+        p.add_argument(
+            "--dry-run",
+            action="store_true",
+            help="print the plan from the robot's pose (segments, duration, the limits that bind); move nothing",
+        )
 
     p = sub.add_parser("circle", help="track a circle (through the robot's current pose by default)")
     p.add_argument("--radius", type=float, default=1.0, help="m (default 1)")

@@ -189,6 +189,27 @@ def _start_failed(args: argparse.Namespace, robot: SyncRobot, exc: RobotError) -
     return REFUSED
 
 
+def dry_run(spec: dict[str, Any], status: dict[str, Any] | None) -> int:
+    """The plan the service would make from the robot's pose inside its limits, printed; nothing sent."""
+    from p3dx_rt.config import LimitsConfig
+    from p3dx_rt.services.runtime.trajectory_prep import service_profile_limits
+    from p3dx_rt.trajectories import StartPose, describe_plan, format_plan
+
+    svc = (status or {}).get("service") or {}
+    given = (svc.get("config") or {}).get("limits")
+    try:
+        limits = LimitsConfig.model_validate(given) if isinstance(given, dict) else LimitsConfig()
+        desc = describe_plan(spec, service_profile_limits(limits), StartPose(*pose_of(status)))
+    except (ValidationError, ValueError) as exc:
+        print(f"dry run: the service would refuse this trajectory: {exc}", file=sys.stderr)
+        return REFUSED
+    print(format_plan(desc))
+    if not isinstance(given, dict):
+        print("(the service did not report its limits: planned inside the default ones)")
+    print("dry run: nothing was sent to the robot")
+    return OK
+
+
 def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
     """Arm, start, stay attached as owner (the SDK's `Run`), stop on the way out."""
     run = None
@@ -202,6 +223,8 @@ def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
         except (OSError, ValueError) as exc:
             print(f"p3dx-rt client {args.sub}: {exc}", file=sys.stderr)
             return USAGE
+        if getattr(args, "dry_run", False):
+            return dry_run(spec, status)
         try:
             run = robot.start(spec, arm=not args.no_arm, heartbeat_s=heartbeat_period(args.heartbeat, status))
         except RobotError as exc:
