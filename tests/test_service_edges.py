@@ -252,11 +252,13 @@ def test_no_protocol_bytes_built_in_services() -> None:
     """Nothing in services/ encodes ARCOS commands itself (only the driver does)."""
     import pathlib
 
-    root = pathlib.Path(__file__).resolve().parents[1] / "services"
-    for name in ("robot_service.py", "ticking.py", "commands.py", "link_supervisor.py", "telemetry.py"):
-        text = (root / name).read_text()
-        assert "arcos import commands" not in text and "arcos.commands" not in text, name
-        assert len(text.splitlines()) <= 500, name
+    root = pathlib.Path(__file__).resolve().parents[1] / "services" / "runtime"
+    parts = sorted(root.glob("*.py"))
+    assert {p.name for p in parts} >= {"robot_service.py", "ticking.py", "commands.py", "link_supervisor.py"}
+    for path in parts:
+        text = path.read_text()
+        assert "arcos import commands" not in text and "arcos.commands" not in text, path.name
+        assert len(text.splitlines()) <= 500, path.name
 
 
 async def test_odometry_reset_only_at_rest_and_not_while_moving(pty_robot) -> None:

@@ -23,7 +23,7 @@ from p3dx_rt.services.zenoh.router import RouterProcess, free_port
 
 __all__ = ["LocalMesh", "MESH_DIR"]
 
-MESH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "mesh"
+MESH_DIR = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "mesh"
 _CLI = [sys.executable, "-m", "p3dx_rt.services.cli"]
 
 
