@@ -18,7 +18,7 @@ HARD_FOLDERS = ("drivers", "services")
 
 #: Modules being split on other branches; each entry goes once its split is merged.
 KNOWN_LONG: frozenset[str] = frozenset()
-KNOWN_OVER_HARD = frozenset({"drivers/client.py"})
+KNOWN_OVER_HARD: frozenset[str] = frozenset()
 
 
 def _lines(path: Path) -> int:
