@@ -17,16 +17,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from p3dx_rt.arcos.framing import Frame, StreamParser
-from p3dx_rt.arcos.packets import (
-    ConfigPacket,
-    EncoderPacket,
-    Sip,
-)
+from p3dx_rt.arcos.packets import ConfigPacket, EncoderPacket, Sip
 from p3dx_rt.arcos.plausibility import SipPlausibility
-from p3dx_rt.arcos.units import (
-    Odometry,
-    RobotUnits,
-)
+from p3dx_rt.arcos.units import Odometry, RobotUnits
 from p3dx_rt.state import RobotState
 
 from ..errors import ArcosConnectionError
@@ -35,7 +28,6 @@ from ..transports import STANDARD_BAUDS, Transport, open_transport
 log = logging.getLogger("p3dx_rt.client")
 
 DEFAULT_SIP_CYCLE_S = 0.1
-INT16_MAX = 32767
 
 
 class ClientState(enum.Enum):

@@ -14,8 +14,10 @@ from p3dx_rt.arcos import commands as C
 from p3dx_rt.state import RobotState
 
 from ..errors import ArcosConnectionError, ArcosError, ArcosTimeoutError
-from .base import INT16_MAX, ClientState
+from .base import ClientState
 from .receive import _Receiver
+
+INT16_MAX = 32767
 
 
 @functools.lru_cache(maxsize=1024)

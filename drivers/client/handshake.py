@@ -10,17 +10,9 @@ import time
 
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.framing import Frame
-from p3dx_rt.arcos.packets import (
-    SIP_TYPES,
-    SYNC2_REPLY,
-    PacketError,
-    decode_sync_reply,
-)
+from p3dx_rt.arcos.packets import SIP_TYPES, SYNC2_REPLY, PacketError, decode_sync_reply
 from p3dx_rt.arcos.plausibility import MotionBounds, SipPlausibility
-from p3dx_rt.arcos.units import (
-    Odometry,
-    units_for_subclass,
-)
+from p3dx_rt.arcos.units import Odometry, units_for_subclass
 
 from ..errors import ArcosHandshakeError, ArcosProtocolError, ArcosTimeoutError
 from .base import Identity, log

@@ -21,9 +21,7 @@ from p3dx_rt.arcos.packets import (
     decode_sip,
 )
 from p3dx_rt.arcos.plausibility import MotionBounds, Verdict
-from p3dx_rt.arcos.units import (
-    sip_to_state,
-)
+from p3dx_rt.arcos.units import sip_to_state
 from p3dx_rt.model import wrap_angle
 from p3dx_rt.state import RobotState
 
