@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -38,6 +39,23 @@ def test_wheel_build_has_no_packaging_warning(built_wheel: tuple[Path, str]) -> 
     names = zipfile.ZipFile(wheel).namelist()
     shipped = {Path(n).name for n in names if n.startswith("p3dx_rt/drivers/fake/maps/")}
     assert shipped == {p.name for p in (ROOT / "drivers" / "fake" / "maps").glob("*.map")}, shipped
+
+
+def test_every_package_of_the_tree_is_in_the_packages_list() -> None:
+    """`packages` in pyproject.toml is an explicit list: a package split out of a module (or a new
+    subpackage) missing from it is left out of the wheel, and an installed service then fails at
+    import. (Checked on the configuration, not on a wheel: setuptools reuses build/lib, so a stale
+    build directory would hide the omission.)"""
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(setup["packages"])
+    dirs = {"p3dx_rt": "p3dx_rt", "p3dx_rt.drivers": "drivers", "p3dx_rt.services": "services"}
+    assert {k: v for k, v in setup["package-dir"].items() if k in dirs} == dirs
+    found = {
+        ".".join((name, *init.parent.relative_to(ROOT / folder).parts))
+        for name, folder in dirs.items()
+        for init in (ROOT / folder).rglob("__init__.py")
+    }
+    assert sorted(found - listed) == [], "add these packages to [tool.setuptools] packages"
 
 
 def test_wheel_has_only_the_p3dx_rt_top_level(built_wheel: tuple[Path, str]) -> None:
