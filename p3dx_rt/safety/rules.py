@@ -1,7 +1,7 @@
 """The supervisor's state and the rules that observe the robot: link events, SIPs, timers, latches.
 
-`SafetySupervisor` (in `supervisor`) adds the operator commands and the gate on top; every
-observation here is never refused and only ever stops the robot.
+`SafetySupervisor` (in `supervisor`) adds the operator commands and the gate on top. No
+observation here is ever refused, and none starts a motion: they record, latch, stop or fault.
 """
 
 from __future__ import annotations
