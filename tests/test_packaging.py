@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -81,7 +82,6 @@ def test_every_subcommand_module_exists_and_speaks_the_cli_protocol() -> None:
 
 
 def _setuptools_layout() -> tuple[list[str], dict[str, str]]:
-    import tomllib
 
     st = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     return list(st["packages"]), dict(st["package-dir"])
