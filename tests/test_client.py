@@ -53,6 +53,7 @@ async def test_connect_identity_config_stream_and_clean_disconnect(robot: FakeRo
         assert client.latest is not None and client.latest.motors_enabled
         client.set_velocity(300, 0)
         await client.wait_for(lambda s: s.v > 0.2, 3.0)
+        await client.wait_for(lambda s: client.stats()["sips"] >= 10, 3.0)  # a stream, not the first few SIPs
         await client.disconnect()
     assert client.state is ClientState.CLOSED
     tail = names(robot)[-4:]
