@@ -51,7 +51,7 @@ async def _drive(spec: dict[str, Any], **safety: Any) -> dict[str, Any]:
         svc.arm()
         await wait_for(lambda: robot.motors_enabled, timeout=2)
         t0 = time.monotonic()
-        svc.start_trajectory(spec)
+        reply = svc.start_trajectory(spec)
         await wait_for(lambda: svc._traj is not None and svc._traj.planned, timeout=2)
         dur = svc.status()["trajectory"]["duration_s"]  # as re-planned from the robot's pose
         await wait_for(lambda: svc.state is S.READY and "STOPPING" in states, timeout=dur + 10.0, step=0.05)
@@ -65,7 +65,15 @@ async def _drive(spec: dict[str, Any], **safety: Any) -> dict[str, Any]:
         await r.close()
         await server.aclose()
     rel = [(t - t0, e) for t, e in errors]
-    return {"pose": pose, "states": seen, "errors": rel, "t_ready": t_ready, "duration": dur, "drift": drift}
+    return {
+        "pose": pose,
+        "states": seen,
+        "errors": rel,
+        "t_ready": t_ready,
+        "duration": dur,
+        "drift": drift,
+        "reply_s": reply["duration_s"],
+    }
 
 
 def _sim_end(spec: dict[str, Any]) -> dict[str, Any]:
@@ -99,6 +107,8 @@ async def test_path_ends_at_goal_at_rest_like_the_simulator(spec: dict[str, Any]
     assert end_err <= 0.01, out["pose"]
     assert out["states"][-2:] == ["STOPPING", "READY"], out["states"]
     assert out["drift"] < 0.002  # no motion after the end
+    # the reply's duration is what the run took, short runs included (+/- 5 %)
+    assert 0.95 * out["reply_s"] <= out["t_ready"] <= 1.05 * out["reply_s"], (out["t_ready"], out["reply_s"])
     errs = out["errors"]
     first = max(e for t, e in errs if t <= 2.0)
     steady = math.sqrt(sum(e * e for t, e in errs if t > 2.0) / max(1, sum(1 for t, _ in errs if t > 2.0)))
@@ -119,8 +129,8 @@ async def test_waypoints_behind_the_robot_turn_drive_turn_within_20s() -> None:
     assert out["states"][-2:] == ["STOPPING", "READY"], out["states"]
     assert out["drift"] < 0.002
     assert out["t_ready"] <= 20.0, out["t_ready"]
-    # what the service said is what the run took (the stop after the end included: +5 %)
-    assert out["t_ready"] <= 1.05 * out["duration"] + 1.0, (out["t_ready"], out["duration"])
+    # what the service said is what the run took, the stop after the end included (+/- 5 %)
+    assert 0.95 * out["reply_s"] <= out["t_ready"] <= 1.05 * out["reply_s"], (out["t_ready"], out["reply_s"])
     assert max(e for _, e in out["errors"]) <= 0.05  # no loop away from the path: it turns in place
 
 
@@ -145,5 +155,4 @@ async def test_a_path_slowed_at_its_corners_takes_what_the_reply_said() -> None:
     x, y, _ = out["pose"]
     assert math.hypot(x, y - 0.5) <= 0.01, out["pose"]
     assert out["states"][-2:] == ["STOPPING", "READY"], out["states"]
-    assert out["t_ready"] <= 1.05 * out["duration"] + 1.0, (out["t_ready"], out["duration"])
-    assert out["t_ready"] >= 0.95 * out["duration"], (out["t_ready"], out["duration"])
+    assert 0.95 * out["reply_s"] <= out["t_ready"] <= 1.05 * out["reply_s"], (out["t_ready"], out["reply_s"])

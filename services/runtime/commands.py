@@ -199,10 +199,15 @@ class CommandAPI(ServiceCore):
         self._traj = _Trajectory(prep.spec, prep.built, k0, owner)
         self._schedule_check()
         plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
+        motion_s = plan["duration_s"] if plan else self._traj.duration
+        # the run ends when the robot is seen at rest: the last tick, then `rest_hold_s` of still SIPs
+        settle_s = sup.limits.rest_hold_s + self.T
         res.update(
             {
                 "trajectory": str(self._traj.type),
-                "duration_s": plan["duration_s"] if plan else self._traj.duration,
+                "duration_s": None if motion_s is None else motion_s + settle_s,
+                "motion_s": motion_s,
+                "settle_s": settle_s,
                 "plan": plan,
                 "lease": token,
                 "lease_s": sup.timeouts.lease_s,
