@@ -368,8 +368,15 @@ async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp
     from p3dx_rt.services.zenoh.bridge import attach
     from p3dx_rt.services.zenoh.router import RouterProcess
 
-    class Svc:  # attach() only needs robot_id / zenoh_config and the listener API
+    class Svc:  # attach() needs the listener API and what `HostedService` adds (no robot yet)
         state = S.IDLE
+        latest = None
+
+        def request_shutdown(self):
+            pass
+
+        def interrupt_step(self):
+            return False
 
         def add_listener(self, kind, cb):
             return lambda: None

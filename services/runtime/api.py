@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from p3dx_rt.authority import LOCAL, Front, Principal, anonymous
-from p3dx_rt.safety import ServiceState
+from p3dx_rt.safety import SafetySupervisor, ServiceState
+from p3dx_rt.state import RobotState
 
 __all__ = [
     "Principal",
@@ -192,6 +193,19 @@ class ServiceAPI(Protocol):
     def subscribe_events(self, callback: Callable[[ServiceEvent], None]) -> Callable[[], None]: ...
 
     def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]: ...
+
+
+class HostedService(ServiceAPI, Protocol):
+    """What a front-end hosted in the service's own process (the Zenoh bridge) may use beyond the seam:
+    the latest robot state (status reports), the limits a plan must fit (planned off the loop), a hold
+    of the e-stop hop (abort an inline step) and shutdown. None of it commands the robot."""
+
+    latest: RobotState | None
+    safety: SafetySupervisor
+
+    def request_shutdown(self) -> None: ...
+
+    def interrupt_step(self) -> bool: ...
 
 
 def command_name(request: Request) -> str:

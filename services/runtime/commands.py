@@ -391,9 +391,9 @@ class CommandAPI(ServiceCore):
             },
             "history": [t.as_dict() for t in self.safety.history[-20:]],
             "systemd": {
-                "enabled": bool(getattr(self.notifier, "enabled", False)),
-                "sent": getattr(self.notifier, "sent", 0),
-                "watchdog_s": getattr(self.notifier, "watchdog_s", None),
+                "enabled": self.notifier.enabled,
+                "sent": self.notifier.sent,
+                "watchdog_s": self.notifier.watchdog_s,
             },
             "listener_errors": self.listener_errors,
             "config": self.config.summary(),

@@ -34,6 +34,11 @@ __all__ = ["ControllerFactory", "Notifier", "ServiceCore"]
 class Notifier(Protocol):
     """What the service tells its supervisor (systemd's sd_notify: `sdnotify.SdNotifier`)."""
 
+    sent: int  # messages delivered
+    watchdog_s: float | None  # systemd's WatchdogSec, None without one
+
+    @property
+    def enabled(self) -> bool: ...  # a notify socket is configured
     def ready(self, status: str | None = None) -> bool: ...
     def status(self, text: str) -> bool: ...
     def watchdog(self, now: float | None = None) -> bool: ...

@@ -54,6 +54,7 @@ import zenoh
 from p3dx_rt import schemas as S
 from p3dx_rt.payloads import _state_name
 from p3dx_rt.services.remote.fleet import FLEET_ESTOP_TOKENS, FleetLatch
+from p3dx_rt.services.runtime.api import HostedService
 from p3dx_rt.services.zenoh.inbound import (
     _ID,
     COMMANDS,
@@ -108,7 +109,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
 
     def __init__(
         self,
-        service: Any,
+        service: HostedService,
         session: zenoh.Session | None,
         robot_id: str,
         *,
@@ -256,7 +257,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
                 pub.declare_matching_listener(lambda status, k=kind: self._z_on_matching(k, bool(status.matching)))
             )
             self._set_streaming(kind, bool(pub.matching_status.matching))
-        state = _state_name(getattr(svc, "state", None))
+        state = _state_name(svc.state)
         self._last_state = state
         if state is not None:
             self._publish(
@@ -372,9 +373,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         """A condition under which this service must not run: say so and shut it down."""
         self.fatal = message
         log.error("%s", message)
-        stop = getattr(self.service, "request_shutdown", None)
-        if callable(stop):
-            stop()
+        self.service.request_shutdown()
 
     # ------------------------------------------------------------------ Zenoh threads
     # These run on Zenoh's threads: size check, hand over to a bounded inbox, return.
@@ -392,9 +391,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
 
     def _interrupt_step(self) -> None:
         """Abort a controller step running inline on the loop, so the e-stop hop need not wait for it."""
-        interrupt = getattr(self.service, "interrupt_step", None)
-        if callable(interrupt):
-            interrupt()
+        self.service.interrupt_step()
 
     def _z_on_put(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -464,7 +461,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self._out.submit("replies", lambda: self._reply_model(query, f"{self.prefix}/status", S.Status, data))
 
     def _robot_report(self) -> dict[str, Any]:
-        st = getattr(self.service, "latest", None)
+        st = self.service.latest
         if st is None:
             return {}
         rob = {k: getattr(st, k, None) for k in _ROBOT_FIELDS}
@@ -489,7 +486,7 @@ def _num(v: Any, default: float | None = None) -> float | None:
 
 
 def attach_zenoh(
-    service: Any, session_or_config: Any, robot_id: str, *, check_duplicate: bool = True, **kw: Any
+    service: HostedService, session_or_config: Any, robot_id: str, *, check_duplicate: bool = True, **kw: Any
 ) -> ZenohBridge:
     """Bind `service` to Zenoh now, on the running loop (blocking briefly to open a session).
 
@@ -523,7 +520,7 @@ def attach_zenoh(
         raise
 
 
-async def attach(service: Any, config: Any, *, retry_s: float = 2.0) -> ZenohBridge:
+async def attach(service: HostedService, config: Any, *, retry_s: float = 2.0) -> ZenohBridge:
     """The hook `p3dx-rt run` calls: `config` is the `ServiceConfig` (robot_id, zenoh_config,
     zenoh_listen). Returns at once; the session is opened off the loop and re-tried while it
     cannot be (e.g. the router is not up yet). A busy listen endpoint or a robot id that another

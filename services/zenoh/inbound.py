@@ -394,7 +394,7 @@ class CommandPath(BridgeParts):
 
     def _prepare(self, command: str, data: bytes, query: zenoh.Query | None) -> None:
         """Parse and build on the worker; start (state, start distance, commit) back on the loop."""
-        limits = getattr(getattr(self.service, "safety", None), "limits", None)
+        limits = self.service.safety.limits
 
         def job() -> tuple[S.TrajectoryCommand, Any]:
             tr = S.parse_payload(S.TrajectoryCommand, data)

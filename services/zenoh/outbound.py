@@ -29,6 +29,9 @@ from p3dx_rt import schemas as S
 from p3dx_rt.payloads import _num, _state_name, odom_payload, telemetry_payload
 from p3dx_rt.services.runtime.lanes import BoundedLane
 
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import HostedService
+
 log = logging.getLogger("p3dx_rt.zenoh")
 
 LANES: dict[str, int] = {"replies": 1024, "reliable": 8192, "telemetry": 64}
@@ -70,7 +73,7 @@ class BridgeParts:
     once for the type checker; `ZenohBridge.__init__` creates them (nothing is added at run time)."""
 
     if TYPE_CHECKING:
-        service: Any
+        service: HostedService
         session: Any
         robot_id: str
         prefix: str
