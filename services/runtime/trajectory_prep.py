@@ -24,13 +24,9 @@ class _Trajectory:
         self.built = built
         self.k0 = k0
         self.owner = owner
-        dur = getattr(built, "duration", None)
-        if dur is None:
-            dur = getattr(spec, "duration", None)
-        if dur is None:
-            dur = getattr(spec, "duration_s", None)
-        self.duration: float | None = float(dur) if isinstance(dur, (int, float)) and math.isfinite(dur) else None
-        self.type = getattr(spec, "type", type(spec).__name__)
+        dur = built.duration  # every sampler declares it (`p3dx_rt.reference.Trajectory`): None = endless
+        self.duration: float | None = float(dur) if dur is not None and math.isfinite(dur) else None
+        self.type: str = spec.type
         self.planned = False
         self._refs: dict[int, Any] = {}  # reference samples by tick index since start (j -> r(j T))
 
