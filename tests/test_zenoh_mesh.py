@@ -49,6 +49,17 @@ def wait_until(pred, timeout: float, step: float = 0.1):  # type: ignore[no-unty
     raise AssertionError("condition not reached in time")
 
 
+def _all_alive(m: LocalMesh, op: zenoh.Session, timeout: float = 40) -> None:
+    """Every robot of the mesh seen alive by `op`; on a timeout, say who was missing and what its
+    service logged (a CI failure must say why)."""
+    try:
+        wait_until(lambda: alive_robots(op) == sorted(ROBOTS), timeout=timeout)
+    except AssertionError:
+        seen = alive_robots(op)
+        logs = {r: m.log_of(r)[-1500:] for r in ROBOTS if r not in seen}
+        raise AssertionError(f"alive: {seen}; missing robots' logs: {logs}") from None
+
+
 def status(s: zenoh.Session, rid: str) -> dict:
     for r in s.get(f"p3dx/{rid}/status", timeout=2.0):
         if r.ok is not None:
@@ -85,7 +96,7 @@ def test_fleet_on_a_mesh_commands_and_telemetry_cross_two_hops_and_the_fleet_est
     with mesh(tmp_path, ROBOTS) as m, ExitStack() as stack:
         op = m.session("operator", "c")
         stack.callback(op.close)
-        assert wait_until(lambda: alive_robots(op) == sorted(ROBOTS), timeout=40)
+        _all_alive(m, op)
         wait_until(lambda: all(status(op, r).get("state") == "IDLE" for r in ROBOTS), timeout=20)
         # telemetry from the robot on router a reaches a client on router c (a -> c: two router hops)
         got: list[float] = []
@@ -123,7 +134,7 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
     with mesh(tmp_path, ROBOTS) as m, ExitStack() as stack:
         op = m.session("operator", "c")
         stack.callback(op.close)
-        assert wait_until(lambda: alive_robots(op) == sorted(ROBOTS), timeout=40)
+        _all_alive(m, op)
         wait_until(lambda: all(status(op, r).get("state") == "IDLE" for r in ROBOTS), timeout=20)
         misses_before = {r: status(op, r)["loop"].get("misses", 0) for r in ("mesh-b", "mesh-c")}
         drive = subprocess.Popen(
