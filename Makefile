@@ -35,9 +35,10 @@ format: $(STAMP)
 # on 2 workers. 3 workers on 2 cores: ~160 s with every test passing (shared machine, load ~3);
 # 4 starve the in-process 10 Hz loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
 # tests/conftest.py orders the long tests first so that no worker ends alone on a slow file.
+# --durations: every run (CI's too) lists the slowest tests, where the suite's time goes.
 TEST_WORKERS ?= 3
 test: check
-	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal --durations=25
 
 # The unit tier (about a minute, no `make check`): tests/conftest.py marks every test that brings up
 # processes, sockets, ptys, Zenoh or a running service `integration`; this runs the rest.
