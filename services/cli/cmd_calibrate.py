@@ -32,7 +32,7 @@ import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.remote.umbmark_drive import (
     CalibrationError,
@@ -46,6 +46,9 @@ from p3dx_rt.services.remote.umbmark_drive import (
     measure,
     run_virtual,
 )
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
 
 
 class NotStarted(CalibrationError):
@@ -156,7 +159,7 @@ def _analyse(errors: list[Any], side: float, before_cal: Any, log: Callable[[str
 
 def _result(
     e_before: float, e_after: float | None, corr: Any, before: Any, new_cal: Any, errors: Any, after: Any
-) -> dict[str, Any]:
+) -> JSON:
     return {
         "e_max_before_mm": e_before * 1000.0,
         "e_max_after_mm": None if e_after is None else e_after * 1000.0,
@@ -231,7 +234,7 @@ async def umbmark(
     clock: Callable[[], float],
     log: Callable[[str], None],
     operator: OperatorTruth | None = None,
-) -> dict[str, Any]:
+) -> JSON:
     """The simulation: the procedure on calibrate's own in-process fake through the ARCOS driver
     (no service: nothing else can reach that robot, and it runs on simulated time)."""
     from p3dx_rt.drivers.client import ArcosClient
@@ -330,7 +333,7 @@ async def umbmark_service(
     turn_speed: float,
     log: Callable[[str], None],
     operator: OperatorTruth | None = None,
-) -> dict[str, Any]:
+) -> JSON:
     """The procedure as a client of a robot service: `robot_id`'s running one, or one started on
     `port` for each measuring run (in-process for an in-process fake, else a child process)."""
     from p3dx_rt.services.remote import calib_service as cs
@@ -397,7 +400,7 @@ async def umbmark_service(
         await _drop_fake(name)
 
 
-def config_section(result: dict[str, Any], side: float, runs: int) -> str:
+def config_section(result: JSON, side: float, runs: int) -> str:
     after = result["e_max_after_mm"]
     return (
         "# p3dx-rt calibrate umbmark: "
@@ -479,7 +482,7 @@ def run(args: argparse.Namespace) -> int:
             return refused
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
 
-    async def main() -> dict[str, Any]:
+    async def main() -> JSON:
         if virtual:
             loop = asyncio.get_running_loop()
             return await umbmark(

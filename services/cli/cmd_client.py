@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.sdk import RobotLost, SyncRobot, connect_sync
 from p3dx_rt.sdk.client import default_owner
@@ -45,6 +45,10 @@ from p3dx_rt.services.remote.motion import (
     teleop,
 )
 from p3dx_rt.services.remote.watch import fmt_pose, watch
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 NO_ANSWER = NO_ROBOT
 Remote = RemoteRobot
@@ -251,7 +255,7 @@ def status_cmd(args: argparse.Namespace, robot: SyncRobot) -> int:
     return OK
 
 
-def _guard_line(st: dict[str, Any]) -> str:
+def _guard_line(st: JSON) -> str:
     """The collision guard in one line: off, holding the robot (and why), or clear."""
     if guard_disabled(st):
         return "OFF (disabled in the config: nothing stops the robot short of an obstacle)"
@@ -268,7 +272,7 @@ def record(args: argparse.Namespace, remote: Remote) -> int:
     return record_impl(args, remote, _Stop)
 
 
-def load_recording(path: str | Path) -> list[dict[str, Any]]:
+def load_recording(path: str | Path) -> list[JSON]:
     """Telemetry payloads of an MCAP or JSONL recording, in order (bad lines skipped)."""
     from p3dx_rt.services.data.record_client import load_telemetry
 
@@ -287,7 +291,7 @@ def fleet_list(remote: RemoteRobot) -> list[dict[str, Any]]:
 
 
 def fleet(args: argparse.Namespace, remote: RemoteRobot) -> int:
-    def show() -> list[dict[str, Any]]:
+    def show() -> list[JSON]:
         rows = fleet_list(remote)
         if args.json:
             print(json.dumps(rows), flush=True)

@@ -10,9 +10,12 @@ import argparse
 import json
 import math
 import sys
-from typing import Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.services.cli.options import add_trajectory_arguments, build_trajectory_spec
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_trajectory_arguments(parser)
 
 
-def _plan(args: argparse.Namespace) -> dict[str, Any]:
+def _plan(args: argparse.Namespace) -> JSON:
     from p3dx_rt.trajectories import ProfileLimits, StartPose, describe_plan
 
     spec = build_trajectory_spec(args)

@@ -16,9 +16,13 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.cli.options import add_zenoh_arguments, open_session  # noqa: F401 - re-exported
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 OK, USAGE, NO_ANSWER, CONFLICT = 0, 2, 3, 4
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
                 return CONFLICT
-        pubs: dict[str, Any] = {}
+        pubs: dict[str, zenoh.Publisher] = {}
 
         def publish(key: str, data: bytes, encoding: str) -> None:
             pub = pubs.get(key)

@@ -16,9 +16,13 @@ import sys
 import textwrap
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.cli.options import TRAJECTORIES, add_trajectory_arguments, build_trajectory_spec  # noqa: F401 - re-exported
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 PRESETS = ("paper", "tuned", "arcos")
 
@@ -108,7 +112,7 @@ def build_config(args: argparse.Namespace) -> Any:
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
     if args.dpi <= 0:  # checked before the run: matplotlib would fail only after metrics.json is written
         raise ValueError(f"--dpi must be a positive integer, got {args.dpi}")
-    overrides: dict[str, Any] = {}
+    overrides: JSON = {}
     for item in args.overrides:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():

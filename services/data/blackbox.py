@@ -21,10 +21,14 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import TRIGGER_EVENTS, TRIGGER_STATES, BlackboxConfig, RollingBuffer, Sample
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 __all__ = ["BlackBox", "BlackboxConfig"]
 
@@ -42,7 +46,7 @@ class BlackBox:
         self.prefix = f"p3dx/{robot_id}"
         self.clock_ns = clock_ns
         self.buffer = RollingBuffer(config.keep_s, config.max_buffer_bytes)
-        self._q: queue.Queue[tuple[str, dict[str, Any], int] | None] = queue.Queue(maxsize=config.queue_max)
+        self._q: queue.Queue[tuple[str, JSON, int] | None] = queue.Queue(maxsize=config.queue_max)
         self._triggers: list[tuple[int, str]] = []
         self._tlock = threading.Lock()
         self._unsub: list[Callable[[], None]] = []
@@ -70,8 +74,8 @@ class BlackBox:
         self._thread.start()
         return self
 
-    def _listener(self, kind: str) -> Callable[[dict[str, Any]], None]:
-        def cb(d: dict[str, Any]) -> None:
+    def _listener(self, kind: str) -> Callable[[JSON], None]:
+        def cb(d: JSON) -> None:
             now = self.clock_ns()
             if kind == "event" and d.get("kind") in TRIGGER_EVENTS:
                 self.trigger(str(d.get("kind")), now)
@@ -128,7 +132,7 @@ class BlackBox:
                     self.counters["write_errors"] += 1
                     log.exception("black box write failed")
 
-    def _add(self, kind: str, d: dict[str, Any], now_ns: int) -> None:
+    def _add(self, kind: str, d: JSON, now_ns: int) -> None:
         try:
             model, payload = _convert(kind, self.robot_id, d)
             data = model.model_validate(S.sanitize(payload)).to_json()
@@ -217,7 +221,7 @@ class BlackBox:
                 pass
             total -= sizes[old]
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> JSON:
         return {
             **self.counters,
             "buffered": len(self.buffer),
@@ -234,7 +238,7 @@ def _size(p: Path) -> int:
         return 0
 
 
-def _convert(kind: str, robot_id: str, d: dict[str, Any]) -> tuple[type[Any], dict[str, Any]]:
+def _convert(kind: str, robot_id: str, d: JSON) -> tuple[type[Any], JSON]:
     """The service's listener dict -> (payload model, fields): the same payloads Zenoh carries."""
     from p3dx_rt.payloads import odom_payload, telemetry_payload
 

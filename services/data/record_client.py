@@ -14,9 +14,13 @@ import sys
 import time
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.data.record_mcap import KEYS, ChannelSpec
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 OK, REFUSED, USAGE, NO_ANSWER = 0, 1, 2, 3
 #: the module the ROS 2 output lives in; it may offer `recording_channels(robot_id)`.
@@ -211,7 +215,7 @@ def _record_status(remote: Any, rec: Any) -> None:
 # ------------------------------------------------------------------------------------ plot
 
 
-def load_telemetry(path: str | Path) -> list[dict[str, Any]]:
+def load_telemetry(path: str | Path) -> list[JSON]:
     """Telemetry payloads of an MCAP or JSONL recording, in order (bad lines skipped)."""
     from p3dx_rt.services.data.record_mcap import read_recording
 
@@ -251,7 +255,7 @@ def _broken(values: list[float], spans: list[tuple[int, int]]) -> list[float]:
     return out
 
 
-def make_figure(tel: list[dict[str, Any]], times: list[float], gap_s: float | None = None) -> tuple[Any, float, int]:
+def make_figure(tel: list[JSON], times: list[float], gap_s: float | None = None) -> tuple[Any, float, int]:
     """Path vs reference and the errors; returns (figure, RMS position error mm, number of runs)."""
     import matplotlib
 

@@ -23,10 +23,14 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Sample
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.record")
 
@@ -334,7 +338,7 @@ class Recording:
     truncated: bool = False
     error: str = ""
 
-    def payloads(self, suffix: str) -> list[dict[str, Any]]:
+    def payloads(self, suffix: str) -> list[JSON]:
         return [r.payload for r in self.records if r.topic.endswith("/" + suffix) and isinstance(r.payload, dict)]
 
 

@@ -12,13 +12,17 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.recording import Pacer
 from p3dx_rt.services.data.record_mcap import Record, Recording
 from p3dx_rt.services.zenoh.command_keys import commanding
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.data.record_mcap import ChannelSpec
+
 
 _OUTBOUND = re.compile(r"^p3dx/([A-Za-z0-9][A-Za-z0-9_.-]{0,63})/(telemetry|odom|state|events)$")
 #: a ROS namespace chunk for replayed ROS 2 channels
@@ -188,7 +192,7 @@ def replay(
     return stats
 
 
-def robots_in(records: Iterable[Record], channels: dict[str, Any]) -> set[str]:
+def robots_in(records: Iterable[Record], channels: Mapping[str, ChannelSpec]) -> set[str]:
     """Robot ids whose keys the recording holds."""
     out = set()
     for r in records:

@@ -19,13 +19,17 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from p3dx_rt.authority import Front, anonymous
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.zenoh.outbound import BridgeParts
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
@@ -137,7 +141,7 @@ class FleetEstopResult:
     def ok(self) -> bool:
         return not self.unconfirmed and bool(self.robots)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JSON:
         return {
             "robots": self.robots,
             "confirmed_s": self.confirmed,
@@ -248,7 +252,7 @@ def fleet_reset(session: Any, *, owner: str = "operator", timeout_s: float = 3.0
     return out
 
 
-def _status_of(session: Any, robots: list[str], timeout_s: float) -> list[tuple[str, dict[str, Any]]]:
+def _status_of(session: zenoh.Session, robots: list[str], timeout_s: float) -> list[tuple[str, dict[str, Any]]]:
     out = []
     for r in session.get("p3dx/*/status", timeout=timeout_s):
         if r.ok is None:

@@ -10,12 +10,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from itertools import pairwise
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from p3dx_rt.params import P3DX_SONARS_MM_DEG, RobotParams
 from p3dx_rt.services.ros2.wire import Codec
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 # P3-DX geometry. Sonar poses (x, y forward/left in mm, heading in deg) are the robot's published
 # table (the fake robot uses the same one); heights are the ring's approximate mounting height.
@@ -144,7 +148,7 @@ class Builder:
         )
 
     # ------------------------------------------------------------------ per SIP
-    def per_sip(self, d: dict[str, Any], t_ns: int) -> dict[str, bytes]:
+    def per_sip(self, d: JSON, t_ns: int) -> dict[str, bytes]:
         """odom, tf, joint_states and (when sonars fired) sonar, from one `RobotState.as_dict()`."""
         c = self.c
         x, y, th = _f(d.get("x")), _f(d.get("y")), _f(d.get("theta"))
@@ -250,7 +254,7 @@ class Builder:
         present = volts is not None and math.isfinite(volts) and volts > 1.0
         tech = getattr(B, "POWER_SUPPLY_TECHNOLOGY_VRLA", B.POWER_SUPPLY_TECHNOLOGY_UNKNOWN)
         nan = math.nan
-        kw: dict[str, Any] = dict(
+        kw: JSON = dict(
             header=self.header(t_ns, self.frame_base),
             voltage=float(volts) if present and volts is not None else nan,
             current=nan,
@@ -274,7 +278,7 @@ class Builder:
     def motors(self, enabled: bool) -> bytes:
         return self.c.serialize(self.c.msg("std_msgs/msg/Bool", data=bool(enabled)), "std_msgs/msg/Bool")
 
-    def diagnostics(self, statuses: list[tuple[int, str, str, dict[str, Any]]], t_ns: int) -> bytes:
+    def diagnostics(self, statuses: list[tuple[int, str, str, JSON]], t_ns: int) -> bytes:
         """`statuses`: (level 0 OK / 1 WARN / 2 ERROR / 3 STALE, name, message, key/values)."""
         c = self.c
         items = []

@@ -25,7 +25,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -37,6 +37,10 @@ from p3dx_rt.services.ros2.messages import Builder
 from p3dx_rt.services.ros2.topics import Resolved, resolve
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.runtime.lanes import BoundedLane
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.ros2")
 
@@ -115,7 +119,7 @@ class Ros2Node:
         self._out = BoundedLane("p3dx-ros2-out", _OUT_MAX + 1, logger=log)
         self._timer: asyncio.TimerHandle | None = None
         self._sips: collections.deque[float] = collections.deque(maxlen=64)
-        self._latest: dict[str, Any] | None = None
+        self._latest: JSON | None = None
         self._motors: bool | None = None
         self._closed = self._started = False
 
@@ -237,7 +241,7 @@ class Ros2Node:
         self._count("published")
 
     # ------------------------------------------------------------------ loop: listeners
-    def _on_odom(self, d: dict[str, Any]) -> None:
+    def _on_odom(self, d: JSON) -> None:
         now = self.clock()
         t = d.get("t")
         age = now - t if isinstance(t, (int, float)) and math.isfinite(t) else 0.0
@@ -331,7 +335,7 @@ class Ros2Node:
 
         self._out.submit(job)
 
-    def _status_part(self) -> dict[str, Any]:
+    def _status_part(self) -> JSON:
         by = self.lease_by
         with self._lock:
             peers = sum(1 for k, *_ in self.peers.values() if k == "MP")

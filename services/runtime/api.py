@@ -19,7 +19,11 @@ from p3dx_rt.authority import LOCAL, Front, Principal, anonymous
 from p3dx_rt.safety import SafetySupervisor, ServiceState
 from p3dx_rt.state import RobotState
 
+JSON = dict[str, object]
+"""A JSON object as the service hands it around (status, replies, payloads): read it through a schema."""
+
 __all__ = [
+    "JSON",
     "Principal",
     "Front",
     "LOCAL",
@@ -122,7 +126,7 @@ class Reply:
     ok: bool
     command: str
     state: ServiceState
-    result: dict[str, Any] = field(default_factory=dict)
+    result: JSON = field(default_factory=dict)
     reason: str = ""
     rule: str | None = None  # which rule refused it (None when ok)
 
@@ -186,13 +190,13 @@ class ServiceAPI(Protocol):
 
     def submit(self, request: Request) -> Reply: ...
 
-    def status(self) -> dict[str, Any]: ...
+    def status(self) -> JSON: ...
 
     def subscribe_state(self, callback: Callable[[StateChange], None]) -> Callable[[], None]: ...
 
     def subscribe_events(self, callback: Callable[[ServiceEvent], None]) -> Callable[[], None]: ...
 
-    def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]: ...
+    def add_listener(self, kind: str, callback: Callable[[JSON], None]) -> Callable[[], None]: ...
 
 
 class HostedService(ServiceAPI, Protocol):

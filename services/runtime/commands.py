@@ -12,7 +12,7 @@ import math
 import os
 import secrets
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
 from p3dx_rt.collision import Reason
@@ -21,6 +21,10 @@ from p3dx_rt.services.runtime import api
 from p3dx_rt.services.runtime.service_core import ServiceCore
 from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, _jsonable
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -71,7 +75,7 @@ class CommandAPI(ServiceCore):
             return None
         return p.ident if p.front is Front.ZENOH else p.key
 
-    def _dispatch(self, r: api.Request) -> dict[str, Any]:
+    def _dispatch(self, r: api.Request) -> JSON:
         auth, p = self.authority, r.principal
         owner = self.motion_owner()
         running_key = owner.key if owner is not None else None
@@ -121,7 +125,7 @@ class CommandAPI(ServiceCore):
 
     # ================================================================= in-process API
 
-    def add_listener(self, kind: str, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
+    def add_listener(self, kind: str, callback: Callable[[JSON], None]) -> Callable[[], None]:
         """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
         if kind not in self._listeners:
             raise ValueError(f"unknown listener kind {kind!r}; choose one of {LISTENER_KINDS}")
@@ -131,7 +135,7 @@ class CommandAPI(ServiceCore):
     def subscribe_state(self, callback: Callable[[api.StateChange], None]) -> Callable[[], None]:
         """Typed state changes (the seam's side of the `state` listener)."""
 
-        def on(d: dict[str, Any]) -> None:
+        def on(d: JSON) -> None:
             sc = api.StateChange.from_dict(d)
             if sc is not None:
                 callback(sc)
@@ -146,7 +150,7 @@ class CommandAPI(ServiceCore):
         """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
         self._shutdown.set()
 
-    def arm(self) -> dict[str, Any]:
+    def arm(self) -> JSON:
         st = self.state
         res = self.safety.arm()
         if st is not S.READY:
@@ -154,7 +158,7 @@ class CommandAPI(ServiceCore):
         self._reset_motion()
         return res
 
-    def disarm(self) -> dict[str, Any]:
+    def disarm(self) -> JSON:
         was = self.state
         res = self.safety.disarm()
         if was is S.READY:
@@ -162,7 +166,7 @@ class CommandAPI(ServiceCore):
             self._send_enable(False)
         return res
 
-    def start_trajectory(self, spec: Any, owner: str | None = None) -> dict[str, Any]:
+    def start_trajectory(self, spec: Any, owner: str | None = None) -> JSON:
         """Start a trajectory; `spec` may be a `PreparedTrajectory` (built off the loop).
 
         Returns the lease capability when `owner` is given: only its holder can renew or release.
@@ -199,7 +203,7 @@ class CommandAPI(ServiceCore):
         self._traj = _Trajectory(prep.spec, prep.built, k0, owner)
         self._schedule_check()
         plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
-        motion_s = plan["duration_s"] if plan else self._traj.duration
+        motion_s = cast("float | None", plan["duration_s"]) if plan else self._traj.duration
         # the run ends when the robot is seen at rest: the last tick, then `rest_hold_s` of still SIPs
         settle_s = sup.limits.rest_hold_s + self.T
         res.update(
@@ -258,7 +262,7 @@ class CommandAPI(ServiceCore):
         source: str = "teleop",
         latch_on_timeout: bool = True,
         timeout_s: float | None = None,
-    ) -> dict[str, Any]:
+    ) -> JSON:
         """A streamed setpoint; the first one (from READY) returns the stream's lease capability."""
         sup = self.safety
         starting = sup.state is not S.RUNNING
@@ -280,13 +284,13 @@ class CommandAPI(ServiceCore):
         self._schedule_check()
         return res
 
-    def stop(self, cause: str = "operator stop", *, principal: Principal = LOCAL) -> dict[str, Any]:
+    def stop(self, cause: str = "operator stop", *, principal: Principal = LOCAL) -> JSON:
         """Zero velocity, latched until an explicit arm (a stream that keeps publishing is refused)."""
         res = self.safety.stop(cause, by=principal.describe())
         self._write_zero()
         return res
 
-    def estop(self, source: str = "local", *, principal: Principal = LOCAL) -> dict[str, Any]:
+    def estop(self, source: str = "local", *, principal: Principal = LOCAL) -> JSON:
         """E_STOP on the wire first (synchronously), then latch. Works in every state."""
         self._write_estop()
         self.authority.on_estop(principal, source, self.clock())
@@ -294,7 +298,7 @@ class CommandAPI(ServiceCore):
         self._traj = None
         return res
 
-    def reset(self, *, principal: Principal = LOCAL) -> dict[str, Any]:
+    def reset(self, *, principal: Principal = LOCAL) -> JSON:
         res = self.safety.reset()
         rec = self.authority.on_reset(principal, self.clock())
         self._traj = None
@@ -305,7 +309,7 @@ class CommandAPI(ServiceCore):
         res["latched_by"] = rec["latched_by"]
         return res
 
-    def odometry_reset(self) -> dict[str, Any]:
+    def odometry_reset(self) -> JSON:
         """The robot's present pose becomes (0, 0, 0): refused while moving or commanded to move."""
         sup = self.safety
         if sup.state in (ServiceState.RUNNING, ServiceState.STOPPING):
@@ -326,22 +330,22 @@ class CommandAPI(ServiceCore):
         self._event("odometry_reset", {"previous_pose": {"x": old[0], "y": old[1], "theta": old[2]}})
         return {"state": sup.state.value, "previous_pose": {"x": old[0], "y": old[1], "theta": old[2]}}
 
-    def heartbeat(self, owner: str, lease: str | None = None) -> dict[str, Any]:
+    def heartbeat(self, owner: str, lease: str | None = None) -> JSON:
         res = self.safety.heartbeat(owner, lease)
         self._schedule_check()
         return res
 
-    def owner_lost(self, owner: str, lease: str | None = None) -> dict[str, Any]:
+    def owner_lost(self, owner: str, lease: str | None = None) -> JSON:
         return self.safety.owner_lost(owner, lease)
 
-    def release(self, lease: str | None) -> dict[str, Any]:
+    def release(self, lease: str | None) -> JSON:
         """The lease holder hands the robot back (stop, not latched)."""
         res = self.safety.release(lease)
         if res.get("released"):
             self._write_zero()
         return res
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> JSON:
         st = self.latest
         now = self.clock()
         traj = self._traj
@@ -405,7 +409,7 @@ class CommandAPI(ServiceCore):
 _BLOCKED_M_S = 0.02
 
 
-def _part(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+def _part(fn: Callable[[], JSON]) -> JSON:
     """A front-end's own part of the status (its refusals); its failure must not break status."""
     try:
         return fn()

@@ -26,7 +26,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.authority import Authority, Principal, ResetPolicy
 from p3dx_rt.collision import CollisionGuard
@@ -54,6 +54,10 @@ from p3dx_rt.services.runtime.trajectory_prep import (
     prepare_trajectory,
 )
 from p3dx_rt.state import RobotState
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 __all__ = [
     "RobotService",
@@ -84,7 +88,7 @@ def _default_controller(config: ServiceConfig) -> tuple[Controller, VelocityMapp
     T = config.loop.period_s
     base = PRESETS[config.controller_preset]
     # keep the preset's dimensionless error-dynamics gains delta*T when T changes
-    overrides: dict[str, Any] = {"T": T}
+    overrides: JSON = {"T": T}
     for key in ("delta1", "delta2"):
         overrides[key] = base[key] * base["T"] / T
     ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
@@ -133,7 +137,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
 
             notifier = SdNotifier(clock=clock)
         self.notifier = notifier
-        self._listeners: dict[str, list[Callable[[dict[str, Any]], None]]] = {k: [] for k in LISTENER_KINDS}
+        self._listeners: dict[str, list[Callable[[JSON], None]]] = {k: [] for k in LISTENER_KINDS}
         self.listener_errors = 0
         self.collision = CollisionGuard(
             config.safety.collision, period_s=self.T, max_speed_m_s=config.limits.max_speed_m_s
@@ -150,7 +154,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         )
         self.authority = Authority(ResetPolicy(config.safety.reset_by))
         self._motion_by: Principal | None = None
-        self.status_parts: dict[str, Callable[[], dict[str, Any]]] = {}  # front-ends' parts of status()
+        self.status_parts: dict[str, Callable[[], JSON]] = {}  # front-ends' parts of status()
         self.stats = LoopStats(
             warn_s=config.warn_s,
             error_s=config.error_s,
@@ -164,7 +168,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         self.write_errors = 0
         self.estop_writes = 0
         self.last_command: tuple[int, int] = (0, 0)
-        self.last_telemetry: dict[str, Any] | None = None
+        self.last_telemetry: JSON | None = None
         self._traj: _Trajectory | None = None
         self._controller: Controller | None = None
         self._mapper: VelocityMapper | None = None

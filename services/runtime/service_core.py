@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from p3dx_rt.authority import Authority, Principal
@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from p3dx_rt.reference import RefSample
     from p3dx_rt.safety import SafetySupervisor, ServiceState, Transition
     from p3dx_rt.schedule import TickScheduler
+    from p3dx_rt.services.runtime.api import JSON
     from p3dx_rt.services.runtime.link_supervisor import LinkSupervisor
     from p3dx_rt.services.runtime.loop_tools import PreciseTimer, StepGuard, Worker
     from p3dx_rt.services.runtime.robot_link import RobotLink
@@ -60,7 +61,7 @@ class ServiceCore:
         safety: SafetySupervisor
         authority: Authority
         _motion_by: Principal | None
-        status_parts: dict[str, Callable[[], dict[str, Any]]]
+        status_parts: dict[str, Callable[[], JSON]]
         collision: CollisionGuard
         stats: LoopStats
         scheduler: TickScheduler | None
@@ -71,7 +72,7 @@ class ServiceCore:
         write_errors: int
         estop_writes: int
         last_command: tuple[int, int]
-        last_telemetry: dict[str, Any] | None
+        last_telemetry: JSON | None
         listener_errors: int
         compute_timeouts: int
         compute_errors: int
@@ -82,7 +83,7 @@ class ServiceCore:
         exit_clean: bool | None
         failure: str | None
         _controller_factory: ControllerFactory
-        _listeners: dict[str, list[Callable[[dict[str, Any]], None]]]
+        _listeners: dict[str, list[Callable[[JSON], None]]]
         _traj: _Trajectory | None
         _controller: Controller | None
         _mapper: VelocityMapper | None
@@ -109,10 +110,10 @@ class ServiceCore:
         def connects(self) -> int: ...
         @property
         def connect_failures(self) -> int: ...
-        def estop(self, source: str = "local", *, principal: Principal = ...) -> dict[str, Any]: ...
+        def estop(self, source: str = "local", *, principal: Principal = ...) -> JSON: ...
         def fail(self, why: str, exc: BaseException | None = None) -> None: ...
-        def _event(self, kind: str, payload: dict[str, Any]) -> None: ...
-        def _publish(self, kind: str, payload: dict[str, Any]) -> None: ...
+        def _event(self, kind: str, payload: JSON) -> None: ...
+        def _publish(self, kind: str, payload: JSON) -> None: ...
         def _telemetry(
             self,
             tick: TickStats,
@@ -121,9 +122,9 @@ class ServiceCore:
             out: ControlOutput | None,
             v: float,
             w: float,
-        ) -> dict[str, Any]: ...
+        ) -> JSON: ...
         def _on_transition(self, tr: Transition) -> None: ...
-        def _on_safety_event(self, kind: str, payload: dict[str, Any]) -> None: ...
+        def _on_safety_event(self, kind: str, payload: JSON) -> None: ...
         def _on_sip(self, st: RobotState) -> None: ...
         def _schedule_check(self) -> None: ...
         def _reset_motion(self) -> None: ...

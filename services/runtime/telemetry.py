@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-from typing import Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.controller import ControlOutput
 from p3dx_rt.loopstats import TickStats
@@ -13,6 +13,10 @@ from p3dx_rt.reference import RefSample
 from p3dx_rt.safety import ServiceState, Transition
 from p3dx_rt.services.runtime.service_core import ServiceCore
 from p3dx_rt.state import RobotState
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -34,15 +38,15 @@ class TelemetryPublisher(ServiceCore):
         with contextlib.suppress(Exception):
             self.notifier.status(tr.new.value)
 
-    def _on_safety_event(self, kind: str, payload: dict[str, Any]) -> None:
+    def _on_safety_event(self, kind: str, payload: JSON) -> None:
         if kind in ("fault", "estop", "warning"):
             log.warning("%s: %s", kind, payload)
         self._event(kind, payload)
 
-    def _event(self, kind: str, payload: dict[str, Any]) -> None:
+    def _event(self, kind: str, payload: JSON) -> None:
         self._publish("event", {"kind": kind, "t": self.clock(), "state": self.state.value, **payload})
 
-    def _publish(self, kind: str, payload: dict[str, Any]) -> None:
+    def _publish(self, kind: str, payload: JSON) -> None:
         for cb in tuple(self._listeners[kind]):
             try:
                 cb(payload)
@@ -58,13 +62,13 @@ class TelemetryPublisher(ServiceCore):
         out: ControlOutput | None,
         v: float,
         w: float,
-    ) -> dict[str, Any]:
+    ) -> JSON:
         pose = None if st is None else {"x": st.x, "y": st.y, "theta": st.theta}
         reference = None if ref is None else {"x": ref.x, "y": ref.y, "theta": ref.theta}
         err = None
         if st is not None and ref is not None:
             err = math.hypot(st.x - ref.x, st.y - ref.y)
-        d: dict[str, Any] = {
+        d: JSON = {
             "t": tick.t,
             "k": tick.k,
             "state": self.state.value,
@@ -105,7 +109,7 @@ def _jsonable(obj: object) -> object:
 _STATE_FIELDS: tuple[str, ...] = ()
 
 
-def state_dict(st: RobotState) -> dict[str, Any]:
+def state_dict(st: RobotState) -> JSON:
     """`RobotState.as_dict()` without its recursive copy (every field is immutable): once per SIP."""
     global _STATE_FIELDS
     if not _STATE_FIELDS:

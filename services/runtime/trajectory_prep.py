@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.safety import CommandRejected, ServiceState
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -148,13 +152,13 @@ class PreparedTrajectory:
         r0 = built.sample(0.0)
         self.start = (float(r0.x), float(r0.y), float(r0.theta))
         #: the path's plan (time scale, what slowed it, limits that bind), computed here, off the loop
-        self.preview: dict[str, Any] | None = None
+        self.preview: JSON | None = None
         if limits is not None and getattr(spec, "profile", None) is not None:
             from p3dx_rt import trajectories as tr
 
             self.preview = tr.describe_plan(spec, service_profile_limits(limits))
 
-    def plan_info(self, st: Any | None = None) -> dict[str, Any] | None:
+    def plan_info(self, st: Any | None = None) -> JSON | None:
         """What the run will do from the robot's state ``st``, as the first tick will plan it: the
         preview with the approach's segments and duration added (cheap enough for the loop)."""
         if self.preview is None:

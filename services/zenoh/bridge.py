@@ -47,7 +47,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -67,6 +67,10 @@ from p3dx_rt.services.zenoh.inbound import (
     _max_bytes,
 )
 from p3dx_rt.services.zenoh.outbound import BridgeOutput, Outbound
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 __all__ = [
     "ZenohBridge",
@@ -160,7 +164,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self.session_plan: Any = None  # zenoh_config.SessionPlan when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
         self._entities: list[Any] = []
-        self._pubs: dict[str, Any] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
         self._unlisten: list[Callable[[], None]] = []
         self._out = Outbound()
         self._inbox = Inbox(self.loop, self._handle, self.limits, self._count)
@@ -179,7 +183,8 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self._open_task: asyncio.Task[None] | None = None
         self._fleet_found: list[str] = []  # fleet e-stop tokens seen before start()
         self._fleet_seen: set[str] = set()  # fleet e-stop ids this robot has latched (or reset) already
-        self._fleet_tokens: dict[str, Any] = {}  # fid -> the token this robot holds while latched by it
+        #: fid -> the token this robot holds while latched by it
+        self._fleet_tokens: dict[str, zenoh.LivelinessToken] = {}
 
     @property
     def owners(self) -> set[str]:
@@ -252,7 +257,8 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
                 self._unlisten.append(unsub)
         # telemetry and odom cost the loop every tick / SIP: listen only while someone subscribes
         for kind in ("telemetry", "odom"):
-            pub = self._pubs[kind]
+            # zenoh's stub types matching_status as a bool; at run time it is a MatchingStatus
+            pub: Any = self._pubs[kind]
             self._entities.append(
                 pub.declare_matching_listener(lambda status, k=kind: self._z_on_matching(k, bool(status.matching)))
             )
@@ -460,7 +466,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         }
         self._out.submit("replies", lambda: self._reply_model(query, f"{self.prefix}/status", S.Status, data))
 
-    def _robot_report(self) -> dict[str, Any]:
+    def _robot_report(self) -> JSON:
         st = self.service.latest
         if st is None:
             return {}

@@ -19,9 +19,13 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -70,7 +74,7 @@ def build_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     lease_s: float | None = None,
-    extra: dict[str, Any] | None = None,
+    extra: JSON | None = None,
 ) -> zenoh.Config:
     """A config with explicit endpoints and no discovery.
 

@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -41,6 +41,10 @@ from p3dx_rt.authority import Front, Principal, anonymous
 from p3dx_rt.safety import CommandRejected
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.zenoh.outbound import BridgeParts
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
@@ -339,7 +343,7 @@ class CommandPath(BridgeParts):
         owner, tag = self.bound[lease]
         return Principal(Front.ZENOH, owner, True, f"session tag {tag}")
 
-    def _submit(self, request: api.Request) -> dict[str, Any]:
+    def _submit(self, request: api.Request) -> JSON:
         """Through the seam; a refusal becomes the CommandRejected the reply path expects."""
         reply = self.service.submit(request)
         if not reply.ok:
@@ -433,7 +437,7 @@ class CommandPath(BridgeParts):
         owner: str | None,
         tag: str | None,
         query: zenoh.Query | None,
-        run: Callable[[Principal], dict[str, Any]],
+        run: Callable[[Principal], JSON],
     ) -> None:
         """Motion from rest, arm and reset need a live owner token of the sending session, and the
         name must not be held by another live session. The lease in the result is bound to that token."""
@@ -464,7 +468,7 @@ class CommandPath(BridgeParts):
         task.add_done_callback(self._pending.discard)
 
     def _commit(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], dict[str, Any]]
+        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], JSON]
     ) -> None:
         res = run(self._principal(owner, tag))
         lease = res.get("lease") if isinstance(res, dict) else None
@@ -473,7 +477,7 @@ class CommandPath(BridgeParts):
         self._ok(query, command, res)
 
     async def _confirm_owner_then(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], dict[str, Any]]
+        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], JSON]
     ) -> None:
         key = f"{self.prefix}/clients/{owner}/{tag}"
         live = await asyncio.to_thread(self._query_token, key)

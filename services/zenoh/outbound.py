@@ -21,7 +21,7 @@ import logging
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -30,7 +30,9 @@ from p3dx_rt.payloads import _num, _state_name, odom_payload, telemetry_payload
 from p3dx_rt.services.runtime.lanes import BoundedLane
 
 if TYPE_CHECKING:
-    from p3dx_rt.services.runtime.api import HostedService
+    from p3dx_rt.authority import Principal
+    from p3dx_rt.services.runtime.api import JSON, HostedService, Request, ServiceEvent, StateChange
+    from p3dx_rt.services.zenoh.inbound import Inbox, Limits, TokenBucket, Worker
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
@@ -74,42 +76,42 @@ class BridgeParts:
 
     if TYPE_CHECKING:
         service: HostedService
-        session: Any
+        session: zenoh.Session | None
         robot_id: str
         prefix: str
         loop: asyncio.AbstractEventLoop
         clock: Callable[[], float]
-        limits: Any
+        limits: Limits
         counters: dict[str, int]
         tokens: dict[str, set[str]]
         bound: dict[str, tuple[str, str]]
         owner_confirm_timeout_s: float
         duplicate_check_s: float
         _out: Outbound
-        _inbox: Any
-        _worker: Any
-        _pubs: dict[str, Any]
+        _inbox: Inbox
+        _worker: Worker
+        _pubs: dict[str, zenoh.Publisher]
         _closed: bool
         _pending: set[asyncio.Future[None]]
-        _buckets: dict[str, Any]
-        _build_bucket: Any
+        _buckets: dict[str, TokenBucket]
+        _build_bucket: TokenBucket
         _build_lock: threading.Lock
-        _owner_buckets: OrderedDict[tuple[str, str], Any]
-        _event_bucket: Any
+        _owner_buckets: OrderedDict[tuple[str, str], TokenBucket]
+        _event_bucket: TokenBucket
         _estop_pending: bool
         _last_state: str | None
         _fleet_found: list[str]
         _fleet_seen: set[str]
-        _fleet_tokens: dict[str, Any]
+        _fleet_tokens: dict[str, zenoh.LivelinessToken]
 
-        def _ok(self, query: Any, command: str, result: Any) -> None: ...
-        def _refused(self, command: str, exc: Exception, query: Any) -> None: ...
-        def _reply_err(self, query: Any, command: str, exc: Exception) -> None: ...
-        def _bridge_event(self, kind: str, message: str, data: dict[str, Any]) -> None: ...
-        def _submit(self, request: Any) -> dict[str, Any]: ...
-        def _handle_status(self, query: Any) -> None: ...
+        def _ok(self, query: zenoh.Query | None, command: str, result: object) -> None: ...
+        def _refused(self, command: str, exc: Exception, query: zenoh.Query | None) -> None: ...
+        def _reply_err(self, query: zenoh.Query, command: str, exc: Exception) -> None: ...
+        def _bridge_event(self, kind: str, message: str, data: JSON) -> None: ...
+        def _submit(self, request: Request) -> JSON: ...
+        def _handle_status(self, query: zenoh.Query) -> None: ...
         def _hold_fleet_estop(self, fid: str, source: str) -> None: ...
-        def _principal(self, owner: str | None, tag: str | None) -> Any: ...
+        def _principal(self, owner: str | None, tag: str | None) -> Principal: ...
         def _rejected(self, command: str, exc: Exception, via: str) -> None: ...
         def _release_fleet_tokens(self) -> None: ...
 
@@ -121,11 +123,11 @@ class BridgeOutput(BridgeParts):
     """The bridge's replies, events and publications (a part of `ZenohBridge`)."""
 
     # ------------------------------------------------------------------ replies
-    def _ok(self, query: zenoh.Query | None, command: str, result: Any) -> None:
+    def _ok(self, query: zenoh.Query | None, command: str, result: object) -> None:
         self.counters["commands_ok"] += 1
         if query is None:
             return
-        data = {
+        data: JSON = {
             "command": command,
             "state": _state_name(self.service.state),
             "result": result if isinstance(result, dict) else {"value": result},
@@ -134,7 +136,7 @@ class BridgeOutput(BridgeParts):
             "replies", lambda: self._reply_model(query, f"{self.prefix}/cmd/{command}", S.CommandResult, data)
         )
 
-    def _reply_model(self, query: zenoh.Query, key: str, model: type[S._Outbound], data: dict[str, Any]) -> None:
+    def _reply_model(self, query: zenoh.Query, key: str, model: type[S._Outbound], data: JSON) -> None:
         """Reply on our concrete key (the query's may be a wildcard such as p3dx/*/status)."""
         try:
             try:
@@ -174,9 +176,7 @@ class BridgeOutput(BridgeParts):
     def _counters(self) -> dict[str, int]:
         return {**self.counters, **self._out.counters(), "inbox_pending": self._inbox.pending()}
 
-    def _publish(
-        self, name: str, model: type[S._Outbound], data: dict[str, Any] | Callable[[], dict[str, Any]]
-    ) -> None:
+    def _publish(self, name: str, model: type[S._Outbound], data: JSON | Callable[[], JSON]) -> None:
         """Validate, serialise and put on the outbound lane; `data` may be a builder run there too."""
         pub = self._pubs.get(name)
         if pub is None or self._closed:
@@ -189,7 +189,7 @@ class BridgeOutput(BridgeParts):
 
         self._out.submit("telemetry" if name in ("telemetry", "odom") else "reliable", send)
 
-    def _bridge_event(self, kind: str, message: str, data: dict[str, Any]) -> None:
+    def _bridge_event(self, kind: str, message: str, data: JSON) -> None:
         self._publish(
             "events",
             S.Event,
@@ -197,13 +197,13 @@ class BridgeOutput(BridgeParts):
         )
 
     # the service's dicts are built fresh for each tick / SIP and never changed: the lane may read them
-    def _on_telemetry(self, d: dict[str, Any]) -> None:
+    def _on_telemetry(self, d: JSON) -> None:
         self._publish("telemetry", S.Telemetry, lambda: telemetry_payload(self.robot_id, d))
 
-    def _on_odom(self, d: dict[str, Any]) -> None:
+    def _on_odom(self, d: JSON) -> None:
         self._publish("odom", S.Odom, lambda: odom_payload(self.robot_id, d))
 
-    def _on_state(self, sc: Any) -> None:
+    def _on_state(self, sc: StateChange) -> None:
         """A typed `StateChange` from the seam: publish it; a motion's end voids its lease."""
         new = sc.new.value
         prev = sc.old.value if sc.old is not None else self._last_state
@@ -224,7 +224,7 @@ class BridgeOutput(BridgeParts):
             },
         )
 
-    def _on_event(self, ev: Any) -> None:
+    def _on_event(self, ev: ServiceEvent) -> None:
         """A typed `ServiceEvent` from the seam, published on `events`."""
         self._publish(
             "events",
