@@ -158,7 +158,7 @@ def _sleeper(halt: threading.Event) -> Any:
     return sleep
 
 
-def _alive(session: Any, robots: set[str]) -> set[str]:
+def _alive(session: zenoh.Session, robots: set[str]) -> set[str]:
     live = set()
     for rid in robots:
         try:

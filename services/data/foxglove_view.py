@@ -24,7 +24,11 @@ import queue
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 log = logging.getLogger("p3dx_rt.view")
 
@@ -366,12 +370,12 @@ class Feed(threading.Thread):
         self.join(2.0)
 
 
-def subscribe(session: Any, prefix: str, feed: Feed, clock_ns: Callable[[], int]) -> list[Any]:
+def subscribe(session: zenoh.Session, prefix: str, feed: Feed, clock_ns: Callable[[], int]) -> list[Any]:
     """Zenoh subscribers for the robot's outbound keys, feeding `feed`."""
     subs = []
     for kind in ("telemetry", "odom", "state", "events"):
 
-        def cb(sample: Any, kind: str = kind) -> None:
+        def cb(sample: zenoh.Sample, kind: str = kind) -> None:
             feed.submit(kind, sample.payload.to_bytes(), clock_ns())
 
         subs.append(session.declare_subscriber(f"{prefix}/{kind}", cb))

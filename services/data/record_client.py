@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 from p3dx_rt.services.data.record_mcap import KEYS, ChannelSpec
 
 if TYPE_CHECKING:
+    import zenoh
+
     from p3dx_rt.services.runtime.api import JSON
 
 
@@ -165,7 +167,7 @@ def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException])
     rec.start()
 
     def on(topic: str, json_stamp: bool = True) -> Any:
-        def cb(sample: Any) -> None:
+        def cb(sample: zenoh.Sample) -> None:
             rec.submit(topic, sample.payload.to_bytes(), json_stamp=json_stamp)
 
         return cb

@@ -32,7 +32,10 @@ import threading
 import time
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger("p3dx_rt.calibrate")
 
@@ -133,7 +136,7 @@ class ServiceLink:
 
         loop.call_soon_threadsafe(put)
 
-    def _z_odom(self, sample: Any) -> None:
+    def _z_odom(self, sample: zenoh.Sample) -> None:
         try:
             d = json.loads(sample.payload.to_bytes())
             p = d["pose"]
@@ -147,7 +150,7 @@ class ServiceLink:
             return
         self._push(st)
 
-    def _z_state(self, sample: Any) -> None:
+    def _z_state(self, sample: zenoh.Sample) -> None:
         try:
             d = json.loads(sample.payload.to_bytes())
         except ValueError:
@@ -157,7 +160,7 @@ class ServiceLink:
             why = d.get("reason") or d.get("why") or ""
             self._stop_with(f"the service stopped the robot: state {state}" + (f" ({why})" if why else ""))
 
-    def _z_telemetry(self, sample: Any) -> None:
+    def _z_telemetry(self, sample: zenoh.Sample) -> None:
         try:
             g = json.loads(sample.payload.to_bytes()).get("guard") or {}
         except (ValueError, AttributeError):

@@ -157,7 +157,7 @@ def _robot_of(key: str) -> str | None:
     return parts[1] if len(parts) >= 3 and parts[0] == "p3dx" and parts[1] not in ("*", "**") else None
 
 
-def alive_robots(session: Any, timeout_s: float = 0.5) -> list[str]:
+def alive_robots(session: zenoh.Session, timeout_s: float = 0.5) -> list[str]:
     """Robot ids whose service liveliness token is visible from this session (any router)."""
     ids = set()
     for r in session.liveliness().get("p3dx/*/alive", timeout=timeout_s):
@@ -169,7 +169,7 @@ def alive_robots(session: Any, timeout_s: float = 0.5) -> list[str]:
 
 
 def fleet_estop(
-    session: Any, *, source: str = "fleet", bound_s: float = 1.0, schema_version: int = 1
+    session: zenoh.Session, *, source: str = "fleet", bound_s: float = 1.0, schema_version: int = 1
 ) -> FleetEstopResult:
     """Send the fleet e-stop, then collect confirmations for up to `bound_s` seconds.
 
@@ -232,7 +232,7 @@ def fleet_estop(
     )
 
 
-def fleet_reset(session: Any, *, owner: str = "operator", timeout_s: float = 3.0) -> dict[str, str]:
+def fleet_reset(session: zenoh.Session, *, owner: str = "operator", timeout_s: float = 3.0) -> dict[str, str]:
     """Reset every robot alive on the network as operator `owner` (a deliberate fleet reset).
 
     Each reset is a query with this session's owner token for that robot (a live principal: the

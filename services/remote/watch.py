@@ -12,11 +12,14 @@ import math
 import sys
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.sdk.models import guard_disabled
 from p3dx_rt.services.remote.client import loads
 from p3dx_rt.services.remote.motion import NO_ROBOT, OK, STALE_S, Interrupted, progress_line
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 def fmt_pose(p: dict[str, Any] | None) -> str:
@@ -42,7 +45,7 @@ class _Latest:
         self.guard_off: set[str] = set()
         self.changed = threading.Event()
 
-    def on_alive(self, sample: Any) -> None:
+    def on_alive(self, sample: zenoh.Sample) -> None:
         rid = str(sample.key_expr).split("/")[1]
         with self.lock:
             if sample.kind.name == "DELETE":
@@ -61,7 +64,7 @@ class _Latest:
                     )
 
     def on(self, kind: str):
-        def cb(sample: Any) -> None:
+        def cb(sample: zenoh.Sample) -> None:
             d = loads(sample.payload.to_bytes())
             rid = str(d.get("robot_id") or str(sample.key_expr).split("/")[1])
             with self.lock:
