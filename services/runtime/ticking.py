@@ -11,7 +11,7 @@ import contextlib
 import logging
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.control_step import ControlStep, control_step, sample_refs
 from p3dx_rt.loopstats import TickStats
@@ -20,6 +20,12 @@ from p3dx_rt.schedule import TickTiming
 from p3dx_rt.services.runtime.loop_tools import StepAborted
 from p3dx_rt.services.runtime.service_core import ServiceCore
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory
+
+if TYPE_CHECKING:
+    from p3dx_rt.control_step import Controller, ControlOutput
+    from p3dx_rt.mapping import VelocityMapper
+    from p3dx_rt.reference import RefSample
+    from p3dx_rt.state import RobotState
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -135,7 +141,7 @@ class TickLoop(ServiceCore):
         sched = self.scheduler
         return sched is not None and sched.phase_lock and self.client is not None and self.safety.linked
 
-    def _fresh(self, st: Any) -> bool:
+    def _fresh(self, st: RobotState | None) -> bool:
         sched = self.scheduler
         return st is not None and sched is not None and st.seq != self._last_used_seq and sched.sip_in_window(st.t)
 
@@ -175,7 +181,7 @@ class TickLoop(ServiceCore):
             self._write_zero()
         sched.finish(self.clock())
 
-    def _tick_on_sip(self, st: Any) -> None:
+    def _tick_on_sip(self, st: RobotState) -> None:
         """The phase-locked tick, run synchronously inside the SIP callback (the hot path)."""
         sched = self.scheduler
         assert sched is not None
@@ -190,7 +196,7 @@ class TickLoop(ServiceCore):
             self._write_zero()
         sched.finish(self.clock())
 
-    async def _wait_sip(self, loop: asyncio.AbstractEventLoop) -> Any:
+    async def _wait_sip(self, loop: asyncio.AbstractEventLoop) -> RobotState | None:
         """Wait for a SIP in the current window (or for its end: None); `_on_sip` moves the wait on
         to the next window after each tick it runs itself (`_rearm_window_end`)."""
         fut = loop.create_future()
@@ -333,7 +339,15 @@ class TickLoop(ServiceCore):
         except Exception as exc:  # noqa: BLE001 - the tick samples (and reports) itself
             log.debug("reference prefetch failed: %r", exc)
 
-    def _emit_telemetry(self, tick: TickStats, st: Any, ref: Any, out: Any, v: float, w: float) -> None:
+    def _emit_telemetry(
+        self,
+        tick: TickStats,
+        st: RobotState | None,
+        ref: RefSample | None,
+        out: ControlOutput | None,
+        v: float,
+        w: float,
+    ) -> None:
         if self._listeners["telemetry"]:
             self.last_telemetry = self._telemetry(tick, st, ref, out, v, w)
             self._publish("telemetry", self.last_telemetry)
@@ -462,7 +476,7 @@ class _TickCtx:
 
     __slots__ = ("timing", "ref_t", "st", "job", "v_cmd", "w_cmd", "estop_abort", "traj", "j")
 
-    def __init__(self, timing: TickTiming, ref_t: float, st: Any) -> None:
+    def __init__(self, timing: TickTiming, ref_t: float, st: RobotState | None) -> None:
         self.timing = timing
         self.ref_t = ref_t
         self.st = st
@@ -474,7 +488,9 @@ class _TickCtx:
         self.j = 0
 
 
-def _make_job(ctl: Any, mapper: Any, traj: _Trajectory, j: int, st: Any, T: float) -> Callable[[], ControlStep]:
+def _make_job(
+    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
+) -> Callable[[], ControlStep]:
     c, s = math.cos(st.theta), math.sin(st.theta)
     x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
     refs = traj.cached(j)
@@ -490,11 +506,11 @@ def _make_job(ctl: Any, mapper: Any, traj: _Trajectory, j: int, st: Any, T: floa
     return job
 
 
-def _resolve_none(fut: asyncio.Future[Any]) -> None:
+def _resolve_none(fut: asyncio.Future[RobotState | None]) -> None:
     if not fut.done():
         fut.set_result(None)
 
 
-def _resolve_timeout(fut: asyncio.Future[Any]) -> None:
+def _resolve_timeout(fut: asyncio.Future[object]) -> None:
     if not fut.done():
         fut.set_result(_TIMED_OUT)
