@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, TypeGuard
 
-from p3dx_rt.safety import CommandRejected, ServiceState
+from p3dx_rt.safety import CommandRejected, SafetyLimits, ServiceState
 
 if TYPE_CHECKING:
+    from p3dx_rt.config import LimitsConfig
+    from p3dx_rt.reference import RefSample, Trajectory
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.state import RobotState
+    from p3dx_rt.trajectories import Circle, Figure8, Line, ProfileLimits, TrajectorySpec, Waypoints
+
+    #: the service's safety limits (SI) or the configuration's (degrees)
+    Limits = SafetyLimits | LimitsConfig
 
 
 log = logging.getLogger("p3dx_rt.service")
@@ -23,7 +30,7 @@ PREFETCH_BATCH = 32
 class _Trajectory:
     """A started trajectory: the built sampler plus its bookkeeping."""
 
-    def __init__(self, spec: Any, built: Any, k0: int, owner: str | None) -> None:
+    def __init__(self, spec: TrajectorySpec, built: Trajectory, k0: int, owner: str | None) -> None:
         self.spec = spec
         self.built = built
         self.k0 = k0
@@ -32,9 +39,9 @@ class _Trajectory:
         self.duration: float | None = float(dur) if dur is not None and math.isfinite(dur) else None
         self.type: str = spec.type
         self.planned = False
-        self._refs: dict[int, Any] = {}  # reference samples by tick index since start (j -> r(j T))
+        self._refs: dict[int, RefSample] = {}  # reference samples by tick index since start (j -> r(j T))
 
-    def cached(self, j: int) -> tuple[Any, Any, Any] | None:
+    def cached(self, j: int) -> tuple[RefSample, RefSample, RefSample] | None:
         """r(jT), r((j+1)T), r((j+2)T) when all three were sampled before (consecutive ticks)."""
         refs = self._refs
         try:
@@ -42,7 +49,7 @@ class _Trajectory:
         except KeyError:
             return None
 
-    def remember(self, j: int, samples: tuple[Any, ...]) -> None:
+    def remember(self, j: int, samples: tuple[RefSample, ...]) -> None:
         refs = self._refs
         for i, r in enumerate(samples):
             refs[j + i] = r
@@ -71,22 +78,24 @@ class _Trajectory:
         for i, row in enumerate(rows):
             refs[j + i] = RefSample(*row)
 
-    def plan_from(self, st: Any, limits: Any) -> None:
+    def plan_from(self, st: RobotState, limits: Limits) -> None:
         """Re-plan from the robot's pose at the first tick (approach segment when off the path's start),
         inside the configured limits; on any failure keep the reference built at start."""
         self.planned = True
         self._refs.clear()
         nominal = getattr(self.built, "base", None)
-        if getattr(self.spec, "profile", None) != "smooth" or not hasattr(nominal, "sample"):
+        spec = self.spec
+        if not _smooth(spec) or not hasattr(nominal, "sample"):
             return
         from p3dx_rt import trajectories as tr
 
         try:
             lim = service_profile_limits(limits)
             start = tr.StartPose(st.x, st.y, st.theta, st.v)
-            if getattr(self.built, "limits", None) == self.spec.profile_limits(lim):
+            profiled = getattr(self.built, "limits", None)  # a profiled sampler's own limits
+            if profiled == spec.profile_limits(lim):
                 # the path was profiled off the loop inside these limits: only the approach is new
-                self.built = tr.with_approach(self.built, start, self.built.limits)
+                self.built = tr.with_approach(self.built, start, profiled)
             else:
                 self.built = tr.plan(self.spec, start, lim, nominal=nominal)
         except Exception as exc:  # noqa: BLE001 - a planning bug must not stop the tick
@@ -96,48 +105,58 @@ class _Trajectory:
         self.duration = float(dur) if dur is not None and math.isfinite(dur) else None
 
 
-def service_profile_limits(limits: Any) -> Any:
+def service_profile_limits(limits: Limits) -> ProfileLimits:
     """The profile limits a plan must stay inside: the defaults capped by the service's safety limits."""
     from p3dx_rt import trajectories as tr
 
-    def rad(name: str) -> float:  # the safety supervisor's limits are in rad, the configuration's in deg
-        v = getattr(limits, f"{name}_rad_s" if name == "max_turn_rate" else f"{name}_rad_s2", None)
-        if v is None:
-            v = math.radians(getattr(limits, f"{name}_deg_s" if name == "max_turn_rate" else f"{name}_deg_s2"))
-        return float(v)
+    if isinstance(limits, SafetyLimits):
+        turn, turn_accel = limits.max_turn_rate_rad_s, limits.max_turn_accel_rad_s2
+    else:  # the configuration's limits are in degrees
+        turn, turn_accel = math.radians(limits.max_turn_rate_deg_s), math.radians(limits.max_turn_accel_deg_s2)
 
     return tr.ProfileLimits().capped(
         max_speed_m_s=limits.max_speed_m_s,
         max_accel_m_s2=limits.max_accel_m_s2,
-        max_turn_rate_rad_s=rad("max_turn_rate"),
-        max_turn_accel_rad_s2=rad("max_turn_accel"),
+        max_turn_rate_rad_s=float(turn),
+        max_turn_accel_rad_s2=float(turn_accel),
     )
+
+
+def _path(spec: TrajectorySpec) -> TypeGuard[Circle | Line | Figure8 | Waypoints]:
+    """A path spec (the kinds with a `profile`: a plan re-times and approaches them)."""
+    from p3dx_rt.trajectories.pathspec import _PathSpec
+
+    return isinstance(spec, _PathSpec)
+
+
+def _smooth(spec: TrajectorySpec) -> TypeGuard[Circle | Line | Figure8 | Waypoints]:
+    return _path(spec) and spec.profile == "smooth"
 
 
 #: a path that only fits slower than this fraction of its nominal timing is refused
 MIN_TIME_SCALE = 0.05
 
 
-def _build_trajectory(spec: Any, limits: Any | None = None) -> tuple[Any, Any]:
+def _build_trajectory(spec: object, limits: Limits | None = None) -> tuple[TrajectorySpec, Trajectory]:
     """Validate a TrajectorySpec (or a dict / JSON of one) and return (spec, sampler)."""
     from pydantic import ValidationError
 
     from p3dx_rt import trajectories as tr
 
     try:
-        spec = tr.parse_trajectory(spec)
+        parsed: TrajectorySpec = tr.parse_trajectory(spec)
     except ValidationError as e:
         first = e.errors()[0]
         loc = ".".join(str(p) for p in first["loc"]) or "(spec)"
         raise CommandRejected(f"invalid trajectory: {loc}: {first['msg']}") from None
     try:
-        if limits is not None and getattr(spec, "profile", None) == "smooth":
-            built = spec.build(limits=service_profile_limits(limits))
+        if limits is not None and _smooth(parsed):
+            built = parsed.build(limits=service_profile_limits(limits))
         else:
-            built = spec.build()
+            built = parsed.build()
     except (ValueError, TypeError) as e:
         raise CommandRejected(f"invalid trajectory: {e}") from None
-    return spec, built
+    return parsed, built
 
 
 class PreparedTrajectory:
@@ -145,7 +164,7 @@ class PreparedTrajectory:
 
     __slots__ = ("spec", "built", "start", "limits", "preview")
 
-    def __init__(self, spec: Any, built: Any, limits: Any | None = None) -> None:
+    def __init__(self, spec: TrajectorySpec, built: Trajectory, limits: Limits | None = None) -> None:
         self.spec = spec
         self.built = built
         self.limits = limits
@@ -153,22 +172,23 @@ class PreparedTrajectory:
         self.start = (float(r0.x), float(r0.y), float(r0.theta))
         #: the path's plan (time scale, what slowed it, limits that bind), computed here, off the loop
         self.preview: JSON | None = None
-        if limits is not None and getattr(spec, "profile", None) is not None:
+        if limits is not None and _path(spec):
             from p3dx_rt import trajectories as tr
 
             self.preview = tr.describe_plan(spec, service_profile_limits(limits))
 
-    def plan_info(self, st: Any | None = None) -> JSON | None:
+    def plan_info(self, st: RobotState | None = None) -> JSON | None:
         """What the run will do from the robot's state ``st``, as the first tick will plan it: the
         preview with the approach's segments and duration added (cheap enough for the loop)."""
         if self.preview is None:
             return None
         info = dict(self.preview)
-        if st is None or getattr(self.spec, "profile", None) != "smooth" or not hasattr(self.built, "base"):
+        spec = self.spec
+        if st is None or self.limits is None or not _smooth(spec) or not hasattr(self.built, "base"):
             return info
         from p3dx_rt import trajectories as tr
 
-        lim = self.spec.profile_limits(service_profile_limits(self.limits))
+        lim = spec.profile_limits(service_profile_limits(self.limits))
         planned = tr.with_approach(self.built, tr.StartPose(st.x, st.y, st.theta, st.v), lim)
         info["approach_s"] = float(getattr(planned, "approach_s", 0.0))
         info["duration_s"] = planned.duration
@@ -185,7 +205,7 @@ _FEASIBLE_DT = 0.05
 _FEASIBLE_SLACK = 1.02  # 2 %: sampling noise, not a licence
 
 
-def check_feasible(built: Any, limits: Any) -> None:
+def check_feasible(built: Trajectory, limits: SafetyLimits) -> None:
     """Refuse (with the numbers) a reference whose speed, turn rate or acceleration exceeds the limits.
 
     Samples the reference every 50 ms over its duration (at most 10 min). The steps from rest at
@@ -194,7 +214,7 @@ def check_feasible(built: Any, limits: Any) -> None:
     """
     import numpy as np
 
-    dur = getattr(built, "duration", None)
+    dur = built.duration
     horizon = _FEASIBLE_HORIZON_S if dur is None or not math.isfinite(dur) else min(float(dur), _FEASIBLE_HORIZON_S)
     n = max(2, int(horizon / _FEASIBLE_DT) + 1)
     ts = np.linspace(0.0, horizon, n)
@@ -235,7 +255,7 @@ def check_feasible(built: Any, limits: Any) -> None:
         raise CommandRejected("infeasible trajectory: " + "; ".join(problems))
 
 
-def prepare_trajectory(spec: Any, limits: Any | None = None) -> PreparedTrajectory:
+def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> PreparedTrajectory:
     """Parse, build and check a trajectory. Thread-safe, pure CPU: run it off the event loop.
 
     `limits` (a `SafetyLimits`) plans a smooth path inside them (slowed where its nominal timing asks
@@ -259,6 +279,6 @@ def prepare_trajectory(spec: Any, limits: Any | None = None) -> PreparedTrajecto
             # checked is what will run; an unramped (profile none) reference is checked as given
             check_feasible(built, limits)
         except CommandRejected as e:
-            hint = " (profile 'smooth' slows a path to the limits)" if getattr(spec, "profile", None) == "none" else ""
+            hint = " (profile 'smooth' slows a path to the limits)" if _path(spec) and spec.profile == "none" else ""
             raise CommandRejected(e.reason + hint) from None
     return PreparedTrajectory(spec, built, limits)
