@@ -25,7 +25,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import zenoh
 
@@ -39,7 +39,16 @@ from p3dx_rt.services.runtime import api
 from p3dx_rt.services.runtime.lanes import BoundedLane
 
 if TYPE_CHECKING:
-    from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.services.runtime.api import JSON, HostedService
+    from p3dx_rt.services.zenoh.bridge import ZenohBridge
+
+    class Ros2Host(HostedService, Protocol):
+        """What the node reads beyond `HostedService`: the configuration (diagnostics) and the
+        status parts it adds its own to (refusals visible in `status`)."""
+
+        config: ServiceConfig
+        status_parts: dict[str, Callable[[], JSON]]
 
 
 log = logging.getLogger("p3dx_rt.ros2")
@@ -80,7 +89,7 @@ class Ros2Node:
 
     def __init__(
         self,
-        service: Any,
+        service: Ros2Host,
         session: zenoh.Session,
         cfg: Ros2Config,
         *,
@@ -155,9 +164,7 @@ class Ros2Node:
                     f"{W.ADMIN_SPACE}/{self.cfg.domain_id}/**", self._z_on_graph, history=True
                 )
             )
-        parts = getattr(self.service, "status_parts", None)
-        if isinstance(parts, dict):
-            parts["ros2"] = self._status_part  # refusals visible in `status` as well as /diagnostics
+        self.service.status_parts["ros2"] = self._status_part  # refusals visible in `status` as well as /diagnostics
         for unsub in (self.service.add_listener("odom", self._on_odom), self.service.subscribe_state(self._on_state)):
             if callable(unsub):
                 self._unlisten.append(unsub)
@@ -408,7 +415,7 @@ class Ros2Node:
         moves nothing; the first live publisher after arming owns the stream until it is gone or
         silent past the timeout; a second one is refused (counted)."""
         svc = self.service
-        state = str(getattr(svc.state, "value", svc.state))
+        state = str(svc.state.value)
         if p.anonymous:
             self._refuse("cmd_vel_no_token", f"cmd_vel from {p.describe()} ({p.detail}): moves nothing")
             return
@@ -522,7 +529,9 @@ class Ros2Node:
         self._out.submit(reply, droppable=False)
 
 
-async def attach(service: Any, config: Any, bridge: Any = None, *, wait_s: float = 0.05) -> Ros2Node | _Pending:
+async def attach(
+    service: Ros2Host, config: ServiceConfig, bridge: ZenohBridge | None = None, *, wait_s: float = 0.05
+) -> Ros2Node | _Pending:
     """The hook `p3dx-rt run --ros2` calls. Shares the Zenoh bridge's session (opened in the
     background); without a bridge it opens its own session the same way the bridge would."""
     return _Pending(service, config, bridge, wait_s)
@@ -531,15 +540,15 @@ async def attach(service: Any, config: Any, bridge: Any = None, *, wait_s: float
 class _Pending:
     """Handle returned at once: the node starts as soon as a session is there."""
 
-    def __init__(self, service: Any, config: Any, bridge: Any, wait_s: float) -> None:
+    def __init__(self, service: Ros2Host, config: ServiceConfig, bridge: ZenohBridge | None, wait_s: float) -> None:
         self.node: Ros2Node | None = None
         self._task = asyncio.ensure_future(self._run(service, config, bridge, wait_s))
 
-    async def _run(self, service: Any, config: Any, bridge: Any, wait_s: float) -> None:
+    async def _run(self, service: Ros2Host, config: ServiceConfig, bridge: ZenohBridge | None, wait_s: float) -> None:
         if bridge is not None:
-            while getattr(bridge, "session", None) is None:
+            while (shared := bridge.session) is None:
                 await asyncio.sleep(wait_s)
-            session, owns = bridge.session, False
+            session, owns = shared, False
         else:
             from p3dx_rt.services.zenoh import config as zc
 
