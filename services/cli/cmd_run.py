@@ -12,13 +12,15 @@ missing device, or an internal task that died) - systemd's Restart= then decides
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-#: The Zenoh interface: a module-level `async def attach(service, config) -> handle` whose
-#: handle has `async aclose()`.
-ZENOH_MODULES = ("p3dx_rt.services.zenoh.bridge",)
+if TYPE_CHECKING:
+    import signal
+
+    from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.zenoh.bridge import ZenohBridge
+    from p3dx_rt.services.zenoh.config import SessionPlan
 
 EXIT_OK, EXIT_UNCLEAN, EXIT_CONFIG, EXIT_FAILED = 0, 1, 2, 3
 
@@ -62,16 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ros-domain", metavar="N", type=int, help="ROS_DOMAIN_ID for the ROS 2 keys")
 
 
-def _zenoh_module() -> Any:
-    for name in ZENOH_MODULES:
-        if importlib.util.find_spec(name) is not None:
-            mod = importlib.import_module(name)
-            if hasattr(mod, "attach"):
-                return mod
-    return None
-
-
-async def _main(config: Any, *, zenoh: bool) -> int:
+async def _main(config: ServiceConfig, *, zenoh: bool) -> int:
     import asyncio
     import logging
     import signal
@@ -91,20 +84,18 @@ async def _main(config: Any, *, zenoh: bool) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT):
         loop.add_signal_handler(sig, _shutdown_on, service, sig)
     loop.add_signal_handler(signal.SIGUSR1, _log_status, service)
-    handle = None
+    handle: ZenohBridge | None = None
     if zenoh:
-        mod = _zenoh_module()
-        if mod is None:
-            log.warning("Zenoh interface not installed; running without it")
-        else:
-            try:
-                handle = await mod.attach(service, config)
-            except Exception as exc:  # noqa: BLE001 - a bad Zenoh config must not look like a crash
-                print(f"p3dx-rt run: cannot start the Zenoh interface: {exc}", file=sys.stderr)
-                return 2
+        from p3dx_rt.services.zenoh import bridge as zenoh_bridge
+
+        try:
+            handle = await zenoh_bridge.attach(service, config)
+        except Exception as exc:  # noqa: BLE001 - a bad Zenoh config must not look like a crash
+            print(f"p3dx-rt run: cannot start the Zenoh interface: {exc}", file=sys.stderr)
+            return 2
     watch = None
-    plan = getattr(handle, "session_plan", None)
-    if plan is not None and plan.ros_style:
+    plan = handle.session_plan if handle is not None else None
+    if handle is not None and plan is not None and plan.ros_style:
         watch = asyncio.create_task(_watch_router(handle, plan))
     ros2 = None
     if config.ros2.enabled:
@@ -132,14 +123,14 @@ async def _main(config: Any, *, zenoh: bool) -> int:
                 log.warning("zenoh shutdown: %r", exc)
         if blackbox is not None:
             await asyncio.to_thread(blackbox.close)
-    fatal = getattr(handle, "fatal", None)
+    fatal = handle.fatal if handle is not None else None
     if fatal:
         print(f"p3dx-rt run: {fatal}", file=sys.stderr)
         return EXIT_UNCLEAN
     return EXIT_OK if service.exit_clean is not False else EXIT_UNCLEAN
 
 
-async def _watch_router(handle: Any, plan: Any, *, first_s: float = 1.0, every_s: float = 2.0) -> None:
+async def _watch_router(handle: ZenohBridge, plan: SessionPlan, *, first_s: float = 1.0, every_s: float = 2.0) -> None:
     """An rmw_zenoh-style session is useless to ROS nodes without a router: say so once when none
     answers after `first_s`, and say when one does (Zenoh keeps re-trying the connect endpoint)."""
     import asyncio
@@ -148,12 +139,12 @@ async def _watch_router(handle: Any, plan: Any, *, first_s: float = 1.0, every_s
     from p3dx_rt.services.zenoh import config as zc
 
     log = logging.getLogger("p3dx_rt.run")
-    while getattr(handle, "session", None) is None:
+    while handle.session is None:
         await asyncio.sleep(0.05)
     await asyncio.sleep(first_s)
     warned = False
     while True:
-        session = getattr(handle, "session", None)
+        session = handle.session
         routers = list(session.info.routers_zid()) if session is not None else []
         if routers:
             log.info("zenoh router %s reached: ROS 2 nodes on it see this robot", routers[0])
@@ -164,21 +155,21 @@ async def _watch_router(handle: Any, plan: Any, *, first_s: float = 1.0, every_s
         await asyncio.sleep(every_s)
 
 
-def _shutdown_on(service: Any, sig: Any) -> None:
+def _shutdown_on(service: RobotService, sig: signal.Signals) -> None:
     import logging
 
-    logging.getLogger("p3dx_rt.run").info("%s: orderly stop", getattr(sig, "name", sig))
+    logging.getLogger("p3dx_rt.run").info("%s: orderly stop", sig.name)
     service.request_shutdown()
 
 
-def _log_status(service: Any) -> None:
+def _log_status(service: RobotService) -> None:
     """SIGUSR1: one status line in the log (journal), the service goes on."""
     import json
     import logging
 
     try:
-        st = service.status()
-        brief = {k: st.get(k) for k in ("state", "owner", "battery_v", "failure")}
+        st: dict[str, Any] = service.status()  # read as nested JSON
+        brief: dict[str, object] = {k: st.get(k) for k in ("state", "owner", "battery_v", "failure")}
         brief["linked"] = st["connection"]["linked"]
         brief["loop"] = {k: st["loop"].get(k) for k in ("ticks", "misses", "lateness_p99_s") if k in st["loop"]}
         brief["fault"] = st["safety"]["fault"]
@@ -187,9 +178,9 @@ def _log_status(service: Any) -> None:
         logging.getLogger("p3dx_rt.run").exception("status dump failed")
 
 
-def ros2_overrides(args: argparse.Namespace) -> Any:
+def ros2_overrides(args: argparse.Namespace) -> dict[str, object] | None:
     """`--ros2 [--ros-namespace NS] [--ros-domain N]` on top of the file's/env's [ros2] section."""
-    if not getattr(args, "ros2", False):
+    if not args.ros2:
         return None
     from p3dx_rt.config import load_config
 
@@ -216,8 +207,8 @@ def run(args: argparse.Namespace) -> int:
             port=args.port,
             robot_id=args.robot_id,
             zenoh_config=args.zenoh_config,
-            zenoh_listen=getattr(args, "zenoh_listen", None),
-            zenoh_connect=getattr(args, "connect", None),
+            zenoh_listen=args.zenoh_listen,
+            zenoh_connect=args.connect,
             log_level=args.log_level,
             ros2=ros2,
         )
@@ -225,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"p3dx-rt run: {e}", file=sys.stderr)
         return 2
     handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
-    if getattr(args, "log_file", None):
+    if args.log_file:
         from logging.handlers import RotatingFileHandler
 
         try:
@@ -238,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"p3dx-rt run: cannot write the log file {args.log_file}: {e.strerror or e}", file=sys.stderr)
             return EXIT_CONFIG
     logging.basicConfig(
-        level=getattr(logging, config.log_level),
+        level=logging.getLevelNamesMapping()[config.log_level],
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         handlers=handlers,
     )

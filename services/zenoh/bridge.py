@@ -69,7 +69,9 @@ from p3dx_rt.services.zenoh.inbound import (
 from p3dx_rt.services.zenoh.outbound import BridgeOutput, Outbound
 
 if TYPE_CHECKING:
+    from p3dx_rt.config import ServiceConfig
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.services.zenoh.config import SessionPlan
 
 
 __all__ = [
@@ -161,7 +163,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
             )
         }
         self.fatal: str | None = None
-        self.session_plan: Any = None  # zenoh_config.SessionPlan when opened by attach()
+        self.session_plan: SessionPlan | None = None  # set when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
         self._entities: list[Any] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -526,7 +528,7 @@ def attach_zenoh(
         raise
 
 
-async def attach(service: HostedService, config: Any, *, retry_s: float = 2.0) -> ZenohBridge:
+async def attach(service: HostedService, config: ServiceConfig, *, retry_s: float = 2.0) -> ZenohBridge:
     """The hook `p3dx-rt run` calls: `config` is the `ServiceConfig` (robot_id, zenoh_config,
     zenoh_listen). Returns at once; the session is opened off the loop and re-tried while it
     cannot be (e.g. the router is not up yet). A busy listen endpoint or a robot id that another

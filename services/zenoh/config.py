@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 if TYPE_CHECKING:
+    from p3dx_rt.config import ServiceConfig
     from p3dx_rt.services.runtime.api import JSON
 
 
@@ -335,7 +336,7 @@ class SessionPlan:
         return f"zenoh {mode} session ({self.origin}): listens on {listen}, connects to {connect}"
 
 
-def session_plan(service_config: Any, environ: Mapping[str, str] | None = None) -> SessionPlan:
+def session_plan(service_config: ServiceConfig, environ: Mapping[str, str] | None = None) -> SessionPlan:
     """The one place that decides the service's Zenoh session from its config and environment.
 
     - `zenoh_config` (a file): used as given; `zenoh_listen` / `zenoh_connect` replace its endpoints.
@@ -344,10 +345,10 @@ def session_plan(service_config: Any, environ: Mapping[str, str] | None = None) 
     - else the loopback default (listen tcp/127.0.0.1:7447), with the two flags.
     """
     env = os.environ if environ is None else environ
-    path = getattr(service_config, "zenoh_config", None)
-    listen = _flag(getattr(service_config, "zenoh_listen", None), listen=True)
-    connect = _flag(getattr(service_config, "zenoh_connect", None))
-    ros2 = getattr(getattr(service_config, "ros2", None), "enabled", False)
+    path = service_config.zenoh_config
+    listen = _flag(service_config.zenoh_listen, listen=True)
+    connect = _flag(service_config.zenoh_connect)
+    ros2 = service_config.ros2.enabled
     notes: list[str] = []
     if path:
         cfg = load_config(path, listen=listen, connect=connect)
