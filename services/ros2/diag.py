@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from p3dx_rt.config import ServiceConfig
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 NOMINAL_SIP_HZ = 10.0
@@ -30,7 +33,7 @@ class Snapshot:
     estop_pressed: bool
     counters: dict[str, int] = field(default_factory=dict)
     last_refusal: str = ""
-    owner: Any = None
+    owner: object = None
 
     @classmethod
     def take(
@@ -41,14 +44,14 @@ class Snapshot:
         sips: list[float],
         counters: dict[str, int],
         last_refusal: str,
-        config: Any,
+        config: ServiceConfig | None,
     ) -> Snapshot:
         recent = [t for t in sips if now - t <= 2.0]
         hz = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 3 and recent[-1] > recent[0] else None
         conn = st.get("connection") or {}
         d = latest or {}
         bv = d.get("battery_v")
-        low = getattr(getattr(config, "safety", None), "battery_low_v", 11.5)
+        low = config.safety.battery_low_v if config is not None else 11.5
         return cls(
             state=str(st.get("state", "UNKNOWN")),
             linked=bool(conn.get("linked", (st.get("safety") or {}).get("linked", False))),
@@ -73,8 +76,8 @@ def _lateness_ms(loop: dict[str, Any]) -> float | None:
     return None if p99 is None else p99 * 1000.0
 
 
-def statuses(s: Snapshot) -> list[tuple[int, str, str, dict[str, Any]]]:
-    out: list[tuple[int, str, str, dict[str, Any]]] = []
+def statuses(s: Snapshot) -> list[tuple[int, str, str, dict[str, object]]]:
+    out: list[tuple[int, str, str, dict[str, object]]] = []
     age = s.sip_age_s
     if not s.linked:
         out.append((ERROR, "link", "no link to the robot", {"state": s.state}))
@@ -131,7 +134,7 @@ def statuses(s: Snapshot) -> list[tuple[int, str, str, dict[str, Any]]]:
     state = s.state
     lvl = ERROR if state in ("FAULT", "ESTOP") else (WARN if state in ("CONNECTING", "UNKNOWN") else OK)
     owner = s.owner if isinstance(s.owner, dict) else None
-    vals: dict[str, Any] = {"state": state}
+    vals: dict[str, object] = {"state": state}
     if owner:
         vals.update({"owner": owner.get("name"), "owner_kind": owner.get("kind"), "owner_source": owner.get("source")})
     out.append((lvl, "service", state, vals))
