@@ -32,7 +32,7 @@ import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt.services.remote.umbmark_drive import (
     CalibrationError,
@@ -48,7 +48,10 @@ from p3dx_rt.services.remote.umbmark_drive import (
 )
 
 if TYPE_CHECKING:
+    from p3dx_rt.drivers.client import ArcosClient
+    from p3dx_rt.drivers.fake import FakeRobot
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.umbmark import Correction, OdometryCalibration, RunError
 
 
 class NotStarted(CalibrationError):
@@ -143,7 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _analyse(errors: list[Any], side: float, before_cal: Any, log: Callable[[str], None]) -> tuple[float, Any, Any]:
+def _analyse(
+    errors: list[RunError], side: float, before_cal: OdometryCalibration, log: Callable[[str], None]
+) -> tuple[float, Correction, OdometryCalibration]:
     from p3dx_rt.umbmark import arcos_parameters, borenstein, e_max_syst
 
     e_before = e_max_syst(errors)
@@ -158,7 +163,13 @@ def _analyse(errors: list[Any], side: float, before_cal: Any, log: Callable[[str
 
 
 def _result(
-    e_before: float, e_after: float | None, corr: Any, before: Any, new_cal: Any, errors: Any, after: Any
+    e_before: float,
+    e_after: float | None,
+    corr: Correction,
+    before: OdometryCalibration,
+    new_cal: OdometryCalibration,
+    errors: list[RunError],
+    after: list[RunError],
 ) -> JSON:
     return {
         "e_max_before_mm": e_before * 1000.0,
@@ -173,7 +184,7 @@ def _result(
     }
 
 
-def _intro(log: Callable[[str], None], runs: int, side: float, cal: Any) -> None:
+def _intro(log: Callable[[str], None], runs: int, side: float, cal: OdometryCalibration) -> None:
     b_mm = believed_wheelbase_m(cal) * 1000
     log(
         f"UMBmark: {runs} runs each way on a {side:g} m square; firmware TicksMM {cal.ticks_mm}, "
@@ -185,7 +196,7 @@ def _after(log: Callable[[str], None], e_before: float, e_after: float) -> None:
     log(f"E_max,syst after calibration = {e_after * 1000:.1f} mm ({e_before / max(e_after, 1e-9):.1f}x smaller)")
 
 
-def _fake_of(port: str, clock: Callable[[], float] | None) -> tuple[Any, str | None, str]:
+def _fake_of(port: str, clock: Callable[[], float] | None) -> tuple[FakeRobot | None, str | None, str]:
     """(in-process fake robot or None, the name we registered it under or None, the URL to open)."""
     from p3dx_rt.drivers import fake as fr
     from p3dx_rt.drivers.transports import parse_port_url
@@ -213,13 +224,15 @@ async def _drop_fake(name: str | None) -> None:
             await server.aclose()
 
 
-def _truth(kind: str, robot: Any, operator: OperatorTruth | None) -> Any:
-    if kind == "fake" and robot is None:
+def _truth(kind: str, robot: FakeRobot | None, operator: OperatorTruth | None) -> FakeTruth | OperatorTruth:
+    if kind != "fake":
+        return operator or OperatorTruth()
+    if robot is None:
         raise CalibrationError(
             "--truth fake needs an in-process fake robot (a fake:// port); "
             "use --truth operator for a real robot or a fake over TCP"
         )
-    return FakeTruth(robot) if kind == "fake" else (operator or OperatorTruth())
+    return FakeTruth(robot)
 
 
 async def umbmark(
@@ -252,7 +265,7 @@ async def umbmark(
         errors = await measure(driver, truth, side, runs, log)
         e_before, corr, new_cal = _analyse(errors, side, before_cal, log)
         e_after = None
-        after_errors: list[Any] = []
+        after_errors: list[RunError] = []
         if apply:
             await _send_calibration(client, new_cal)
             _check_sent(client, new_cal, log)
@@ -269,13 +282,13 @@ async def umbmark(
         await _drop_fake(name)
 
 
-def e_max_syst_of(errors: list[Any]) -> float:
+def e_max_syst_of(errors: list[RunError]) -> float:
     from p3dx_rt.umbmark import e_max_syst
 
     return e_max_syst(errors)
 
 
-def _check_sent(client: Any, new_cal: Any, log: Callable[[str], None]) -> None:
+def _check_sent(client: ArcosClient, new_cal: OdometryCalibration, log: Callable[[str], None]) -> None:
     got = _current_calibration(client)
     if got != new_cal:
         log(
@@ -284,7 +297,9 @@ def _check_sent(client: Any, new_cal: Any, log: Callable[[str], None]) -> None:
         )
 
 
-async def _direct_constants(url: str, new_cal: Any | None, log: Callable[[str], None]) -> Any:
+async def _direct_constants(
+    url: str, new_cal: OdometryCalibration | None, log: Callable[[str], None]
+) -> OdometryCalibration:
     """Read (and with `new_cal` first write) the odometry constants on a link of our own while no
     service holds the port: configuration commands only, the motors stay off."""
     from p3dx_rt.drivers.client import ArcosClient
@@ -300,7 +315,7 @@ async def _direct_constants(url: str, new_cal: Any | None, log: Callable[[str], 
         await client.disconnect()
 
 
-def parse_constants(text: str | None) -> Any:
+def parse_constants(text: str | None) -> OdometryCalibration:
     """`--constants TICKSMM,DRIFT,REVCOUNT`, or the nominal P3-DX ones."""
     from p3dx_rt.drivers.fake.body import nominal_rev_count
     from p3dx_rt.drivers.fake.config import TICKS_MM
@@ -324,7 +339,7 @@ async def umbmark_service(
     robot_id: str | None,
     connect: list[str] | None,
     zenoh_config: str | None,
-    constants: Any,
+    constants: OdometryCalibration,
     side: float,
     runs: int,
     truth_kind: str,
@@ -358,7 +373,7 @@ async def umbmark_service(
                 with cs.child_service(url, rid) as ep:
                     yield [ep]
 
-        async def measured() -> list[Any]:
+        async def measured() -> list[RunError]:
             async with service() as eps:
                 try:
                     remote = await asyncio.to_thread(
@@ -386,7 +401,7 @@ async def umbmark_service(
         errors = await measured()
         e_before, corr, new_cal = _analyse(errors, side, before_cal, log)
         e_after = None
-        after_errors: list[Any] = []
+        after_errors: list[RunError] = []
         if apply and port is not None:
             await _direct_constants(url, new_cal, log)
             log("verification run with the new constants:")

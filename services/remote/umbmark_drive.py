@@ -12,7 +12,12 @@ import math
 import selectors
 import sys
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, TextIO
+
+if TYPE_CHECKING:
+    from p3dx_rt.drivers.client import ArcosClient
+    from p3dx_rt.drivers.fake import FakeRobot
+    from p3dx_rt.umbmark import OdometryCalibration, RunError
 
 #: translational deceleration used by the leg profile (below the firmware's 0.3 m/s^2 ramp)
 LEG_DECEL = 0.25
@@ -180,22 +185,22 @@ class Driver:
 class FakeTruth:
     """The in-process fake robot's true pose."""
 
-    def __init__(self, robot: Any) -> None:
+    def __init__(self, robot: FakeRobot) -> None:
         self.robot = robot
 
     async def start(self, direction: str, run: int, odo: tuple[float, float, float]) -> tuple[float, float, float]:
-        return tuple(self.robot.true_pose)
+        return self.robot.true_pose
 
     async def end(
         self, direction: str, run: int, odo_start: tuple[float, float, float], odo_end: tuple[float, float, float]
     ) -> tuple[float, float, float]:
-        return tuple(self.robot.true_pose)
+        return self.robot.true_pose
 
 
 class OperatorTruth:
     """The operator measures the end position from the start mark (x forward, y left, mm)."""
 
-    def __init__(self, ask: Callable[[str], str] = input, out: Any = None) -> None:
+    def __init__(self, ask: Callable[[str], str] = input, out: TextIO | None = None) -> None:
         self.ask = ask
         self.out = out or sys.stderr
 
@@ -245,7 +250,7 @@ class OperatorTruth:
 # the procedure
 
 
-def _current_calibration(client: Any) -> Any:
+def _current_calibration(client: ArcosClient) -> OdometryCalibration:
     """The robot's working constants from its CONFIG packet (the fake's nominal ones if none came)."""
     from p3dx_rt.drivers.fake.body import nominal_rev_count
     from p3dx_rt.drivers.fake.config import TICKS_MM
@@ -260,14 +265,16 @@ def _current_calibration(client: Any) -> Any:
     )
 
 
-def believed_wheelbase_m(cal: Any) -> float:
+def believed_wheelbase_m(cal: OdometryCalibration) -> float:
     """The wheelbase the firmware's RevCount implies: 8 RevCount / (pi TicksMM) mm."""
     from p3dx_rt.drivers.fake.config import REVCOUNT_TICKS
 
     return REVCOUNT_TICKS * cal.rev_count / (math.pi * cal.ticks_mm) / 1000.0
 
 
-async def measure(driver: Driver, truth: Any, side: float, runs: int, log: Callable[[str], None]) -> list[Any]:
+async def measure(
+    driver: Driver, truth: FakeTruth | OperatorTruth, side: float, runs: int, log: Callable[[str], None]
+) -> list[RunError]:
     from p3dx_rt.umbmark import run_error
 
     errors = []
@@ -283,7 +290,7 @@ async def measure(driver: Driver, truth: Any, side: float, runs: int, log: Calla
     return errors
 
 
-async def _send_calibration(client: Any, cal: Any) -> None:
+async def _send_calibration(client: ArcosClient, cal: OdometryCalibration) -> None:
     from p3dx_rt.arcos import commands as C
     from p3dx_rt.arcos.commands import Cmd
 
