@@ -14,13 +14,30 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import ValidationError
 
 from p3dx_rt.sdk import MotionStopped, RobotError, RobotLost, RobotRefused, SyncRobot
 from p3dx_rt.sdk.models import Outcome, describe_stop
+
+if TYPE_CHECKING:
+    from p3dx_rt.sdk.sync import SyncRun, SyncTeleop
+
+#: renders a pose dict from telemetry or status (`watch.fmt_pose`)
+PoseFormat = Callable[[dict[str, Any] | None], str]
+#: a key and the setpoint before it -> the setpoint after it
+KeyMap = Callable[[str | None, float, float], tuple[float, float]]
+
+
+class KeyReader(Protocol):
+    """The terminal's keys for `vel` (`cmd_client._Keys`)."""
+
+    def read(self, timeout: float) -> str | None: ...
+    def restore(self) -> None: ...
+
 
 # exit codes (documented in docs/zenoh.md and `p3dx-rt client --help`)
 OK, REFUSED, USAGE, NO_ROBOT, STOPPED, INTERRUPTED = 0, 1, 2, 3, 4, 130
@@ -143,7 +160,7 @@ def heartbeat_period(wanted: float, status: dict[str, Any] | None) -> float:
     return max(0.02, min(wanted, lease / 4.0))
 
 
-def progress_line(d: dict[str, Any], t0: float, fmt_pose: Any) -> str:
+def progress_line(d: dict[str, Any], t0: float, fmt_pose: PoseFormat) -> str:
     err = d.get("position_error_m")
     err_s = "-" if err is None else f"{err * 1000:6.1f} mm"
     return (
@@ -152,7 +169,7 @@ def progress_line(d: dict[str, Any], t0: float, fmt_pose: Any) -> str:
     )
 
 
-def _end_message(run: Any) -> tuple[int, str]:
+def _end_message(run: SyncRun) -> tuple[int, str]:
     """(exit code, sentence) for a run that ended."""
     res = run.run.result()
     if res.outcome is Outcome.FINISHED:
@@ -160,7 +177,7 @@ def _end_message(run: Any) -> tuple[int, str]:
     return STOPPED, describe_stop(res.outcome, res.reason)
 
 
-def _leave_run(robot: SyncRobot, run: Any) -> None:
+def _leave_run(robot: SyncRobot, run: SyncRun | None) -> None:
     """Give the robot back if this client still holds it (release = a stop on the wire)."""
     if run is None or run.done:
         return
@@ -210,7 +227,7 @@ def dry_run(spec: dict[str, Any], status: dict[str, Any] | None) -> int:
     return OK
 
 
-def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
+def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: PoseFormat) -> int:
     """Arm, start, stay attached as owner (the SDK's `Run`), stop on the way out."""
     run = None
     try:
@@ -223,7 +240,7 @@ def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
         except (OSError, ValueError) as exc:
             print(f"p3dx-rt client {args.sub}: {exc}", file=sys.stderr)
             return USAGE
-        if getattr(args, "dry_run", False):
+        if args.dry_run:
             return dry_run(spec, status)
         try:
             run = robot.start(spec, arm=not args.no_arm, heartbeat_s=heartbeat_period(args.heartbeat, status))
@@ -270,7 +287,14 @@ def drive(args: argparse.Namespace, robot: SyncRobot, fmt_pose: Any) -> int:
 
 
 def _vel_line(
-    t: Any, now: float, t0: float, args: argparse.Namespace, v: float, w: float, robot: SyncRobot, fmt_pose: Any
+    t: SyncTeleop | None,
+    now: float,
+    t0: float,
+    args: argparse.Namespace,
+    v: float,
+    w: float,
+    robot: SyncRobot,
+    fmt_pose: PoseFormat,
 ) -> str:
     total = "" if args.duration is None else f"/{args.duration:.1f}"
     tel = robot.latest_telemetry or {}
@@ -280,7 +304,13 @@ def _vel_line(
     return f"t={now - t0:5.1f}{total} s  v={v:+.2f} m/s  w={w:+.2f} rad/s  {what}"
 
 
-def teleop(args: argparse.Namespace, robot: SyncRobot, keys_cls: Any, apply_key: Any, fmt_pose: Any) -> int:
+def teleop(
+    args: argparse.Namespace,
+    robot: SyncRobot,
+    keys_cls: Callable[[], KeyReader],
+    apply_key: KeyMap,
+    fmt_pose: PoseFormat,
+) -> int:
     """Setpoints through the SDK's `Teleop`; says at once why the robot does not move (the guard's
     hold, repeated while it lasts) and why it stopped."""
     interactive = args.v is None and args.w is None
@@ -311,8 +341,8 @@ def teleop(args: argparse.Namespace, robot: SyncRobot, keys_cls: Any, apply_key:
 def _teleop_loop(
     args: argparse.Namespace,
     robot: SyncRobot,
-    t: Any,
-    ui: tuple[Any, Any, Any],
+    t: SyncTeleop,
+    ui: tuple[Callable[[], KeyReader], KeyMap, PoseFormat],
     v: float,
     w: float,
     interactive: bool,
@@ -380,8 +410,15 @@ def owner_line(svc: dict[str, Any]) -> str:
 
 def result_reply(name: str, robot: SyncRobot, as_json: bool = False) -> int:
     """A simple command as a sentence (its JSON only with --json)."""
+    commands = {
+        "arm": robot.arm,
+        "disarm": robot.disarm,
+        "stop": robot.stop,
+        "reset": robot.reset,
+        "odometry-reset": robot.odometry_reset,
+    }
     try:
-        res = getattr(robot, name.replace("-", "_"))()
+        res = commands[name]()
     except RobotLost:
         return no_robot(robot)
     except RobotRefused as exc:
