@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 if TYPE_CHECKING:
     import zenoh
 
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.view")
 
@@ -43,11 +45,11 @@ def _quat(theta: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2)
 
 
-def _f(v: Any) -> float | None:
+def _f(v: object) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
 
-def _plot_schema(title: str, fields: tuple[str, ...]) -> dict[str, Any]:
+def _plot_schema(title: str, fields: tuple[str, ...]) -> JSON:
     return {"title": title, "type": "object", "properties": {f: {"type": ["number", "null"]} for f in fields}}
 
 
@@ -370,7 +372,9 @@ class Feed(threading.Thread):
         self.join(2.0)
 
 
-def subscribe(session: zenoh.Session, prefix: str, feed: Feed, clock_ns: Callable[[], int]) -> list[Any]:
+def subscribe(
+    session: zenoh.Session, prefix: str, feed: Feed, clock_ns: Callable[[], int]
+) -> list[zenoh.Subscriber[None]]:
     """Zenoh subscribers for the robot's outbound keys, feeding `feed`."""
     subs = []
     for kind in ("telemetry", "odom", "state", "events"):

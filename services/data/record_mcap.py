@@ -23,12 +23,14 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
+from typing import TYPE_CHECKING, Any, BinaryIO, NoReturn, Protocol
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Sample
 
 if TYPE_CHECKING:
+    from mcap.writer import CompressionType
+
     from p3dx_rt.services.runtime.api import JSON
 
 
@@ -36,7 +38,7 @@ log = logging.getLogger("p3dx_rt.record")
 
 #: Keys recorded by default (under `p3dx/<robot>/`) and the payload model of each.
 KEYS: tuple[str, ...] = ("telemetry", "odom", "state", "events", "status")
-MODELS: dict[str, type[Any]] = {
+MODELS: dict[str, type[S._Outbound]] = {
     "telemetry": S.Telemetry,
     "odom": S.Odom,
     "state": S.StateChange,
@@ -103,7 +105,7 @@ def json_channels(prefix: str, keys: Iterable[str] = KEYS) -> list[ChannelSpec]:
     return out
 
 
-def _no_constant(name: str) -> Any:
+def _no_constant(name: str) -> NoReturn:
     raise ValueError(f"{name} is not JSON")
 
 
@@ -132,7 +134,7 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
-def _compression(name: str) -> Any:
+def _compression(name: str) -> CompressionType:
     from mcap.writer import CompressionType
 
     return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
