@@ -17,12 +17,16 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from p3dx_rt.schemas import SCHEMA_VERSION
 from p3dx_rt.services.zenoh import config as zc
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+
 
 ROOT = "p3dx"
 
@@ -121,8 +125,8 @@ class RemoteRobot:
         self.owns_session = owns_session
         self.live = Liveness()
         self._lock = threading.Lock()
-        self._token: Any = None
-        self._watch: list[Any] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._watch: list[zenoh.Subscriber[None]] = []
 
     @property
     def prefix(self) -> str:
@@ -141,7 +145,10 @@ class RemoteRobot:
         self.close()
 
     def close(self) -> None:
-        for ent in [*self._watch, *([self._token] if self._token is not None else [])]:
+        ents: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = [*self._watch]
+        if self._token is not None:
+            ents.append(self._token)
+        for ent in ents:
             try:
                 ent.undeclare()
             except Exception:  # noqa: BLE001 - closing anyway
@@ -153,7 +160,7 @@ class RemoteRobot:
 
     # ------------------------------------------------------------------ queries
     def query(
-        self, key: str, body: dict[str, Any] | None = None, *, all_replies: bool = False, timeout: float | None = None
+        self, key: str, body: JSON | None = None, *, all_replies: bool = False, timeout: float | None = None
     ) -> list[Reply]:
         payload = json.dumps(body).encode() if body is not None else None
         kw: dict[str, Any] = {}
@@ -173,7 +180,7 @@ class RemoteRobot:
             self.live.last_answer = time.monotonic()
         return out
 
-    def command(self, name: str, *, timeout: float | None = None, **fields: Any) -> Reply | None:
+    def command(self, name: str, *, timeout: float | None = None, **fields: object) -> Reply | None:
         """One command query; None if nobody answered."""
         replies = self.query(self.keys.cmd(name), {"schema_version": SCHEMA_VERSION, **fields}, timeout=timeout)
         return replies[0] if replies else None
@@ -223,7 +230,7 @@ class RemoteRobot:
                 self.lease = reply.result["lease"]
         return reply
 
-    def start_trajectory(self, spec: dict[str, Any]) -> Reply | None:
+    def start_trajectory(self, spec: JSON) -> Reply | None:
         return self._take_lease(self.command("trajectory", owner=self.owner, tag=self.tag, trajectory=spec))
 
     def teleop(self, v: float, w: float, seq: int = 0) -> Reply | None:

@@ -21,6 +21,8 @@ from p3dx_rt.services.remote.motion import NO_ROBOT, OK, STALE_S, Interrupted, p
 if TYPE_CHECKING:
     import zenoh
 
+    from p3dx_rt.sdk import SyncRobot
+
 
 def fmt_pose(p: dict[str, Any] | None) -> str:
     if not p:
@@ -162,7 +164,7 @@ def _guard_cell(g: dict[str, Any] | None) -> str:
     if not g.get("enabled", True):
         return "off"
 
-    def one(cap: Any, why: Any) -> str:
+    def one(cap: object, why: object) -> str:
         return f"{_f(cap)} ({why})" if why not in (None, "clear") else "clear"
 
     text = f"{one(g.get('v_max_fwd'), g.get('reason_fwd'))} / {one(g.get('v_max_rev'), g.get('reason_rev'))}"
@@ -171,7 +173,7 @@ def _guard_cell(g: dict[str, Any] | None) -> str:
     return f"[red]{text}[/]" if g.get("limited") else text
 
 
-def _f(v: Any) -> str:
+def _f(v: object) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
@@ -181,7 +183,7 @@ def _guard_flag(latest: _Latest, rid: str, d: dict[str, Any]) -> str:
     return "  guard=OFF" if off else ""
 
 
-def watch(args: argparse.Namespace, robot: Any) -> int:
+def watch(args: argparse.Namespace, robot: SyncRobot) -> int:
     """`robot`: the SDK's blocking robot (`connect_sync`); its session carries the subscriptions."""
     remote = robot.remote
     latest = _Latest()
