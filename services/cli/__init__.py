@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
-        if not getattr(args, "_run", None):
+        if not vars(args).get("_run"):  # no subcommand given: no subparser set it
             parser.print_help()
             return 2
         try:

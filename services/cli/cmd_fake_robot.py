@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(
         stream=sys.stderr,
-        level=getattr(logging, args.log_level),
+        level=logging.getLevelNamesMapping()[args.log_level],
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     log = logging.getLogger("p3dx_rt.fake_robot")

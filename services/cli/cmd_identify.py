@@ -188,8 +188,7 @@ def report(fit: Any, data: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from p3dx_rt.identify import IdentifyError
 
-    for name in ("wheel_radius", "axle_distance"):
-        v = getattr(args, name)
+    for name, v in (("wheel_radius", args.wheel_radius), ("axle_distance", args.axle_distance)):
         if v is not None and not (math.isfinite(v) and 0 < v < 10):
             print(
                 f"p3dx-rt identify: error: --{name.replace('_', '-')} must be a length in metres (0..10), got {v}",

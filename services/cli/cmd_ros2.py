@@ -36,9 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from p3dx_rt.services.ros2.topics import resolve
     from p3dx_rt.services.ros2.wire import Codec
 
-    if getattr(args, "ros2_command", None) == "session":
+    if args.ros2_command == "session":
         return _session(args)
-    if getattr(args, "ros2_command", None) != "topics":
+    if args.ros2_command != "topics":
         print(
             "usage: p3dx-rt ros2 topics [--config FILE] [--ros-namespace NS] [--ros-domain N] ...\n"
             "       p3dx-rt ros2 session [--config FILE] [--zenoh-config FILE] [--connect EP] [--zenoh-listen EP]",

@@ -64,7 +64,7 @@ def build_trajectory_spec(args: argparse.Namespace) -> Any:
     """The validated trajectory spec the options describe (raises ValueError on bad input)."""
 
     spec = _trajectory_spec(args)
-    profile = getattr(args, "profile", None)
+    profile = args.profile
     if profile is not None:
         if "profile" not in type(spec).model_fields:
             raise ValueError(f"--profile does not apply to --trajectory {args.trajectory}")

@@ -39,9 +39,13 @@ class Keys:
         self.prefix = f"{ROOT}/{robot_id}"
 
     def __getattr__(self, name: str) -> str:
-        if name in ("telemetry", "odom", "state", "events", "alive", "status"):
-            return f"{self.prefix}/{name}"
-        raise AttributeError(name)
+        return self.of(name)
+
+    def of(self, kind: str) -> str:
+        """The key of one of the robot's outbound streams (telemetry, odom, state, events, alive, status)."""
+        if kind in ("telemetry", "odom", "state", "events", "alive", "status"):
+            return f"{self.prefix}/{kind}"
+        raise AttributeError(kind)
 
     def cmd(self, name: str) -> str:
         return f"{self.prefix}/cmd/{name}"
@@ -288,7 +292,7 @@ class RemoteRobot:
             return cb
 
         self._watch.append(self.session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True))
-        self._watch += [self.session.declare_subscriber(getattr(self.keys, k), on(k)) for k in kinds]
+        self._watch += [self.session.declare_subscriber(self.keys.of(k), on(k)) for k in kinds]
         return live
 
     def gone(self, now: float, stale_s: float) -> str | None:
