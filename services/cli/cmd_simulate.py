@@ -22,6 +22,7 @@ from p3dx_rt.services.cli.options import TRAJECTORIES, add_trajectory_arguments,
 
 if TYPE_CHECKING:
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.sim import SimConfig, SimResult
 
 
 PRESETS = ("paper", "tuned", "arcos")
@@ -101,7 +102,7 @@ def _parse_value(text: str) -> Any:
         return text
 
 
-def build_config(args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace) -> SimConfig:
     """SimConfig from the command line (raises ValueError naming the bad option)."""
     from p3dx_rt.controller import ControllerConfig
     from p3dx_rt.params import MassSchedule
@@ -198,7 +199,7 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
-def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> list[Path]:
+def write_plots(result: SimResult, out: Path, *, label: str = "", dpi: int = 100) -> list[Path]:
     """path.png (the paper's Fig. 3), errors.png, estimates.png, inputs.png; returns the paths."""
     import matplotlib
 

@@ -6,12 +6,19 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
+    from pydantic import BaseModel
+
+    from p3dx_rt.trajectories import TrajectorySpec
+
 
 TRAJECTORIES = ("circle", "line", "figure8", "waypoints", "velocity", "excite")
 
 
-def _d(model: Any, name: str) -> str:
+def _d(model: type[BaseModel], name: str) -> str:
     """' (default X)' from a spec model's field default, so the help says what an omitted option means."""
     return f" (default {model.model_fields[name].default})"
 
@@ -60,7 +67,7 @@ def _given(**kw: Any) -> dict[str, Any]:
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def build_trajectory_spec(args: argparse.Namespace) -> Any:
+def build_trajectory_spec(args: argparse.Namespace) -> TrajectorySpec:
     """The validated trajectory spec the options describe (raises ValueError on bad input)."""
 
     spec = _trajectory_spec(args)
@@ -128,7 +135,7 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def open_session(args: argparse.Namespace) -> Any:
+def open_session(args: argparse.Namespace) -> zenoh.Session:
     """A Zenoh session from --zenoh-config / --connect / --listen (loopback client by default)."""
     import zenoh
 

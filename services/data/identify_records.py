@@ -176,7 +176,7 @@ def _service_data(messages: Iterator[tuple[str, Any]], path: Path) -> dict[str, 
     running: list[tuple[float, bool]] = []
     seen = 0
 
-    def f(x: Any) -> float | None:
+    def f(x: object) -> float | None:
         return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) else None
 
     for kind, d in messages:

@@ -19,8 +19,12 @@ from typing import TYPE_CHECKING, Any
 from p3dx_rt.services.data.record_mcap import KEYS, ChannelSpec
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import zenoh
 
+    from p3dx_rt.services.data.record_mcap import Recorder
+    from p3dx_rt.services.remote.client import RemoteRobot
     from p3dx_rt.services.runtime.api import JSON
 
 
@@ -130,7 +134,7 @@ def _ros2_channels(robot: str) -> list[ChannelSpec] | str:
         return f"ROS 2 channels unavailable: {exc}"
 
 
-def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException]) -> int:
+def record(args: argparse.Namespace, remote: RemoteRobot, stop_exc: type[BaseException]) -> int:
     """Subscribe to the robot's keys and write them until Ctrl-C / SIGTERM / --duration."""
     from p3dx_rt.services.data.record_mcap import Recorder, json_channels, open_sink
 
@@ -166,7 +170,7 @@ def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException])
     rec = Recorder(sink, flush_s=args.flush)
     rec.start()
 
-    def on(topic: str, json_stamp: bool = True) -> Any:
+    def on(topic: str, json_stamp: bool = True) -> Callable[[zenoh.Sample], None]:
         def cb(sample: zenoh.Sample) -> None:
             rec.submit(topic, sample.payload.to_bytes(), json_stamp=json_stamp)
 
@@ -205,7 +209,7 @@ def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException])
     return OK
 
 
-def _record_status(remote: Any, rec: Any) -> None:
+def _record_status(remote: RemoteRobot, rec: Recorder) -> None:
     try:
         for r in remote.session.get(f"{remote.prefix}/status", timeout=remote.timeout):
             if r.ok is not None:
@@ -290,7 +294,7 @@ def make_figure(tel: list[JSON], times: list[float], gap_s: float | None = None)
     ax_p.legend()
     ax_p.grid(True, alpha=0.3)
 
-    def num(v: Any, scale: float) -> float:
+    def num(v: object, scale: float) -> float:
         return v * scale if isinstance(v, (int, float)) and not isinstance(v, bool) else nan
 
     pe = col(lambda d: num(d.get("position_error_m"), 1000.0))

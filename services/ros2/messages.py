@@ -106,7 +106,7 @@ class OdomState:
 TWIST_COVARIANCE = np.diag([VAR_V, VAR_FLOOR, VAR_UNOBSERVED, VAR_UNOBSERVED, VAR_UNOBSERVED, VAR_W]).ravel()
 
 
-def _f(v: Any, default: float = 0.0) -> float:
+def _f(v: object, default: float = 0.0) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         return default
     return float(v)
@@ -298,7 +298,7 @@ class Builder:
         return c.serialize(arr, "diagnostic_msgs/msg/DiagnosticArray")
 
 
-def _kv(v: Any) -> str:
+def _kv(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
     return str(v)[:200]

@@ -482,7 +482,7 @@ def _close_opened(fut: asyncio.Future[Any]) -> None:
         fut.result().close()
 
 
-def _num(v: Any, default: float | None = None) -> float | None:
+def _num(v: object, default: float | None = None) -> float | None:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return default
     import math
