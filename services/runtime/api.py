@@ -94,7 +94,7 @@ class Teleop(_Req):
 
 @dataclass(frozen=True, slots=True)
 class StartTrajectory(_Req):
-    spec: Any = None  # a spec dict / model, or a PreparedTrajectory built off the loop
+    spec: object = None  # a spec dict / model, or a PreparedTrajectory built off the loop
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,6 +23,7 @@ from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, _jsonable
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
 
 if TYPE_CHECKING:
+    from p3dx_rt.reference import Trajectory
     from p3dx_rt.services.runtime.api import JSON
 
 
@@ -219,7 +220,7 @@ class CommandAPI(ServiceCore):
         )
         return res
 
-    def _first_segment_blocked(self, built: Any) -> str | None:
+    def _first_segment_blocked(self, built: Trajectory) -> str | None:
         """Why the collision guard would hold the trajectory at its start (None: it would not).
 
         Refused here, the operator learns the obstacle at once instead of from a tracking error

@@ -13,17 +13,16 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from p3dx_rt.control_step import ControlStep, control_step, sample_refs
+from p3dx_rt.control_step import ControlStep
 from p3dx_rt.loopstats import TickStats
 from p3dx_rt.safety import ServiceState, StopReason
 from p3dx_rt.schedule import TickTiming
 from p3dx_rt.services.runtime.loop_tools import StepAborted
 from p3dx_rt.services.runtime.service_core import ServiceCore
-from p3dx_rt.services.runtime.trajectory_prep import _Trajectory
+from p3dx_rt.services.runtime.trajectory_prep import _make_job, _Trajectory
 
 if TYPE_CHECKING:
-    from p3dx_rt.control_step import Controller, ControlOutput
-    from p3dx_rt.mapping import VelocityMapper
+    from p3dx_rt.control_step import ControlOutput
     from p3dx_rt.reference import RefSample
     from p3dx_rt.state import RobotState
 
@@ -486,24 +485,6 @@ class _TickCtx:
         self.estop_abort = False
         self.traj: _Trajectory | None = None
         self.j = 0
-
-
-def _make_job(
-    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
-) -> Callable[[], ControlStep]:
-    c, s = math.cos(st.theta), math.sin(st.theta)
-    x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
-    refs = traj.cached(j)
-    sampler = traj.built
-
-    def job() -> ControlStep:
-        r0, r1, r2 = refs if refs is not None else sample_refs(sampler, j * T, T)
-        res = control_step(ctl, mapper, x, r0, r1, r2)
-        if refs is None:
-            traj.remember(j, (r0, r1, r2))
-        return res
-
-    return job
 
 
 def _resolve_none(fut: asyncio.Future[RobotState | None]) -> None:

@@ -43,7 +43,9 @@ from p3dx_rt.services.runtime import api
 from p3dx_rt.services.zenoh.outbound import BridgeParts
 
 if TYPE_CHECKING:
+    from p3dx_rt.safety import SafetyLimits
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.services.runtime.trajectory_prep import PreparedTrajectory
 
 
 log = logging.getLogger("p3dx_rt.zenoh")
@@ -400,7 +402,7 @@ class CommandPath(BridgeParts):
         """Parse and build on the worker; start (state, start distance, commit) back on the loop."""
         limits = self.service.safety.limits
 
-        def job() -> tuple[S.TrajectoryCommand, Any]:
+        def job() -> tuple[S.TrajectoryCommand, PreparedTrajectory]:
             tr = S.parse_payload(S.TrajectoryCommand, data)
             with self._build_lock:  # parsing is ~1 ms; building a long path is ~100 ms: bounded apart
                 if not self._build_bucket.take():
@@ -410,13 +412,14 @@ class CommandPath(BridgeParts):
                     )
             return tr, _prepare_spec(tr.trajectory, limits)
 
-        def done(res: Any, err: BaseException | None) -> None:
+        def done(res: tuple[S.TrajectoryCommand, PreparedTrajectory] | None, err: BaseException | None) -> None:
             if err is not None:
                 if isinstance(err, (S.PayloadError, CommandRejected)):
                     self._refused(command, err, query)
                 else:
                     self._refused(command, CommandRejected(f"invalid trajectory: {err}"), query)
                 return
+            assert res is not None  # no error: the job returned its pair
             tr, prepared = res
             try:
                 if tr.owner is not None:
@@ -578,10 +581,8 @@ def _fleet_id_of(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()[:16]
 
 
-def _prepare_spec(spec: Any, limits: Any) -> Any:
-    """Parse + build + feasibility, off the loop (the service's `prepare_trajectory` if it has one)."""
-    try:
-        from p3dx_rt.services.runtime.robot_service import prepare_trajectory
-    except ImportError:
-        return spec
+def _prepare_spec(spec: object, limits: SafetyLimits) -> PreparedTrajectory:
+    """Parse + build + feasibility, off the loop (the service's `prepare_trajectory`)."""
+    from p3dx_rt.services.runtime.trajectory_prep import prepare_trajectory
+
     return prepare_trajectory(spec, limits)
