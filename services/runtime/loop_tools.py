@@ -18,11 +18,34 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Coroutine
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-__all__ = ["Worker", "PreciseTimer", "StepGuard", "StepAborted", "loop_factory", "run_loop"]
+if TYPE_CHECKING:
+    import ctypes
+    from types import FrameType
+
+
+__all__ = [
+    "Worker",
+    "PreciseTimer",
+    "StepGuard",
+    "StepAborted",
+    "TIMED_OUT",
+    "loop_factory",
+    "resolve_with",
+    "run_loop",
+]
 
 R = TypeVar("R")
+
+#: what a timer sets with `resolve_with` when it ran out before the real result came
+TIMED_OUT = object()
+
+
+def resolve_with(fut: asyncio.Future[R], value: R) -> None:
+    """Set `fut`'s result unless it has one (a timer's callback racing the real result)."""
+    if not fut.done():
+        fut.set_result(value)
 
 
 def loop_factory(kind: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
@@ -118,7 +141,7 @@ class PreciseTimer:
     TFD_CLOEXEC = 0o2000000
     TFD_TIMER_ABSTIME = 1
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, libc: Any, fd: int) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, libc: ctypes.CDLL, fd: int) -> None:
         import ctypes
 
         class _Timespec(ctypes.Structure):
@@ -205,8 +228,8 @@ class StepGuard:
     def __init__(self) -> None:
         self.active = False
         self._why = "overrun"
-        self._prev_alarm: Any = signal.getsignal(signal.SIGALRM)
-        self._prev_int: Any = signal.getsignal(INTERRUPT_SIGNAL)
+        self._prev_alarm = signal.getsignal(signal.SIGALRM)
+        self._prev_int = signal.getsignal(INTERRUPT_SIGNAL)
         signal.signal(signal.SIGALRM, self._on_signal)
         signal.signal(INTERRUPT_SIGNAL, self._on_signal)
         self._main = threading.main_thread().ident
@@ -227,7 +250,7 @@ class StepGuard:
         cls._users += 1
         return cls._shared
 
-    def _on_signal(self, signum: int, frame: Any) -> None:
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         if self.active:
             self.active = False
             raise StepAborted("estop" if signum == INTERRUPT_SIGNAL else "overrun")

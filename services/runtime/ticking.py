@@ -13,16 +13,16 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from p3dx_rt.control_step import ControlStep
+from p3dx_rt.control_step import Controller, ControlOutput, ControlStep, control_step, sample_refs
 from p3dx_rt.loopstats import TickStats
 from p3dx_rt.safety import ServiceState, StopReason
 from p3dx_rt.schedule import TickTiming
-from p3dx_rt.services.runtime.loop_tools import StepAborted
+from p3dx_rt.services.runtime.loop_tools import TIMED_OUT, StepAborted, resolve_with
 from p3dx_rt.services.runtime.service_core import ServiceCore
-from p3dx_rt.services.runtime.trajectory_prep import _make_job, _Trajectory
+from p3dx_rt.services.runtime.trajectory_prep import _Trajectory
 
 if TYPE_CHECKING:
-    from p3dx_rt.control_step import ControlOutput
+    from p3dx_rt.mapping import VelocityMapper
     from p3dx_rt.reference import RefSample
     from p3dx_rt.state import RobotState
 
@@ -217,7 +217,7 @@ class TickLoop(ServiceCore):
         if sched is None or fut is None or fut.done() or loop is None:
             return
         delay = max(0.0, sched.window_end() - self.clock())
-        self._window_end_handle = loop.call_later(delay, _resolve_none, fut)
+        self._window_end_handle = loop.call_later(delay, resolve_with, fut, None)
 
     def _inline_ok(self) -> bool:
         """Whether this tick's step may run inline (guarded) rather than on the worker."""
@@ -339,16 +339,10 @@ class TickLoop(ServiceCore):
             log.debug("reference prefetch failed: %r", exc)
 
     def _emit_telemetry(
-        self,
-        tick: TickStats,
-        st: RobotState | None,
-        ref: RefSample | None,
-        out: ControlOutput | None,
-        v: float,
-        w: float,
+        self, ts: TickStats, st: RobotState | None, ref: RefSample | None, out: ControlOutput | None, v: float, w: float
     ) -> None:
         if self._listeners["telemetry"]:
-            self.last_telemetry = self._telemetry(tick, st, ref, out, v, w)
+            self.last_telemetry = self._telemetry(ts, st, ref, out, v, w)
             self._publish("telemetry", self.last_telemetry)
 
     def _tasks_alive(self) -> bool:
@@ -410,13 +404,13 @@ class TickLoop(ServiceCore):
             fut = worker.submit(job)
             # no wait_for/shield: each wrapper costs a loop iteration; on timeout the worker's
             # future is resolved with a sentinel and its late result dropped
-            handle = self._loop.call_later(max(0.001, budget), _resolve_timeout, fut) if self._loop else None
+            handle = self._loop.call_later(max(0.001, budget), resolve_with, fut, TIMED_OUT) if self._loop else None
             try:
                 res = await fut
             finally:
                 if handle is not None:
                     handle.cancel()
-            if res is _TIMED_OUT:
+            if res is TIMED_OUT:
                 self.compute_timeouts += 1
                 self._force_miss()
                 return None
@@ -465,7 +459,6 @@ class TickLoop(ServiceCore):
         self._miss_flag = True
 
 
-_TIMED_OUT = object()
 #: after an inline step overran, this many ticks run their step on the worker thread
 _FALLBACK_TICKS = 50
 
@@ -487,11 +480,19 @@ class _TickCtx:
         self.j = 0
 
 
-def _resolve_none(fut: asyncio.Future[RobotState | None]) -> None:
-    if not fut.done():
-        fut.set_result(None)
+def _make_job(
+    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
+) -> Callable[[], ControlStep]:
+    c, s = math.cos(st.theta), math.sin(st.theta)
+    x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
+    refs = traj.cached(j)
+    sampler = traj.built
 
+    def job() -> ControlStep:
+        r0, r1, r2 = refs if refs is not None else sample_refs(sampler, j * T, T)
+        res = control_step(ctl, mapper, x, r0, r1, r2)
+        if refs is None:
+            traj.remember(j, (r0, r1, r2))
+        return res
 
-def _resolve_timeout(fut: asyncio.Future[object]) -> None:
-    if not fut.done():
-        fut.set_result(_TIMED_OUT)
+    return job

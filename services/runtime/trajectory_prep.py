@@ -4,16 +4,12 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from typing import TYPE_CHECKING, TypeGuard
 
-from p3dx_rt.control_step import ControlStep, control_step, sample_refs
 from p3dx_rt.safety import CommandRejected, SafetyLimits, ServiceState
 
 if TYPE_CHECKING:
     from p3dx_rt.config import LimitsConfig
-    from p3dx_rt.control_step import Controller
-    from p3dx_rt.mapping import VelocityMapper
     from p3dx_rt.reference import RefSample, Trajectory
     from p3dx_rt.services.runtime.api import JSON
     from p3dx_rt.state import RobotState
@@ -286,22 +282,3 @@ def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> Prep
             hint = " (profile 'smooth' slows a path to the limits)" if _path(spec) and spec.profile == "none" else ""
             raise CommandRejected(e.reason + hint) from None
     return PreparedTrajectory(spec, built, limits)
-
-
-def _make_job(
-    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
-) -> Callable[[], ControlStep]:
-    """Tick j's control step as a closure, run inline or on the worker; reuses prefetched references."""
-    c, s = math.cos(st.theta), math.sin(st.theta)
-    x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
-    refs = traj.cached(j)
-    sampler = traj.built
-
-    def job() -> ControlStep:
-        r0, r1, r2 = refs if refs is not None else sample_refs(sampler, j * T, T)
-        res = control_step(ctl, mapper, x, r0, r1, r2)
-        if refs is None:
-            traj.remember(j, (r0, r1, r2))
-        return res
-
-    return job

@@ -86,15 +86,6 @@ __all__ = [
 log = logging.getLogger("p3dx_rt.zenoh")
 
 #: the robot's own flags in the status reply (from the latest SIP)
-_ROBOT_FIELDS = (
-    "battery_v",
-    "motors_enabled",
-    "stall_left",
-    "stall_right",
-    "bumpers_front",
-    "bumpers_rear",
-    "estop_pressed",
-)
 _JSON = zenoh.Encoding("application/json")
 
 
@@ -472,9 +463,16 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         st = self.service.latest
         if st is None:
             return {}
-        rob = {k: getattr(st, k, None) for k in _ROBOT_FIELDS}
-        rob["age_s"] = max(0.0, self.clock() - st.t)
-        return rob
+        return {
+            "battery_v": st.battery_v,
+            "motors_enabled": st.motors_enabled,
+            "stall_left": st.stall_left,
+            "stall_right": st.stall_right,
+            "bumpers_front": st.bumpers_front,
+            "bumpers_rear": st.bumpers_rear,
+            "estop_pressed": st.estop_pressed,
+            "age_s": max(0.0, self.clock() - st.t),
+        }
 
 
 def _close_opened(fut: asyncio.Future[Any]) -> None:
