@@ -14,9 +14,13 @@ import sys
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any, TextIO
 
+from p3dx_rt.services.remote.calib_service import OdoState
+
 if TYPE_CHECKING:
     from p3dx_rt.drivers.client import ArcosClient
     from p3dx_rt.drivers.fake import FakeRobot
+    from p3dx_rt.services.remote.calib_service import ServiceLink
+    from p3dx_rt.state import RobotState
     from p3dx_rt.umbmark import OdometryCalibration, RunError
 
 #: translational deceleration used by the leg profile (below the firmware's 0.3 m/s^2 ramp)
@@ -94,14 +98,16 @@ def _wrap(a: float) -> float:
 class Driver:
     """Closed-loop legs and turns on the robot's own odometry, one command per SIP."""
 
-    def __init__(self, client: Any, *, speed: float, turn_speed: float, clock: Callable[[], float]) -> None:
+    def __init__(
+        self, client: ArcosClient | ServiceLink, *, speed: float, turn_speed: float, clock: Callable[[], float]
+    ) -> None:
         self.client = client
         self.speed = speed
         self.turn_speed = turn_speed
         self.clock = clock
 
-    def _check(self, st: Any, deadline: float, what: str) -> None:
-        stopped = getattr(st, "stopped", None)
+    def _check(self, st: RobotState | OdoState, deadline: float, what: str) -> None:
+        stopped = st.stopped if isinstance(st, OdoState) else None  # the service's own verdict
         if stopped:
             raise CalibrationError(f"{what}: {stopped}")
         if st.stalled or st.bumped:
@@ -137,6 +143,8 @@ class Driver:
 
     async def leg(self, heading: float, length: float) -> None:
         st0 = self.client.latest
+        if st0 is None:  # settle() has seen a SIP before any leg
+            raise CalibrationError("leg: no odometry from the robot yet")
         x0, y0 = st0.x, st0.y
         ux, uy = math.cos(heading), math.sin(heading)
         deadline = self.clock() + 3.0 * length / self.speed + 10.0
