@@ -7,8 +7,6 @@ recover a truncated MCAP, plot a recording (runs separated by a pause are drawn 
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import math
 import sys
 import time
@@ -29,8 +27,6 @@ if TYPE_CHECKING:
 
 
 OK, REFUSED, USAGE, NO_ANSWER = 0, 1, 2, 3
-#: the module the ROS 2 output lives in; it may offer `recording_channels(robot_id)`.
-ROS2_MODULE = "p3dx_rt.services.ros2"
 
 
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
@@ -122,15 +118,11 @@ def recover_cmd(args: argparse.Namespace) -> int:
 
 
 def _ros2_channels(robot: str) -> list[ChannelSpec] | str:
-    if importlib.util.find_spec(ROS2_MODULE) is None:
-        return "the ROS 2 output is not part of this build"
-    mod = importlib.import_module(ROS2_MODULE)
-    fn = getattr(mod, "recording_channels", None)
-    if fn is None:
-        return f"{ROS2_MODULE} offers no recording_channels(robot_id)"
+    from p3dx_rt.services.ros2 import recording_channels
+
     try:
-        return [ChannelSpec.of(d) for d in fn(robot)]
-    except Exception as exc:  # noqa: BLE001 - a plugin error is a usage error here
+        return [ChannelSpec.of(d) for d in recording_channels(robot)]
+    except Exception as exc:  # noqa: BLE001 - a channel error is a usage error here
         return f"ROS 2 channels unavailable: {exc}"
 
 
