@@ -12,7 +12,7 @@ import math
 import os
 import secrets
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, cast
 
 from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
 from p3dx_rt.collision import Reason
@@ -23,6 +23,8 @@ from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, _jsonable
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
 
 if TYPE_CHECKING:
+    import asyncio
+
     from p3dx_rt.reference import Trajectory
     from p3dx_rt.services.runtime.api import JSON
 
@@ -167,7 +169,7 @@ class CommandAPI(ServiceCore):
             self._send_enable(False)
         return res
 
-    def start_trajectory(self, spec: Any, owner: str | None = None) -> JSON:
+    def start_trajectory(self, spec: object, owner: str | None = None) -> JSON:
         """Start a trajectory; `spec` may be a `PreparedTrajectory` (built off the loop).
 
         Returns the lease capability when `owner` is given: only its holder can renew or release.
@@ -418,7 +420,7 @@ def _part(fn: Callable[[], JSON]) -> JSON:
         return {"error": repr(exc)}
 
 
-def _loop_kind(loop: Any) -> str | None:
+def _loop_kind(loop: asyncio.AbstractEventLoop | None) -> str | None:
     """Which event loop the service runs on ("uvloop" / "asyncio"), as status tells the operator."""
     if loop is None:
         return None
