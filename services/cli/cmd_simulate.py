@@ -16,9 +16,14 @@ import sys
 import textwrap
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.cli.options import TRAJECTORIES, add_trajectory_arguments, build_trajectory_spec  # noqa: F401 - re-exported
+
+if TYPE_CHECKING:
+    from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.sim import SimConfig, SimResult
+
 
 PRESETS = ("paper", "tuned", "arcos")
 
@@ -97,7 +102,7 @@ def _parse_value(text: str) -> Any:
         return text
 
 
-def build_config(args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace) -> SimConfig:
     """SimConfig from the command line (raises ValueError naming the bad option)."""
     from p3dx_rt.controller import ControllerConfig
     from p3dx_rt.params import MassSchedule
@@ -108,7 +113,7 @@ def build_config(args: argparse.Namespace) -> Any:
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
     if args.dpi <= 0:  # checked before the run: matplotlib would fail only after metrics.json is written
         raise ValueError(f"--dpi must be a positive integer, got {args.dpi}")
-    overrides: dict[str, Any] = {}
+    overrides: JSON = {}
     for item in args.overrides:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
@@ -194,7 +199,7 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
-def write_plots(result: Any, out: Path, *, label: str = "", dpi: int = 100) -> list[Path]:
+def write_plots(result: SimResult, out: Path, *, label: str = "", dpi: int = 100) -> list[Path]:
     """path.png (the paper's Fig. 3), errors.png, estimates.png, inputs.png; returns the paths."""
     import matplotlib
 

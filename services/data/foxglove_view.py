@@ -24,7 +24,13 @@ import queue
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from p3dx_rt.services.runtime.api import JSON
+
 
 log = logging.getLogger("p3dx_rt.view")
 
@@ -39,11 +45,11 @@ def _quat(theta: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2)
 
 
-def _f(v: Any) -> float | None:
+def _f(v: object) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
 
-def _plot_schema(title: str, fields: tuple[str, ...]) -> dict[str, Any]:
+def _plot_schema(title: str, fields: tuple[str, ...]) -> JSON:
     return {"title": title, "type": "object", "properties": {f: {"type": ["number", "null"]} for f in fields}}
 
 
@@ -366,12 +372,14 @@ class Feed(threading.Thread):
         self.join(2.0)
 
 
-def subscribe(session: Any, prefix: str, feed: Feed, clock_ns: Callable[[], int]) -> list[Any]:
+def subscribe(
+    session: zenoh.Session, prefix: str, feed: Feed, clock_ns: Callable[[], int]
+) -> list[zenoh.Subscriber[None]]:
     """Zenoh subscribers for the robot's outbound keys, feeding `feed`."""
     subs = []
     for kind in ("telemetry", "odom", "state", "events"):
 
-        def cb(sample: Any, kind: str = kind) -> None:
+        def cb(sample: zenoh.Sample, kind: str = kind) -> None:
             feed.submit(kind, sample.payload.to_bytes(), clock_ns())
 
         subs.append(session.declare_subscriber(f"{prefix}/{kind}", cb))

@@ -7,20 +7,26 @@ recover a truncated MCAP, plot a recording (runs separated by a pause are drawn 
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import math
 import sys
 import time
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.services.data.record_mcap import KEYS, ChannelSpec
 
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import zenoh
+
+    from p3dx_rt.services.data.record_mcap import Recorder
+    from p3dx_rt.services.remote.client import RemoteRobot
+    from p3dx_rt.services.runtime.api import JSON
+
+
 OK, REFUSED, USAGE, NO_ANSWER = 0, 1, 2, 3
-#: the module the ROS 2 output lives in; it may offer `recording_channels(robot_id)`.
-ROS2_MODULE = "p3dx_rt.services.ros2"
 
 
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
@@ -112,19 +118,15 @@ def recover_cmd(args: argparse.Namespace) -> int:
 
 
 def _ros2_channels(robot: str) -> list[ChannelSpec] | str:
-    if importlib.util.find_spec(ROS2_MODULE) is None:
-        return "the ROS 2 output is not part of this build"
-    mod = importlib.import_module(ROS2_MODULE)
-    fn = getattr(mod, "recording_channels", None)
-    if fn is None:
-        return f"{ROS2_MODULE} offers no recording_channels(robot_id)"
+    from p3dx_rt.services.ros2 import recording_channels
+
     try:
-        return [ChannelSpec.of(d) for d in fn(robot)]
-    except Exception as exc:  # noqa: BLE001 - a plugin error is a usage error here
+        return [ChannelSpec.of(d) for d in recording_channels(robot)]
+    except Exception as exc:  # noqa: BLE001 - a channel error is a usage error here
         return f"ROS 2 channels unavailable: {exc}"
 
 
-def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException]) -> int:
+def record(args: argparse.Namespace, remote: RemoteRobot, stop_exc: type[BaseException]) -> int:
     """Subscribe to the robot's keys and write them until Ctrl-C / SIGTERM / --duration."""
     from p3dx_rt.services.data.record_mcap import Recorder, json_channels, open_sink
 
@@ -160,8 +162,8 @@ def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException])
     rec = Recorder(sink, flush_s=args.flush)
     rec.start()
 
-    def on(topic: str, json_stamp: bool = True) -> Any:
-        def cb(sample: Any) -> None:
+    def on(topic: str, json_stamp: bool = True) -> Callable[[zenoh.Sample], None]:
+        def cb(sample: zenoh.Sample) -> None:
             rec.submit(topic, sample.payload.to_bytes(), json_stamp=json_stamp)
 
         return cb
@@ -199,7 +201,7 @@ def record(args: argparse.Namespace, remote: Any, stop_exc: type[BaseException])
     return OK
 
 
-def _record_status(remote: Any, rec: Any) -> None:
+def _record_status(remote: RemoteRobot, rec: Recorder) -> None:
     try:
         for r in remote.session.get(f"{remote.prefix}/status", timeout=remote.timeout):
             if r.ok is not None:
@@ -211,7 +213,7 @@ def _record_status(remote: Any, rec: Any) -> None:
 # ------------------------------------------------------------------------------------ plot
 
 
-def load_telemetry(path: str | Path) -> list[dict[str, Any]]:
+def load_telemetry(path: str | Path) -> list[JSON]:
     """Telemetry payloads of an MCAP or JSONL recording, in order (bad lines skipped)."""
     from p3dx_rt.services.data.record_mcap import read_recording
 
@@ -251,7 +253,7 @@ def _broken(values: list[float], spans: list[tuple[int, int]]) -> list[float]:
     return out
 
 
-def make_figure(tel: list[dict[str, Any]], times: list[float], gap_s: float | None = None) -> tuple[Any, float, int]:
+def make_figure(tel: list[JSON], times: list[float], gap_s: float | None = None) -> tuple[Any, float, int]:
     """Path vs reference and the errors; returns (figure, RMS position error mm, number of runs)."""
     import matplotlib
 
@@ -284,7 +286,7 @@ def make_figure(tel: list[dict[str, Any]], times: list[float], gap_s: float | No
     ax_p.legend()
     ax_p.grid(True, alpha=0.3)
 
-    def num(v: Any, scale: float) -> float:
+    def num(v: object, scale: float) -> float:
         return v * scale if isinstance(v, (int, float)) and not isinstance(v, bool) else nan
 
     pe = col(lambda d: num(d.get("position_error_m"), 1000.0))

@@ -12,7 +12,16 @@ import math
 import selectors
 import sys
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, TextIO
+
+from p3dx_rt.services.remote.calib_service import OdoState
+
+if TYPE_CHECKING:
+    from p3dx_rt.drivers.client import ArcosClient
+    from p3dx_rt.drivers.fake import FakeRobot
+    from p3dx_rt.services.remote.calib_service import ServiceLink
+    from p3dx_rt.state import RobotState
+    from p3dx_rt.umbmark import OdometryCalibration, RunError
 
 #: translational deceleration used by the leg profile (below the firmware's 0.3 m/s^2 ramp)
 LEG_DECEL = 0.25
@@ -89,14 +98,16 @@ def _wrap(a: float) -> float:
 class Driver:
     """Closed-loop legs and turns on the robot's own odometry, one command per SIP."""
 
-    def __init__(self, client: Any, *, speed: float, turn_speed: float, clock: Callable[[], float]) -> None:
+    def __init__(
+        self, client: ArcosClient | ServiceLink, *, speed: float, turn_speed: float, clock: Callable[[], float]
+    ) -> None:
         self.client = client
         self.speed = speed
         self.turn_speed = turn_speed
         self.clock = clock
 
-    def _check(self, st: Any, deadline: float, what: str) -> None:
-        stopped = getattr(st, "stopped", None)
+    def _check(self, st: RobotState | OdoState, deadline: float, what: str) -> None:
+        stopped = st.stopped if isinstance(st, OdoState) else None  # the service's own verdict
         if stopped:
             raise CalibrationError(f"{what}: {stopped}")
         if st.stalled or st.bumped:
@@ -132,6 +143,8 @@ class Driver:
 
     async def leg(self, heading: float, length: float) -> None:
         st0 = self.client.latest
+        if st0 is None:  # settle() has seen a SIP before any leg
+            raise CalibrationError("leg: no odometry from the robot yet")
         x0, y0 = st0.x, st0.y
         ux, uy = math.cos(heading), math.sin(heading)
         deadline = self.clock() + 3.0 * length / self.speed + 10.0
@@ -180,22 +193,22 @@ class Driver:
 class FakeTruth:
     """The in-process fake robot's true pose."""
 
-    def __init__(self, robot: Any) -> None:
+    def __init__(self, robot: FakeRobot) -> None:
         self.robot = robot
 
     async def start(self, direction: str, run: int, odo: tuple[float, float, float]) -> tuple[float, float, float]:
-        return tuple(self.robot.true_pose)
+        return self.robot.true_pose
 
     async def end(
         self, direction: str, run: int, odo_start: tuple[float, float, float], odo_end: tuple[float, float, float]
     ) -> tuple[float, float, float]:
-        return tuple(self.robot.true_pose)
+        return self.robot.true_pose
 
 
 class OperatorTruth:
     """The operator measures the end position from the start mark (x forward, y left, mm)."""
 
-    def __init__(self, ask: Callable[[str], str] = input, out: Any = None) -> None:
+    def __init__(self, ask: Callable[[str], str] = input, out: TextIO | None = None) -> None:
         self.ask = ask
         self.out = out or sys.stderr
 
@@ -245,7 +258,7 @@ class OperatorTruth:
 # the procedure
 
 
-def _current_calibration(client: Any) -> Any:
+def _current_calibration(client: ArcosClient) -> OdometryCalibration:
     """The robot's working constants from its CONFIG packet (the fake's nominal ones if none came)."""
     from p3dx_rt.drivers.fake.body import nominal_rev_count
     from p3dx_rt.drivers.fake.config import TICKS_MM
@@ -260,14 +273,16 @@ def _current_calibration(client: Any) -> Any:
     )
 
 
-def believed_wheelbase_m(cal: Any) -> float:
+def believed_wheelbase_m(cal: OdometryCalibration) -> float:
     """The wheelbase the firmware's RevCount implies: 8 RevCount / (pi TicksMM) mm."""
     from p3dx_rt.drivers.fake.config import REVCOUNT_TICKS
 
     return REVCOUNT_TICKS * cal.rev_count / (math.pi * cal.ticks_mm) / 1000.0
 
 
-async def measure(driver: Driver, truth: Any, side: float, runs: int, log: Callable[[str], None]) -> list[Any]:
+async def measure(
+    driver: Driver, truth: FakeTruth | OperatorTruth, side: float, runs: int, log: Callable[[str], None]
+) -> list[RunError]:
     from p3dx_rt.umbmark import run_error
 
     errors = []
@@ -283,7 +298,7 @@ async def measure(driver: Driver, truth: Any, side: float, runs: int, log: Calla
     return errors
 
 
-async def _send_calibration(client: Any, cal: Any) -> None:
+async def _send_calibration(client: ArcosClient, cal: OdometryCalibration) -> None:
     from p3dx_rt.arcos import commands as C
     from p3dx_rt.arcos.commands import Cmd
 

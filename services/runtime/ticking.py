@@ -11,15 +11,20 @@ import contextlib
 import logging
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
-from p3dx_rt.control_step import ControlStep, control_step, sample_refs
+from p3dx_rt.control_step import Controller, ControlOutput, ControlStep, control_step, sample_refs
 from p3dx_rt.loopstats import TickStats
 from p3dx_rt.safety import ServiceState, StopReason
 from p3dx_rt.schedule import TickTiming
-from p3dx_rt.services.runtime.loop_tools import StepAborted
+from p3dx_rt.services.runtime.loop_tools import TIMED_OUT, StepAborted, resolve_with
 from p3dx_rt.services.runtime.service_core import ServiceCore
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory
+
+if TYPE_CHECKING:
+    from p3dx_rt.mapping import VelocityMapper
+    from p3dx_rt.reference import RefSample
+    from p3dx_rt.state import RobotState
 
 log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
@@ -135,7 +140,7 @@ class TickLoop(ServiceCore):
         sched = self.scheduler
         return sched is not None and sched.phase_lock and self.client is not None and self.safety.linked
 
-    def _fresh(self, st: Any) -> bool:
+    def _fresh(self, st: RobotState | None) -> bool:
         sched = self.scheduler
         return st is not None and sched is not None and st.seq != self._last_used_seq and sched.sip_in_window(st.t)
 
@@ -175,7 +180,7 @@ class TickLoop(ServiceCore):
             self._write_zero()
         sched.finish(self.clock())
 
-    def _tick_on_sip(self, st: Any) -> None:
+    def _tick_on_sip(self, st: RobotState) -> None:
         """The phase-locked tick, run synchronously inside the SIP callback (the hot path)."""
         sched = self.scheduler
         assert sched is not None
@@ -190,7 +195,7 @@ class TickLoop(ServiceCore):
             self._write_zero()
         sched.finish(self.clock())
 
-    async def _wait_sip(self, loop: asyncio.AbstractEventLoop) -> Any:
+    async def _wait_sip(self, loop: asyncio.AbstractEventLoop) -> RobotState | None:
         """Wait for a SIP in the current window (or for its end: None); `_on_sip` moves the wait on
         to the next window after each tick it runs itself (`_rearm_window_end`)."""
         fut = loop.create_future()
@@ -212,7 +217,7 @@ class TickLoop(ServiceCore):
         if sched is None or fut is None or fut.done() or loop is None:
             return
         delay = max(0.0, sched.window_end() - self.clock())
-        self._window_end_handle = loop.call_later(delay, _resolve_none, fut)
+        self._window_end_handle = loop.call_later(delay, resolve_with, fut, None)
 
     def _inline_ok(self) -> bool:
         """Whether this tick's step may run inline (guarded) rather than on the worker."""
@@ -333,9 +338,11 @@ class TickLoop(ServiceCore):
         except Exception as exc:  # noqa: BLE001 - the tick samples (and reports) itself
             log.debug("reference prefetch failed: %r", exc)
 
-    def _emit_telemetry(self, tick: TickStats, st: Any, ref: Any, out: Any, v: float, w: float) -> None:
+    def _emit_telemetry(
+        self, ts: TickStats, st: RobotState | None, ref: RefSample | None, out: ControlOutput | None, v: float, w: float
+    ) -> None:
         if self._listeners["telemetry"]:
-            self.last_telemetry = self._telemetry(tick, st, ref, out, v, w)
+            self.last_telemetry = self._telemetry(ts, st, ref, out, v, w)
             self._publish("telemetry", self.last_telemetry)
 
     def _tasks_alive(self) -> bool:
@@ -397,13 +404,13 @@ class TickLoop(ServiceCore):
             fut = worker.submit(job)
             # no wait_for/shield: each wrapper costs a loop iteration; on timeout the worker's
             # future is resolved with a sentinel and its late result dropped
-            handle = self._loop.call_later(max(0.001, budget), _resolve_timeout, fut) if self._loop else None
+            handle = self._loop.call_later(max(0.001, budget), resolve_with, fut, TIMED_OUT) if self._loop else None
             try:
                 res = await fut
             finally:
                 if handle is not None:
                     handle.cancel()
-            if res is _TIMED_OUT:
+            if res is TIMED_OUT:
                 self.compute_timeouts += 1
                 self._force_miss()
                 return None
@@ -452,7 +459,6 @@ class TickLoop(ServiceCore):
         self._miss_flag = True
 
 
-_TIMED_OUT = object()
 #: after an inline step overran, this many ticks run their step on the worker thread
 _FALLBACK_TICKS = 50
 
@@ -462,7 +468,7 @@ class _TickCtx:
 
     __slots__ = ("timing", "ref_t", "st", "job", "v_cmd", "w_cmd", "estop_abort", "traj", "j")
 
-    def __init__(self, timing: TickTiming, ref_t: float, st: Any) -> None:
+    def __init__(self, timing: TickTiming, ref_t: float, st: RobotState | None) -> None:
         self.timing = timing
         self.ref_t = ref_t
         self.st = st
@@ -474,7 +480,9 @@ class _TickCtx:
         self.j = 0
 
 
-def _make_job(ctl: Any, mapper: Any, traj: _Trajectory, j: int, st: Any, T: float) -> Callable[[], ControlStep]:
+def _make_job(
+    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
+) -> Callable[[], ControlStep]:
     c, s = math.cos(st.theta), math.sin(st.theta)
     x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
     refs = traj.cached(j)
@@ -488,13 +496,3 @@ def _make_job(ctl: Any, mapper: Any, traj: _Trajectory, j: int, st: Any, T: floa
         return res
 
     return job
-
-
-def _resolve_none(fut: asyncio.Future[Any]) -> None:
-    if not fut.done():
-        fut.set_result(None)
-
-
-def _resolve_timeout(fut: asyncio.Future[Any]) -> None:
-    if not fut.done():
-        fut.set_result(_TIMED_OUT)

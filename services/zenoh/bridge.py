@@ -47,7 +47,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -68,6 +68,12 @@ from p3dx_rt.services.zenoh.inbound import (
 )
 from p3dx_rt.services.zenoh.outbound import BridgeOutput, Outbound
 
+if TYPE_CHECKING:
+    from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.services.zenoh.config import SessionPlan
+
+
 __all__ = [
     "ZenohBridge",
     "DuplicateRobot",
@@ -80,15 +86,6 @@ __all__ = [
 log = logging.getLogger("p3dx_rt.zenoh")
 
 #: the robot's own flags in the status reply (from the latest SIP)
-_ROBOT_FIELDS = (
-    "battery_v",
-    "motors_enabled",
-    "stall_left",
-    "stall_right",
-    "bumpers_front",
-    "bumpers_rear",
-    "estop_pressed",
-)
 _JSON = zenoh.Encoding("application/json")
 
 
@@ -157,10 +154,10 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
             )
         }
         self.fatal: str | None = None
-        self.session_plan: Any = None  # zenoh_config.SessionPlan when opened by attach()
+        self.session_plan: SessionPlan | None = None  # set when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
         self._entities: list[Any] = []
-        self._pubs: dict[str, Any] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
         self._unlisten: list[Callable[[], None]] = []
         self._out = Outbound()
         self._inbox = Inbox(self.loop, self._handle, self.limits, self._count)
@@ -179,7 +176,8 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self._open_task: asyncio.Task[None] | None = None
         self._fleet_found: list[str] = []  # fleet e-stop tokens seen before start()
         self._fleet_seen: set[str] = set()  # fleet e-stop ids this robot has latched (or reset) already
-        self._fleet_tokens: dict[str, Any] = {}  # fid -> the token this robot holds while latched by it
+        #: fid -> the token this robot holds while latched by it
+        self._fleet_tokens: dict[str, zenoh.LivelinessToken] = {}
 
     @property
     def owners(self) -> set[str]:
@@ -252,7 +250,8 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
                 self._unlisten.append(unsub)
         # telemetry and odom cost the loop every tick / SIP: listen only while someone subscribes
         for kind in ("telemetry", "odom"):
-            pub = self._pubs[kind]
+            # zenoh's stub types matching_status as a bool; at run time it is a MatchingStatus
+            pub: Any = self._pubs[kind]
             self._entities.append(
                 pub.declare_matching_listener(lambda status, k=kind: self._z_on_matching(k, bool(status.matching)))
             )
@@ -460,13 +459,20 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         }
         self._out.submit("replies", lambda: self._reply_model(query, f"{self.prefix}/status", S.Status, data))
 
-    def _robot_report(self) -> dict[str, Any]:
+    def _robot_report(self) -> JSON:
         st = self.service.latest
         if st is None:
             return {}
-        rob = {k: getattr(st, k, None) for k in _ROBOT_FIELDS}
-        rob["age_s"] = max(0.0, self.clock() - st.t)
-        return rob
+        return {
+            "battery_v": st.battery_v,
+            "motors_enabled": st.motors_enabled,
+            "stall_left": st.stall_left,
+            "stall_right": st.stall_right,
+            "bumpers_front": st.bumpers_front,
+            "bumpers_rear": st.bumpers_rear,
+            "estop_pressed": st.estop_pressed,
+            "age_s": max(0.0, self.clock() - st.t),
+        }
 
 
 def _close_opened(fut: asyncio.Future[Any]) -> None:
@@ -474,7 +480,7 @@ def _close_opened(fut: asyncio.Future[Any]) -> None:
         fut.result().close()
 
 
-def _num(v: Any, default: float | None = None) -> float | None:
+def _num(v: object, default: float | None = None) -> float | None:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return default
     import math
@@ -520,7 +526,7 @@ def attach_zenoh(
         raise
 
 
-async def attach(service: HostedService, config: Any, *, retry_s: float = 2.0) -> ZenohBridge:
+async def attach(service: HostedService, config: ServiceConfig, *, retry_s: float = 2.0) -> ZenohBridge:
     """The hook `p3dx-rt run` calls: `config` is the `ServiceConfig` (robot_id, zenoh_config,
     zenoh_listen). Returns at once; the session is opened off the loop and re-tried while it
     cannot be (e.g. the router is not up yet). A busy listen endpoint or a robot id that another

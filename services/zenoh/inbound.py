@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -41,6 +41,12 @@ from p3dx_rt.authority import Front, Principal, anonymous
 from p3dx_rt.safety import CommandRejected
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.zenoh.outbound import BridgeParts
+
+if TYPE_CHECKING:
+    from p3dx_rt.safety import SafetyLimits
+    from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.services.runtime.trajectory_prep import PreparedTrajectory
+
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
@@ -339,7 +345,7 @@ class CommandPath(BridgeParts):
         owner, tag = self.bound[lease]
         return Principal(Front.ZENOH, owner, True, f"session tag {tag}")
 
-    def _submit(self, request: api.Request) -> dict[str, Any]:
+    def _submit(self, request: api.Request) -> JSON:
         """Through the seam; a refusal becomes the CommandRejected the reply path expects."""
         reply = self.service.submit(request)
         if not reply.ok:
@@ -396,7 +402,7 @@ class CommandPath(BridgeParts):
         """Parse and build on the worker; start (state, start distance, commit) back on the loop."""
         limits = self.service.safety.limits
 
-        def job() -> tuple[S.TrajectoryCommand, Any]:
+        def job() -> tuple[S.TrajectoryCommand, PreparedTrajectory]:
             tr = S.parse_payload(S.TrajectoryCommand, data)
             with self._build_lock:  # parsing is ~1 ms; building a long path is ~100 ms: bounded apart
                 if not self._build_bucket.take():
@@ -406,13 +412,14 @@ class CommandPath(BridgeParts):
                     )
             return tr, _prepare_spec(tr.trajectory, limits)
 
-        def done(res: Any, err: BaseException | None) -> None:
+        def done(res: tuple[S.TrajectoryCommand, PreparedTrajectory] | None, err: BaseException | None) -> None:
             if err is not None:
                 if isinstance(err, (S.PayloadError, CommandRejected)):
                     self._refused(command, err, query)
                 else:
                     self._refused(command, CommandRejected(f"invalid trajectory: {err}"), query)
                 return
+            assert res is not None  # no error: the job returned its pair
             tr, prepared = res
             try:
                 if tr.owner is not None:
@@ -433,7 +440,7 @@ class CommandPath(BridgeParts):
         owner: str | None,
         tag: str | None,
         query: zenoh.Query | None,
-        run: Callable[[Principal], dict[str, Any]],
+        run: Callable[[Principal], JSON],
     ) -> None:
         """Motion from rest, arm and reset need a live owner token of the sending session, and the
         name must not be held by another live session. The lease in the result is bound to that token."""
@@ -464,7 +471,7 @@ class CommandPath(BridgeParts):
         task.add_done_callback(self._pending.discard)
 
     def _commit(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], dict[str, Any]]
+        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], JSON]
     ) -> None:
         res = run(self._principal(owner, tag))
         lease = res.get("lease") if isinstance(res, dict) else None
@@ -473,7 +480,7 @@ class CommandPath(BridgeParts):
         self._ok(query, command, res)
 
     async def _confirm_owner_then(
-        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], dict[str, Any]]
+        self, command: str, owner: str, tag: str, query: zenoh.Query | None, run: Callable[[Principal], JSON]
     ) -> None:
         key = f"{self.prefix}/clients/{owner}/{tag}"
         live = await asyncio.to_thread(self._query_token, key)
@@ -574,10 +581,8 @@ def _fleet_id_of(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()[:16]
 
 
-def _prepare_spec(spec: Any, limits: Any) -> Any:
-    """Parse + build + feasibility, off the loop (the service's `prepare_trajectory` if it has one)."""
-    try:
-        from p3dx_rt.services.runtime.robot_service import prepare_trajectory
-    except ImportError:
-        return spec
+def _prepare_spec(spec: object, limits: SafetyLimits) -> PreparedTrajectory:
+    """Parse + build + feasibility, off the loop (the service's `prepare_trajectory`)."""
+    from p3dx_rt.services.runtime.trajectory_prep import prepare_trajectory
+
     return prepare_trajectory(spec, limits)
