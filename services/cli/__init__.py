@@ -25,7 +25,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("p3dx_rt.services.cli.cmd_replay", "republish a recording (MCAP/JSONL) on Zenoh at its recorded timing"),
     "view": ("p3dx_rt.services.cli.cmd_view", "live Foxglove view of a robot (WebSocket server fed from Zenoh)"),
     "identify": ("p3dx_rt.services.cli.cmd_identify", "fit the torque model or the ARCOS servo to a recording"),
-    "calibrate": ("p3dx_rt.services.cli.cmd_calibrate", "odometry calibration (UMBmark), driven through the robot service"),
+    "calibrate": (
+        "p3dx_rt.services.cli.cmd_calibrate",
+        "odometry calibration (UMBmark), driven through the robot service",
+    ),
     "ros2": ("p3dx_rt.services.cli.cmd_ros2", "ROS 2 interface: the keys and types a config would use"),
     "demo-room": ("p3dx_rt.services.cli.cmd_demo_room", "the collision guard demo: the fake robot in a room"),
     "router": ("p3dx_rt.services.cli.cmd_router", "a Zenoh router for ROS 2 nodes and p3dx-rt (rmw_zenohd's part)"),
