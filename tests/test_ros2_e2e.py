@@ -410,3 +410,32 @@ async def test_an_anonymous_enable_motors_is_refused(rig: Rig) -> None:
     await rig.peer.call("enable_motors")  # std_srvs/Empty: the refusal shows in the counters
     assert rig.node.counters["service_calls_refused"] == 1 and "arm refused" in rig.node.last_refusal
     assert not [c for t, c in list(rig.robot.received_commands) if t >= t0 and c.cmd == Cmd.ENABLE and c.int_arg]
+
+
+async def test_a_call_that_overtakes_its_client_token_waits_for_it(rig: Rig) -> None:
+    """Through a router the client's token can arrive after the call itself (the call may come
+    straight from the peer). The node holds such a call until the token comes, so the operator's
+    first `enable_motors` arms, instead of being refused as anonymous and saying nothing."""
+    peer = rig.peer
+    r = next(r for r in rig.node.resolved if r.ep.name == "enable_motors")
+    tok = W.entity_token(
+        0,
+        str(peer.session.info.zid()),
+        0,
+        99,
+        "SC",
+        "",
+        "teleop",
+        r.fq_name,
+        r.ep.type_name,
+        r.type_hash,
+        W.DEFAULT_QOS,
+    )
+    gid = W.gid_of(tok)
+    peer.client_gids["enable_motors"] = gid  # the call carries this GID; its token is not declared yet
+    call = asyncio.create_task(peer.call("enable_motors"))
+    await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] == 1, timeout=3)
+    assert rig.svc.state is S.IDLE and not call.done()
+    peer.tokens.append(peer.session.liveliness().declare_token(tok))
+    await asyncio.wait_for(call, timeout=3)
+    assert rig.svc.state is S.READY and rig.node.counters["service_calls_refused"] == 0

@@ -136,12 +136,8 @@ class RosNode:
             req = b"\x00\x01\x00\x00\x00"  # CDR header + the one-byte placeholder of an empty struct
             att = W.Attachment(1, time.time_ns(), W.gid_of(client)).encode()
             key = f"0/{name}/std_srvs::srv::dds_::Empty_/*"
-            for _ in range(50):  # the service learns the client's token through the router first
-                replies = list(self.session.get(key, payload=req, attachment=att, timeout=5))
-                if replies and replies[0].ok is not None:
-                    return replies
-                time.sleep(0.1)
-            return replies
+            # no retry: the service holds a call that overtakes its client's token
+            return list(self.session.get(key, payload=req, attachment=att, timeout=5))
         finally:
             for tok in tokens:
                 tok.undeclare()
@@ -210,7 +206,11 @@ def _check_ros_and_json(
         assert st is not None and st["state"] == "IDLE", st
         replies = node.call_empty("enable_motors")
         assert len(replies) == 1 and replies[0].ok is not None, replies
-        wait_until_sync(lambda: (status(client, robot) or {}).get("state") == "READY", timeout=10)
+        try:
+            wait_until_sync(lambda: (status(client, robot) or {}).get("state") == "READY", timeout=10)
+        except AssertionError:
+            st = status(client, robot) or {}
+            raise AssertionError(f"not READY: {st.get('service', {}).get('authority')}; {svc.stderr()}") from None
         if local is not None:
             near = zenoh.open(zc.client_config([local]))
             try:

@@ -59,6 +59,9 @@ MAX_CMD_BYTES = 4096
 ABSURD_V_M_S = 5.0
 ABSURD_W_RAD_S = 10.0
 MAX_PENDING_QUERIES = 32
+#: a service call whose client token has not reached us yet waits this long for it: the token goes
+#: through the router, the call may come straight from the peer, so the call can overtake it
+TOKEN_GRACE_S = 1.0
 #: senders whose cmd_vel waits for the loop at once (newest sample each); more are dropped, counted
 MAX_PENDING_SENDERS = 8
 #: zenoh-bridge-ros2dds carries no sender identity: the bridge itself is the one principal
@@ -122,6 +125,8 @@ class Ros2Node:
         self.peers: dict[bytes, tuple[str, str, str, str]] = {}
         self._wanted: dict[tuple[str, str], str] = {}  # (kind, mangled fq name) -> endpoint name
         self._queries = 0
+        #: service calls waiting for their sender's token: GID -> calls to run when it comes (or not)
+        self._awaiting: dict[bytes, list[Callable[[], None]]] = {}
         self._pubs: dict[str, tuple[Any, W.Sequencer]] = {}
         self._entities: list[Any] = []
         self._unlisten: list[Callable[[], None]] = []
@@ -290,6 +295,10 @@ class Ros2Node:
                     # the principal is the node (session zid / node id): its estop and reset_estop
                     # clients are two entities of one operator
                     self.peers[gid] = (parts[5], name, f"{parts[2]}/{parts[3]}", f"node {parts[8][:64]}")
+                waiting = gid in self._awaiting
+            if waiting:
+                with contextlib.suppress(RuntimeError):
+                    self.loop.call_soon_threadsafe(self._release_awaiting, gid)
             return
         with self._lock:
             self.peers.pop(gid, None)
@@ -477,9 +486,40 @@ class Ros2Node:
 
         return cb
 
-    def _handle_service(self, r: Resolved, query: zenoh.Query, att: bytes | None) -> None:
+    def _await_token(self, att: bytes | None, then: Callable[[], None]) -> bool:
+        """Loop: hold a call from a sender whose attachment names a GID we have no token for yet,
+        until the token comes or `TOKEN_GRACE_S` passes (then it runs as what it is: anonymous).
+        Held calls still count against `MAX_PENDING_QUERIES`, so a flood of them stays bounded."""
+        if not self.rmw or self._closed:
+            return False
+        a = W.Attachment.decode(att)
+        if a is None:
+            return False
+        with self._lock:
+            if a.gid in self.peers:
+                return False
+            first = a.gid not in self._awaiting
+            self._awaiting.setdefault(a.gid, []).append(then)
+        if first:
+            self.loop.call_later(TOKEN_GRACE_S, self._release_awaiting, a.gid)
+        self._count("service_calls_awaiting_token")
+        return True
+
+    def _release_awaiting(self, gid: bytes) -> None:
+        """Loop: the token came, or the grace is over: run the held calls (each decides afresh)."""
+        with self._lock:
+            calls = self._awaiting.pop(gid, [])
+        for call in calls:
+            call()
+
+    def _handle_service(self, r: Resolved, query: zenoh.Query, att: bytes | None, held: bool = False) -> None:
+        if not held and self._await_token(att, lambda: self._handle_service(r, query, att, held=True)):
+            return
         with self._lock:
             self._queries -= 1
+        if self._closed:
+            query.drop()
+            return
         name, svc = r.ep.name, self.service
         p = self._principal(att, "SC", name)
         req: api.Request | None = None
