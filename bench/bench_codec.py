@@ -28,6 +28,8 @@ from p3dx_rt.arcos import commands as C  # noqa: E402
 from p3dx_rt.arcos import packets as P  # noqa: E402
 from p3dx_rt.arcos.framing import Frame, StreamParser, checksum  # noqa: E402
 from p3dx_rt.arcos.units import Odometry, sip_to_state, units_for_subclass  # noqa: E402
+from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig  # noqa: E402
+from p3dx_rt.drivers.fake.packets_out import config_packet  # noqa: E402
 
 
 def mobilesim_like_sip(i: int) -> P.Sip:
@@ -185,17 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     sip = mobilesim_like_sip(3)
     sip_frame = StreamParser().feed(P.encode_sip(sip))[0]
     decoded = P.decode_sip(sip_frame)
-    cfg = P.ConfigPacket(
-        robot_class="Pioneer",
-        subclass="p3dx-sh",
-        serial_number="FAKE0001",
-        rot_vel_top=500,
-        trans_vel_top=2200,
-        name="FakeP3DX",
-        sip_cycle=100,
-        watchdog=2000,
-    )
-    cfg_frame = StreamParser().feed(P.encode_config(cfg))[0]
+    cfg_frame = StreamParser().feed(config_packet(FakeRobot(FakeRobotConfig())))[0]
+    cfg = P.decode_config(cfg_frame)  # the fake robot's own, every field set
     vel_frame = StreamParser(None).feed(C.vel(-300))[0]
     sync = P.SyncReply("FakeP3DX", "Pioneer", "p3dx-sh")
     sync_frame = StreamParser().feed(P.encode_sync_reply(sync))[0]

@@ -25,6 +25,7 @@ import argparse
 import asyncio
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,22 @@ from bench.common import figure, pct, print_figures, write_results  # noqa: E402
 from p3dx_rt.arcos.commands import Cmd  # noqa: E402
 
 
+async def _drive_then(r: Any, fe: Any, act: Callable[[], Awaitable[None]]) -> tuple[float, float]:
+    """A arms and drives at 0.3 m/s, then `act` runs: (when it ran, when VEL 0 reached the wire)."""
+    from support import wait_for
+
+    t0 = r.wire.now()
+    await fe.arm("A")
+    await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=10)
+    await fe.drive("A", 0.3)
+    await wait_for(lambda: len(r.wire.motion(t0)) >= 5, timeout=10)
+    t_act = r.wire.now()
+    await act()
+    await wait_for(lambda: r.wire.zero_after(t_act), timeout=3)
+    zero_at = next(t for t, c in list(r.robot.received_commands) if t >= t_act and c.cmd == Cmd.VEL and c.int_arg == 0)
+    return t_act, zero_at
+
+
 async def _stop_latch(front_name: str, hold_s: float) -> dict[str, Any]:
     from support import wait_for
     from support.contract import FRONTS, rig
@@ -47,17 +64,7 @@ async def _stop_latch(front_name: str, hold_s: float) -> dict[str, Any]:
         fe = FRONTS[front_name](r)
         await fe.setup()
         try:
-            t0 = r.wire.now()
-            await fe.arm("A")
-            await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=10)
-            await fe.drive("A", 0.3)
-            await wait_for(lambda: len(r.wire.motion(t0)) >= 5, timeout=10)
-            t_stop = r.wire.now()
-            await fe.stop("B")
-            await wait_for(lambda: r.wire.zero_after(t_stop), timeout=3)
-            zero_at = next(
-                t for t, c in list(r.robot.received_commands) if t >= t_stop and c.cmd == Cmd.VEL and c.int_arg == 0
-            )
+            t_stop, zero_at = await _drive_then(r, fe, lambda: fe.stop("B"))
             await wait_for(lambda: r.svc.state is ServiceState.READY, timeout=10)
             n0 = fe.refusals()
             t_rest = time.monotonic()
@@ -82,17 +89,7 @@ async def _owner_gone(front_name: str) -> dict[str, Any]:
         fe = FRONTS[front_name](r)
         await fe.setup()
         try:
-            t0 = r.wire.now()
-            await fe.arm("A")
-            await wait_for(lambda: r.wire.enables(t0) >= 1, timeout=10)
-            await fe.drive("A", 0.3)
-            await wait_for(lambda: len(r.wire.motion(t0)) >= 5, timeout=10)
-            t_gone = r.wire.now()
-            await fe.vanish("A")
-            await wait_for(lambda: r.wire.zero_after(t_gone), timeout=3)
-            zero_at = next(
-                t for t, c in list(r.robot.received_commands) if t >= t_gone and c.cmd == Cmd.VEL and c.int_arg == 0
-            )
+            t_gone, zero_at = await _drive_then(r, fe, lambda: fe.vanish("A"))
             n0 = fe.refusals()
             await wait_for(lambda: fe.refusals() >= n0 + 5, timeout=10)
             return {"gone_to_vel0_ms": (zero_at - t_gone) * 1000.0, "motion_after": len(r.wire.motion(zero_at + 1e-6))}
