@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .model import wrap_angle
-from .reference import RefSample
+from .reference import RefSample, TrajectoryBase
 
 __all__ = ["Excite", "ExciteTrajectory"]
 
@@ -55,7 +55,7 @@ class Excite(BaseModel):
         return ExciteTrajectory(self)
 
 
-class ExciteTrajectory:
+class ExciteTrajectory(TrajectoryBase):
     duration: float | None = None
 
     def __init__(self, spec: Excite) -> None:
@@ -89,7 +89,7 @@ class ExciteTrajectory:
         VX, VY = co * vx - so * vy, so * vx + co * vy
         return X, Y, VX, VY, om
 
-    def sample(self, t: float) -> Any:
+    def sample(self, t: float) -> RefSample:
         X, Y, VX, VY, om = self._rows(float(t), math)
         return RefSample(X, Y, wrap_angle(math.atan2(VY, VX)), VX, VY, om)
 

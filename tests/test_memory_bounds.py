@@ -8,11 +8,11 @@ job `_make_job` builds, then the prefetch after the write) for thousands of tick
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import pytest
 
 from p3dx_rt.config import load_config
+from p3dx_rt.reference import RefSample, Trajectory, TrajectoryBase
 from p3dx_rt.services.runtime.robot_service import _default_controller
 from p3dx_rt.services.runtime.ticking import _make_job
 from p3dx_rt.services.runtime.trajectory_prep import PREFETCH_BATCH, _build_trajectory, _Trajectory
@@ -24,14 +24,13 @@ CIRCLE = {"type": "circle", "center_x": 0.0, "center_y": 1.0, "radius": 1.0, "om
 BOUND = PREFETCH_BATCH + 3
 
 
-class _ScalarOnly:
-    """A sampler without `sample_many` (the prefetch's one-sample branch)."""
+class _ScalarOnly(TrajectoryBase):
+    """A sampler that writes only `sample` (its batches are the base's one `sample` per time)."""
 
-    def __init__(self, built: Any) -> None:
+    def __init__(self, built: Trajectory) -> None:
         self._built = built
-        self.duration = None
 
-    def sample(self, t: float) -> Any:
+    def sample(self, t: float) -> RefSample:
         return self._built.sample(t)
 
 
@@ -60,11 +59,11 @@ def test_the_reference_cache_of_an_endless_circle_stays_bounded(skip_every: int)
     assert misses == 1, f"{misses} ticks sampled themselves (only the first should)"
 
 
-def test_the_one_sample_prefetch_is_bounded_too() -> None:
+def test_a_scalar_only_samplers_prefetch_is_bounded_too() -> None:
     spec, built = _build_trajectory(dict(CIRCLE))
     traj = _Trajectory(spec, _ScalarOnly(built), 0, None)
     worst, misses = _run_ticks(traj, 3000)
-    assert worst <= 5, f"the one-sample cache grew to {worst} entries"
+    assert worst <= BOUND, f"the scalar sampler's cache grew to {worst} entries"
     assert misses == 1
 
 

@@ -7,7 +7,10 @@ dict or JSON text. ``spec.build()`` (or :func:`build`) gives a :class:`Trajector
 - ``sample(t) -> RefSample(x, y, theta, vx, vy, omega)`` exact at any t (the controller needs k, k+1
   and k+2), in plain floats, a few microseconds per call;
 - ``sample_many(ts) -> ndarray (n, 6)`` with the same columns, for the simulator and plots;
-- ``duration``: seconds, or ``None`` for an endless reference.
+- ``duration``: seconds, or ``None`` for an endless reference;
+- the plan's facts: ``base`` (the nominal path it re-times), ``limits``, ``approach_s``,
+  ``time_scale`` and ``binding`` (:class:`Trajectory`; :class:`TrajectoryBase` gives a sampler
+  the neutral ones and batches from ``sample``).
 
 theta is the direction of travel, atan2(vy, vx), wrapped to (-pi, pi]; where the reference is at rest
 (start/end of a waypoint path, a zero-speed line) it is the path's tangent, so it never jumps to 0.
@@ -22,7 +25,7 @@ without running it), ``registry`` (the spec types, parsing, planning).
 
 from __future__ import annotations
 
-from ..reference import RefSample, Trajectory
+from ..reference import Binding, RefSample, Trajectory, TrajectoryBase
 from .approach import PlannedTrajectory, Segment, rotate_drive_rotate_s, segments, with_approach
 from .base import MAX_SPEED_M_S, START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose
 from .paths import Circle, CircleTrajectory, Figure8, Figure8Trajectory, Line, LineTrajectory
@@ -35,6 +38,8 @@ from .waypoints import Waypoints, WaypointsTrajectory
 __all__ = [
     "RefSample",
     "Trajectory",
+    "TrajectoryBase",
+    "Binding",
     "Circle",
     "Line",
     "Figure8",

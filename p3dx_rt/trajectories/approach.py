@@ -13,14 +13,17 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from ..reference import RefSample, Trajectory
-from .base import START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose, _Sampler, _wrap_np
+from ..reference import RefSample, Trajectory, TrajectoryBase
+from .base import START_TOL_M, START_TOL_RAD, START_TOL_SPEED, ProfileLimits, StartPose, _wrap_np
 from .profile import ProfiledTrajectory, _smooth
 from .timescale import ScaledPath
+
+if TYPE_CHECKING:
+    from .pathspec import _PathSpec
 
 #: a turn smaller than this is not driven; a drive shorter than this is left to the controller
 _MIN_TURN_RAD = math.radians(2.0)
@@ -133,17 +136,23 @@ class _Drive(_Piece):
         return self.x + self.dist * self.c, self.y + self.dist * self.s
 
 
-class PlannedTrajectory(_Sampler):
+class PlannedTrajectory(TrajectoryBase):
     """Approach pieces (brake, turns, drive, each from rest to rest) followed by the profiled path."""
 
-    def __init__(self, pieces: list[_Piece], path: Any) -> None:
+    def __init__(self, pieces: list[_Piece], path: Trajectory) -> None:
         self.pieces = pieces
         self.path = path
-        self.base = path.base
         self._starts = list(itertools.accumulate([0.0] + [p.duration for p in pieces]))
         self.approach_s = self._starts[-1]
+        # the path's plan facts are this plan's: the approach is driven inside the same limits
+        self.limits = path.limits
         self.time_scale = path.time_scale
-        self.duration: float | None = None if path.duration is None else self.approach_s + path.duration
+        self.binding = path.binding
+        self.duration = None if path.duration is None else self.approach_s + path.duration
+
+    @property
+    def base(self) -> Trajectory:
+        return self.path.base
 
     def sample(self, t: float) -> RefSample:
         return RefSample(*(float(v) for v in self._many(np.array([t]))[0]))
@@ -187,22 +196,24 @@ def approach_pieces(start: StartPose, p1: tuple[float, float], th1: float, lim: 
 
 
 def plan_path(
-    spec: Any, start: StartPose | None = None, limits: ProfileLimits | None = None, *, nominal: Any = None
+    spec: _PathSpec,
+    start: StartPose | None = None,
+    limits: ProfileLimits | None = None,
+    *,
+    nominal: Trajectory | None = None,
 ) -> Trajectory:
     """The trajectory to drive for a path spec (see :func:`p3dx_rt.trajectories.plan`)."""
     base = nominal if nominal is not None else spec.nominal()
     if spec.profile == "none":
-        built: Trajectory = base
-        return built
+        return base
     lim = spec.profile_limits(limits or ProfileLimits())
-    path: Any = ProfiledTrajectory(base, lim)
+    path: Trajectory = ProfiledTrajectory(base, lim)
     if path.time_scale < 1.0 and base.duration is not None:
         path = ScaledPath(base, lim)  # slowed only where the nominal timing asks for more than the limits
-    planned: Trajectory = with_approach(path, start, lim)
-    return planned
+    return with_approach(path, start, lim)
 
 
-def with_approach(path: Any, start: StartPose | None, lim: ProfileLimits) -> Any:
+def with_approach(path: Trajectory, start: StartPose | None, lim: ProfileLimits) -> Trajectory:
     """``path`` preceded by the approach from ``start`` (the path itself when the robot is on its start)."""
     if start is None:
         return path
@@ -217,24 +228,23 @@ def with_approach(path: Any, start: StartPose | None, lim: ProfileLimits) -> Any
     return PlannedTrajectory(pieces, path) if pieces else path
 
 
-def segments(traj: Any) -> list[Segment]:
+def segments(traj: Trajectory) -> list[Segment]:
     """The pieces of a built trajectory in order (an unplanned one is a single "path" segment)."""
     out: list[Segment] = []
     t = 0.0
-    for p in getattr(traj, "pieces", []):
-        out.append(Segment(p.kind, t, p.duration, dict(p.detail)))
-        t += p.duration
-    path = getattr(traj, "path", traj)
-    detail: dict[str, float] = {}
-    scale = getattr(path, "time_scale", None)
-    if scale is not None:
-        detail["time_scale"] = float(scale)
-    out.append(Segment("path", t, getattr(path, "duration", None), detail))
+    path = traj
+    if isinstance(traj, PlannedTrajectory):
+        for p in traj.pieces:
+            out.append(Segment(p.kind, t, p.duration, dict(p.detail)))
+            t += p.duration
+        path = traj.path
+    # a profiled path says how much slower than nominal it runs; a nominal one has nothing to say
+    detail = {"time_scale": float(path.time_scale)} if path.limits is not None else {}
+    out.append(Segment("path", t, path.duration, detail))
     return out
 
 
-def rotate_drive_rotate_s(start: StartPose, traj: Any, lim: ProfileLimits) -> float:
+def rotate_drive_rotate_s(start: StartPose, traj: Trajectory, lim: ProfileLimits) -> float:
     """Time of the plain turn-drive-turn approach from ``start`` to the start of ``traj``'s path."""
-    base = getattr(traj, "base", traj)
-    r0 = base.sample(0.0)
+    r0 = traj.base.sample(0.0)
     return sum(p.duration for p in approach_pieces(start, (r0.x, r0.y), r0.theta, lim))

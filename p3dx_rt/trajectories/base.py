@@ -16,20 +16,6 @@ _COORD = 1.0e4  # |x|, |y| bound (m): a typo like 1e9 is rejected rather than si
 _TWO_PI = 2.0 * math.pi
 
 
-class _Sampler:
-    """Shared batch interface: subclasses provide ``_many`` (wrapped theta)."""
-
-    def _many(self, ts: np.ndarray) -> np.ndarray:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-    def sample_many(self, ts: np.ndarray, unwrap: bool = False) -> np.ndarray:
-        """Rows (x, y, theta, vx, vy, omega) at each t; ``unwrap=True`` makes theta continuous."""
-        out = self._many(np.asarray(ts, dtype=float).ravel())
-        if unwrap and len(out):
-            out[:, 2] = np.unwrap(out[:, 2])
-        return out
-
-
 def _wrap_np(a: np.ndarray) -> np.ndarray:
     w = np.mod(a + math.pi, _TWO_PI)
     w = np.where(w <= 0.0, w + _TWO_PI, w)
@@ -60,8 +46,22 @@ class ProfileLimits(BaseModel):
 
     def capped(self, **caps: float | None) -> ProfileLimits:
         """These limits, each lowered to the given cap where the cap is smaller."""
-        upd = {k: min(getattr(self, k), float(v)) for k, v in caps.items() if v is not None}
+        now = self.model_dump()
+        upd = {k: min(now[k], float(v)) for k, v in caps.items() if v is not None}
         return self.model_copy(update=upd)
+
+    def of(self, demand: str) -> float:
+        """The limit on one kind of demand: "speed", "accel", "turn_rate" or "turn_accel" (`DEMANDS`)."""
+        return {
+            "speed": self.max_speed_m_s,
+            "accel": self.max_accel_m_s2,
+            "turn_rate": self.max_turn_rate_rad_s,
+            "turn_accel": self.max_turn_accel_rad_s2,
+        }[demand]
+
+
+#: the kinds of demand a reference makes, in the order reports list them
+DEMANDS = ("speed", "accel", "turn_rate", "turn_accel")
 
 
 Coord = Annotated[float, Field(ge=-_COORD, le=_COORD)]

@@ -9,8 +9,8 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..model import wrap_angle
-from ..reference import RefSample
-from .base import _TWO_PI, MAX_SPEED_M_S, Angle, Coord, _Sampler, _wrap_np
+from ..reference import RefSample, TrajectoryBase
+from .base import _TWO_PI, MAX_SPEED_M_S, Angle, Coord, _wrap_np
 from .pathspec import _PathSpec
 
 # ------------------------------------------------------------------------------------------------
@@ -39,7 +39,7 @@ class Circle(_PathSpec):
         return CircleTrajectory(self)
 
 
-class CircleTrajectory(_Sampler):
+class CircleTrajectory(TrajectoryBase):
     duration: float | None = None
 
     def __init__(self, spec: Circle) -> None:
@@ -108,7 +108,7 @@ class Line(_PathSpec):
         return LineTrajectory(self)
 
 
-class LineTrajectory(_Sampler):
+class LineTrajectory(TrajectoryBase):
     def __init__(self, spec: Line) -> None:
         self.spec = spec
         self._c, self._s = math.cos(spec.heading), math.sin(spec.heading)
@@ -183,7 +183,7 @@ class Figure8(_PathSpec):
         return Figure8Trajectory(self)
 
 
-class Figure8Trajectory(_Sampler):
+class Figure8Trajectory(TrajectoryBase):
     duration: float | None = None
 
     def __init__(self, spec: Figure8) -> None:

@@ -5,43 +5,45 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .approach import segments
-from .base import ProfileLimits, StartPose
-from .profile import _LIMIT_FIELD, bounded_peaks
+from .approach import PlannedTrajectory, segments
+from .base import DEMANDS, ProfileLimits, StartPose
+from .pathspec import _PathSpec
+from .profile import bounded_peaks
 from .registry import parse_trajectory, plan
+from .timescale import ScaledPath
 
 #: a peak within this fraction of its limit counts as binding
 _BINDS = 0.98
 
 
-def describe_plan(spec: Any, limits: ProfileLimits | None = None, start: StartPose | None = None) -> dict[str, Any]:
+def describe_plan(spec: object, limits: ProfileLimits | None = None, start: StartPose | None = None) -> dict[str, Any]:
     """A JSON-ready description of the trajectory ``spec`` planned from ``start`` inside ``limits``.
 
     ``slowed`` says which limit made the path slower than its nominal timing, where (nominal time
     of the largest demand) and by how much (the time scale); ``binding`` lists every limit the plan
     reaches. Raises what :func:`p3dx_rt.trajectories.plan` raises for a bad spec.
     """
-    spec = parse_trajectory(spec)
+    parsed = parse_trajectory(spec)
     lim = limits or ProfileLimits()
-    built = plan(spec, start, lim)
-    dur = getattr(built, "duration", None)
+    built = plan(parsed, start, lim)
+    dur = built.duration
     horizon = dur if dur is not None and math.isfinite(dur) else 120.0
     peaks = bounded_peaks(built, horizon)
-    eff = spec.profile_limits(lim) if hasattr(spec, "profile_limits") else lim
-    binding = [n for n, f in _LIMIT_FIELD.items() if peaks[n] >= _BINDS * getattr(eff, f)]
-    path = getattr(built, "path", built)
-    slowed = getattr(path, "binding", None)
-    approach = float(getattr(built, "approach_s", 0.0))
+    eff = parsed.profile_limits(lim) if isinstance(parsed, _PathSpec) else lim
+    binding = [n for n in DEMANDS if peaks[n] >= _BINDS * eff.of(n)]
+    path = built.path if isinstance(built, PlannedTrajectory) else built
+    slowed = path.binding
+    approach = built.approach_s
+    stretches = path.slowed if isinstance(path, ScaledPath) else []
     return {
-        "type": getattr(spec, "type", type(spec).__name__),
-        "profile": getattr(spec, "profile", None),
+        "type": parsed.type,
+        "profile": parsed.profile if isinstance(parsed, _PathSpec) else None,
         "duration_s": dur,
         "approach_s": approach,
-        "time_scale": float(getattr(path, "time_scale", 1.0)),
+        "time_scale": float(path.time_scale),
         "slowed": dict(slowed) if slowed else None,
         "slowed_stretches": [
-            {**st, "from_s": st["from_s"] + approach, "to_s": st["to_s"] + approach}
-            for st in getattr(path, "slowed", [])
+            {**st, "from_s": st["from_s"] + approach, "to_s": st["to_s"] + approach} for st in stretches
         ],
         "segments": [
             {"kind": s.kind, "start_s": s.start_s, "duration_s": s.duration_s, **s.detail} for s in segments(built)

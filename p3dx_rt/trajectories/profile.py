@@ -7,22 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from ..reference import RefSample, Trajectory
-from .base import ProfileLimits, _Sampler
+from ..reference import Binding, RefSample, Trajectory, TrajectoryBase
+from .base import ProfileLimits
 
 _CHECK_DT = 0.02  # s, grid on which a plan's limits are verified
 _T_RAMP_MIN = 2.0  # s, shortest speed ramp: keeps the ramp lag (about T^2 a / 2) near the steady floor
 
 
-_LIMIT_FIELD = {
-    "speed": "max_speed_m_s",
-    "accel": "max_accel_m_s2",
-    "turn_rate": "max_turn_rate_rad_s",
-    "turn_accel": "max_turn_accel_rad_s2",
-}
-
-
-def _peak_time(base: Any, ts: np.ndarray, name: str) -> float:
+def _peak_time(base: Trajectory, ts: np.ndarray, name: str) -> float:
     """Nominal time of the largest demand of one kind (speed, accel, turn_rate, turn_accel)."""
     arr = base.sample_many(ts)
     if len(arr) < 2:
@@ -90,7 +82,7 @@ def _within(p: dict[str, float], lim: ProfileLimits, slack: float = 1.0 + 1e-6) 
     )
 
 
-class ProfiledTrajectory(_Sampler):
+class ProfiledTrajectory(TrajectoryBase):
     """A nominal path re-timed: tau(t) with d tau/dt = sigma(t) rising 0 -> c, cruise c, falling to 0.
 
     Position is the nominal path's at tau; velocities scale by sigma. sigma follows 3u^2 - 2u^3
@@ -98,8 +90,8 @@ class ProfiledTrajectory(_Sampler):
     at rest. ``c`` <= 1 slows the whole path when the nominal one is faster than the limits allow.
     """
 
-    def __init__(self, base: Any, limits: ProfileLimits) -> None:
-        self.base = base
+    def __init__(self, base: Trajectory, limits: ProfileLimits) -> None:
+        self._base = base
         self.limits = limits
         D = base.duration
         horizon = D if D is not None else 120.0
@@ -119,13 +111,13 @@ class ProfiledTrajectory(_Sampler):
         }
         c = min(1.0, *allow.values())
         #: what slowed the path: the limit, the nominal demand, the limit's value and where (nominal time)
-        self.binding: dict[str, Any] | None = None
+        self.binding: Binding | None = None
         name = min(allow, key=lambda n: allow[n])
         if allow[name] < 1.0:
             self.binding = {
                 "limit": name,
                 "nominal_peak": nom[name],
-                "limit_value": getattr(limits, _LIMIT_FIELD[name]),
+                "limit_value": limits.of(name),
                 "at_nominal_s": _peak_time(base, ts, name),
                 "scale": allow[name],
             }
@@ -142,6 +134,10 @@ class ProfiledTrajectory(_Sampler):
             k *= 1.2
             c *= 0.97
         self.time_scale = self.c
+
+    @property
+    def base(self) -> Trajectory:
+        return self._base
 
     def _set(self, c: float, ramp: float, D: float | None) -> None:
         if D is not None and c * ramp > D:

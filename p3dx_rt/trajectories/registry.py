@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated, Any, Union
+from typing import TYPE_CHECKING, Annotated, Any, Union, cast
 
 from pydantic import BaseModel, Field, TypeAdapter
 
@@ -17,7 +17,7 @@ from .waypoints import Waypoints
 
 
 def plan(
-    spec: Any,
+    spec: object,
     start: StartPose | None = None,
     limits: ProfileLimits | None = None,
     *,
@@ -32,11 +32,10 @@ def plan(
     and turns onto the path's heading. Pass ``nominal`` (the spec's already built nominal path) to
     avoid rebuilding it.
     """
-    spec = parse_trajectory(spec)
-    if not isinstance(spec, _PathSpec):
-        built: Trajectory = spec.build()
-        return built
-    return plan_path(spec, start, limits, nominal=nominal)
+    parsed = parse_trajectory(spec)
+    if not isinstance(parsed, _PathSpec):
+        return parsed.build()
+    return plan_path(parsed, start, limits, nominal=nominal)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -51,16 +50,16 @@ if TYPE_CHECKING:  # the checker wants the members spelled out; at run time the 
     TrajectorySpec = Annotated[Circle | Line | Figure8 | Waypoints | VelocityMode | Excite, Field(discriminator="type")]
 else:
     TrajectorySpec = Annotated[Union[SPEC_TYPES], Field(discriminator="type")]  # noqa: UP007
-_ADAPTER: TypeAdapter[Any] = TypeAdapter(TrajectorySpec)
+_ADAPTER: TypeAdapter[TrajectorySpec] = TypeAdapter(TrajectorySpec)
 
 
-def parse_trajectory(obj: Any) -> Any:
+def parse_trajectory(obj: object) -> TrajectorySpec:
     """Validate a dict (or JSON str/bytes, or an existing spec) into a trajectory spec.
 
     Raises ``pydantic.ValidationError`` (a ``ValueError``) naming the offending field.
     """
     if isinstance(obj, SPEC_TYPES):
-        return obj
+        return cast("TrajectorySpec", obj)  # one of the union's members (SPEC_TYPES is the union)
     if isinstance(obj, (str, bytes, bytearray)):
         return _ADAPTER.validate_json(obj)
     return _ADAPTER.validate_python(obj)
@@ -71,7 +70,6 @@ def trajectory_json_schema() -> dict[str, Any]:
     return _ADAPTER.json_schema()
 
 
-def build(spec: Any) -> Trajectory:
+def build(spec: object) -> Trajectory:
     """Build a sampler from a spec (or anything :func:`parse_trajectory` accepts)."""
-    built: Trajectory = parse_trajectory(spec).build()
-    return built
+    return parse_trajectory(spec).build()

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from ..reference import RefSample
-from .base import ProfileLimits, _Sampler
-from .profile import _LIMIT_FIELD, _T_RAMP_MIN, _smooth, _within, bounded_peaks
+from ..reference import Binding, RefSample, Trajectory, TrajectoryBase
+from .base import ProfileLimits
+from .profile import _T_RAMP_MIN, _smooth, _within, bounded_peaks
 
 _DTAU = 0.01  # s of nominal time per grid step
 _WINDOW_S = 1.0  # s of nominal time: width over which a corner's bound is spread
@@ -49,7 +49,7 @@ def _rest_ramp(tau: np.ndarray, ramp_s: float) -> np.ndarray:
     return out
 
 
-class ScaledPath(_Sampler):
+class ScaledPath(TrajectoryBase):
     """A finite nominal path slowed locally to ``limits``, from rest to rest.
 
     ``time_scale`` is the smallest rate (the slowest point relative to the nominal timing);
@@ -57,11 +57,11 @@ class ScaledPath(_Sampler):
     slower than nominal (planned start and end time, the smallest rate there).
     """
 
-    def __init__(self, base: Any, limits: ProfileLimits, margin: float = 0.97) -> None:
+    def __init__(self, base: Trajectory, limits: ProfileLimits, margin: float = 0.97) -> None:
         D = base.duration
         if D is None:
             raise ValueError("only a path that ends can be time-scaled locally")
-        self.base = base
+        self._base = base
         self.limits = limits
         # 10 ms of nominal time, coarser on a very long path so the grid stays bounded
         tau = np.linspace(0.0, D, min(max(int(math.ceil(D / _DTAU)), 8), _MAX_GRID) + 1)
@@ -112,17 +112,21 @@ class ScaledPath(_Sampler):
         names = ("speed", "turn_rate", "accel", "turn_accel")
         name = names[int(np.argmin(caps[1:, k]))]
         peak = {"speed": sp[k], "turn_rate": abs(om[k]), "accel": dsp[k], "turn_accel": dom[k]}[name]
-        self.binding: dict[str, Any] | None = None
+        self.binding: Binding | None = None
         if self.time_scale < 0.999:
             self.binding = {
                 "limit": name,
                 "nominal_peak": float(peak),
-                "limit_value": float(getattr(limits, _LIMIT_FIELD[name])),
+                "limit_value": float(limits.of(name)),
                 "at_nominal_s": float(tau[k]),
                 "at_s": float(np.interp(tau[k], self._tau, self._t)),
                 "scale": self.time_scale,
             }
         self.slowed = self._stretches()
+
+    @property
+    def base(self) -> Trajectory:
+        return self._base
 
     def _set(self, tau: np.ndarray, sig: np.ndarray) -> None:
         """Time the rate profile, then smooth it in time so the acceleration has no steps.

@@ -7,12 +7,11 @@ import collections
 import math
 from typing import Literal
 
-import numpy as np
 from pydantic import Field
 
 from ..model import wrap_angle
-from ..reference import RefSample
-from .base import MAX_SPEED_M_S, Angle, Coord, _Sampler, _Spec
+from ..reference import RefSample, TrajectoryBase
+from .base import MAX_SPEED_M_S, Angle, Coord, _Spec
 
 
 class VelocityMode(_Spec):
@@ -45,7 +44,7 @@ def _arc_pose(x: float, y: float, th: float, v: float, om: float, dt: float) -> 
     return x + r * (math.sin(th1) - math.sin(th)), y - r * (math.cos(th1) - math.cos(th)), th1
 
 
-class VelocityTrajectory(_Sampler):
+class VelocityTrajectory(TrajectoryBase):
     #: how many past command segments are kept for sampling in the past
     HISTORY = 1024
 
@@ -85,7 +84,3 @@ class VelocityTrajectory(_Sampler):
     def _find(self, t: float) -> tuple[float, float, float, float, float, float]:
         k = bisect.bisect_right(self._t_starts, t) - 1
         return self._seg[max(k, 0)]
-
-    def _many(self, ts: np.ndarray) -> np.ndarray:
-        ts = np.asarray(ts, dtype=float)
-        return np.array([self.sample(float(t)) for t in ts.ravel()], dtype=float).reshape(-1, 6)

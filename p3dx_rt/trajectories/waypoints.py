@@ -10,8 +10,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from ..reference import RefSample
-from .base import MAX_SPEED_M_S, Coord, ProfileLimits, _Sampler
+from ..reference import RefSample, TrajectoryBase
+from .base import MAX_SPEED_M_S, Coord, ProfileLimits
 from .pathspec import _PathSpec
 
 # 5-point Gauss-Legendre nodes/weights on [0, 1]
@@ -92,7 +92,7 @@ def _natural_spline_coefs(pts: list[tuple[float, float]]) -> list[tuple[float, .
     return [tuple(c) for c in coefs]
 
 
-class WaypointsTrajectory(_Sampler):
+class WaypointsTrajectory(TrajectoryBase):
     """The nominal waypoint path: arc length at constant ``speed`` from t = 0, held at the end."""
 
     def __init__(self, spec: Waypoints) -> None:

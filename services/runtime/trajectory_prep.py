@@ -58,23 +58,19 @@ class _Trajectory:
 
     def prefetch(self, j: int, T: float) -> None:
         """Sample r(jT) ahead of its tick (after a write, off the critical path); when it is not
-        cached yet, the next `PREFETCH_BATCH` samples in one vectorised call (`sample_many` gives
-        the same numbers as `sample`, at about the cost of one scalar sample)."""
+        cached yet, the next `PREFETCH_BATCH` samples in one batch (`sample_many` gives the same
+        numbers as `sample`; vectorised, at about the cost of one scalar sample)."""
         refs = self._refs
         if j in refs:
             return
         # a tick at j - 3 asks for j: what is older than its next tick (j - 2) is never read again
         for old in [k for k in refs if k < j - 2]:
             del refs[old]
-        many = getattr(self.built, "sample_many", None)
-        if many is None:
-            refs[j] = self.built.sample(j * T)
-            return
         import numpy as np
 
         from p3dx_rt.reference import RefSample
 
-        rows = many(np.arange(j, j + PREFETCH_BATCH, dtype=float) * T).tolist()
+        rows = self.built.sample_many(np.arange(j, j + PREFETCH_BATCH, dtype=float) * T).tolist()
         for i, row in enumerate(rows):
             refs[j + i] = RefSample(*row)
 
@@ -83,17 +79,17 @@ class _Trajectory:
         inside the configured limits; on any failure keep the reference built at start."""
         self.planned = True
         self._refs.clear()
-        nominal = getattr(self.built, "base", None)
+        nominal = self.built.base
         spec = self.spec
-        if not _smooth(spec) or not hasattr(nominal, "sample"):
-            return
+        if not _smooth(spec) or nominal is self.built:
+            return  # not a profiled path: nothing to re-time or approach
         from p3dx_rt import trajectories as tr
 
         try:
             lim = service_profile_limits(limits)
             start = tr.StartPose(st.x, st.y, st.theta, st.v)
-            profiled = getattr(self.built, "limits", None)  # a profiled sampler's own limits
-            if profiled == spec.profile_limits(lim):
+            profiled = self.built.limits
+            if profiled is not None and profiled == spec.profile_limits(lim):
                 # the path was profiled off the loop inside these limits: only the approach is new
                 self.built = tr.with_approach(self.built, start, profiled)
             else:
@@ -184,13 +180,13 @@ class PreparedTrajectory:
             return None
         info = dict(self.preview)
         spec = self.spec
-        if st is None or self.limits is None or not _smooth(spec) or not hasattr(self.built, "base"):
+        if st is None or self.limits is None or not _smooth(spec) or self.built.base is self.built:
             return info
         from p3dx_rt import trajectories as tr
 
         lim = spec.profile_limits(service_profile_limits(self.limits))
         planned = tr.with_approach(self.built, tr.StartPose(st.x, st.y, st.theta, st.v), lim)
-        info["approach_s"] = float(getattr(planned, "approach_s", 0.0))
+        info["approach_s"] = planned.approach_s
         info["duration_s"] = planned.duration
         segs = tr.segments(planned)
         info["segments"] = [
@@ -265,14 +261,18 @@ def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> Prep
         return spec
     spec, built = _build_trajectory(spec, limits)
     if limits is not None:
-        scale = getattr(built, "time_scale", 1.0)
+        scale = built.time_scale
         if scale < MIN_TIME_SCALE:
-            why = getattr(built, "binding", None) or {}
+            why = built.binding
+            what = (
+                f" ({why['limit']} {why['nominal_peak']:.3g} against {why['limit_value']:.3g} at nominal "
+                f"t = {why['at_nominal_s']:.1f} s)"
+                if why is not None
+                else ""
+            )
             raise CommandRejected(
                 f"infeasible trajectory: the path fits the limits only at {scale * 100:.1f} % of its nominal "
-                f"timing ({why.get('limit', 'a limit')} {why.get('nominal_peak', float('nan')):.3g} against "
-                f"{why.get('limit_value', float('nan')):.3g} at nominal t = {why.get('at_nominal_s', 0.0):.1f} s); "
-                "widen its tightest turn or lengthen its period"
+                f"timing{what}; widen its tightest turn or lengthen its period"
             )
         try:
             # a smooth path is slowed to the limits where its nominal timing asks for more, so what is
