@@ -27,7 +27,17 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Front", "Principal", "ResetPolicy", "Authority", "AuthorityRefused", "LOCAL", "anonymous"]
+__all__ = [
+    "Front",
+    "Principal",
+    "ResetPolicy",
+    "Refusal",
+    "Authority",
+    "AuthorityRefused",
+    "LOCAL",
+    "anonymous",
+    "holder_name",
+]
 
 
 class Front(enum.StrEnum):
@@ -42,6 +52,27 @@ class Front(enum.StrEnum):
 class ResetPolicy(enum.StrEnum):
     LATCHER = "latcher"
     OPERATOR = "operator"
+
+
+class Refusal(enum.StrEnum):
+    """Why a command was refused, for programs: the reason's text is for people and may change.
+
+    A refusal whose cause is someone (who drives the robot, holds its lease, latched the e-stop,
+    holds the owner name) also names them in its `owner`.
+    """
+
+    ANONYMOUS = "anonymous"  # no live session token backs the sender: declare it, send from that session
+    NOT_OWNER = "not_owner"  # another principal drives the robot (`owner`): wait, or ask them to stop
+    NOT_LATCHER = "not_latcher"  # only who latched the e-stop (`owner`) may reset it (policy `latcher`)
+    BUSY = "busy"  # a motion runs (`owner` holds it): stop it first
+    LEASE_MISMATCH = "lease_mismatch"  # the lease is not the running motion's (`owner` holds that one)
+    NAME_TAKEN = "name_taken"  # another live session holds this owner name (`owner`): pick another
+    ESTOP_LATCHED = "estop_latched"  # reset first
+    STOP_LATCHED = "stop_latched"  # re-arm first
+    BLOCKED = "blocked"  # a safety rule holds the robot (bumper, stall, collision guard, battery, ...)
+    STATE = "state"  # not allowed in the present state (arm first, not connected, not at rest, ...)
+    INVALID = "invalid"  # the request itself is wrong (payload, spec, infeasible, too far away)
+    RATE_LIMITED = "rate_limited"  # faster than allowed, or the planner is busy: try again later
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,13 +125,22 @@ def anonymous(front: Front, claimed: str | None = None, detail: str = "") -> Pri
     return Principal(front, None, False, detail, claimed)
 
 
-class AuthorityRefused(Exception):
-    """A rule of the authority model refused a request; `rule` names it, `reason` says what to do."""
+def holder_name(p: Principal) -> str | None:
+    """How a refusal names the principal that holds the robot: the owner name of a Zenoh client
+    (what status shows as the lease's owner), else the principal's key (`ros2:<node>`, `local:local`)."""
+    return p.ident if p.front is Front.ZENOH and not p.anonymous else p.key
 
-    def __init__(self, rule: str, reason: str) -> None:
+
+class AuthorityRefused(Exception):
+    """A rule of the authority model refused a request; `rule` names it, `reason` says what to do,
+    `code` is the kind of refusal for programs and `owner` who holds the robot when that is why."""
+
+    def __init__(self, rule: str, reason: str, *, code: Refusal, owner: str | None = None) -> None:
         super().__init__(reason)
         self.rule = rule
         self.reason = reason
+        self.code = code
+        self.owner = owner
 
 
 @dataclass(slots=True)
@@ -119,9 +159,9 @@ class Authority:
     last_reset: dict[str, Any] | None = None
     refusals: dict[str, int] = field(default_factory=dict)
 
-    def _refuse(self, rule: str, reason: str) -> AuthorityRefused:
+    def _refuse(self, rule: str, reason: str, code: Refusal, owner: str | None = None) -> AuthorityRefused:
         self.refusals[rule] = self.refusals.get(rule, 0) + 1
-        return AuthorityRefused(rule, reason)
+        return AuthorityRefused(rule, reason, code=code, owner=owner)
 
     # ------------------------------------------------------------------ checks
     def check_live(self, command: str, p: Principal) -> None:
@@ -132,16 +172,22 @@ class Authority:
                 f"{command} refused: it came from an {p.describe()} (no live session token backs it); "
                 "send it from a client that holds its liveliness token (for ROS 2: a node whose publisher or "
                 "client token is live)",
+                Refusal.ANONYMOUS,
             )
 
-    def check_motion(self, command: str, p: Principal, owner_key: str | None) -> None:
-        """A motion request: live, and the running motion's owner if one runs."""
+    def check_motion(
+        self, command: str, p: Principal, owner_key: str | None, *, holder: Principal | None = None
+    ) -> None:
+        """A motion request: live, and the running motion's owner if one runs (`holder`, whose key
+        is `owner_key`, names it in the refusal)."""
         self.check_live(command, p)
         if owner_key is not None and p.key != owner_key:
             raise self._refuse(
                 "not_owner",
                 f"{command} refused: the robot is driven by {owner_key}, not by {p.describe()}; "
                 "wait until it stops or ask its operator to stop it",
+                Refusal.NOT_OWNER,
+                holder_name(holder) if holder is not None else owner_key,
             )
 
     def check_reset(self, p: Principal, estop_latched: bool) -> None:
@@ -157,6 +203,8 @@ class Authority:
                 f"reset refused: the e-stop was latched by {latch.by.describe()} and only that principal may "
                 f"reset it (safety.reset_by = 'latcher'); {p.describe()} may not. Ask them, or set "
                 "safety.reset_by = 'operator'",
+                Refusal.NOT_LATCHER,
+                holder_name(latch.by),
             )
 
     # ------------------------------------------------------------------ records

@@ -16,6 +16,7 @@ from typing import Annotated, Any, ClassVar, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from p3dx_rt.authority import Refusal
 from p3dx_rt.trajectories import TrajectorySpec
 
 SCHEMA_VERSION: Final = 1
@@ -46,12 +47,16 @@ ShortText = Annotated[str, Field(max_length=500)]
 
 
 class PayloadError(ValueError):
-    """A payload was refused; `reason` is one human-readable line, `errors` the field details."""
+    """A payload was refused; `reason` is one human-readable line, `errors` the field details,
+    `code` the kind of refusal for programs (a malformed payload unless said otherwise)."""
 
-    def __init__(self, reason: str, errors: list[dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self, reason: str, errors: list[dict[str, Any]] | None = None, *, code: Refusal = Refusal.INVALID
+    ) -> None:
         super().__init__(reason)
         self.reason = reason
         self.errors = errors or []
+        self.code = code
 
 
 class _Payload(BaseModel):
@@ -177,6 +182,10 @@ class CommandError(_Outbound):
     command: Annotated[str, Field(max_length=32)]
     reason: Annotated[str, Field(max_length=2000)]
     errors: list[dict[str, Any]] = Field(default_factory=list)
+    #: the kind of refusal (`p3dx_rt.authority.Refusal`): what a program branches on, not the reason's text
+    code: Refusal | None = None
+    #: who holds the robot when that is why (the Zenoh owner name, or a principal key such as ros2:<node>)
+    owner: Annotated[str, Field(max_length=200)] | None = None
 
 
 # --------------------------------------------------------------------------------------------

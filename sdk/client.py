@@ -258,7 +258,7 @@ class Robot:
         if reply is None:
             raise RobotLost(self._no_answer())
         if not reply.ok:
-            raise RobotRefused(name.replace("_", "-"), reply.reason)
+            raise RobotRefused(name.replace("_", "-"), reply.reason, reply.owner, reply.code)
         return S.CommandResult.model_validate(reply.body)
 
     async def arm(self) -> S.CommandResult:
@@ -309,7 +309,7 @@ class Robot:
 
     async def _ready(self, arm: bool) -> dict[str, Any]:
         if self._motion is not None and not self._motion.done:
-            raise RobotRefused("start", "this client already runs a motion; cancel it first")
+            raise RobotRefused("start", "this client already runs a motion; cancel it first", self.owner, "busy")
         st = await self.status_dict()
         t_end = time.monotonic() + 5.0
         while st.get("state") == "STOPPING" and time.monotonic() < t_end:
@@ -337,7 +337,7 @@ class Robot:
         if reply is None:
             raise RobotLost(self._no_answer())
         if not reply.ok:
-            raise RobotRefused("start", reply.reason)
+            raise RobotRefused("start", reply.reason, reply.owner, reply.code)
         run = Run(self, reply, self._heartbeat_s(st, heartbeat_s), duration)
         self.state = "RUNNING"
         self._motion = run

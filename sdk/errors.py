@@ -6,13 +6,7 @@ do to a user's program; programming mistakes (a bad spec) stay `ValueError`s.
 
 from __future__ import annotations
 
-import re
-
 __all__ = ["RobotError", "RobotRefused", "RobotLost", "MotionStopped"]
-
-#: the owner as the service's refusals name it: the safety supervisor's lease ("owned by 'alice'") or
-#: the authority rules' principal key ("driven by zenoh:alice", "driven by ros2:<node>")
-_OWNER = re.compile(r"owned by '([^']+)'|driven by (?:[a-z0-9]+):([^,;\s]+)")
 
 
 class RobotError(Exception):
@@ -20,14 +14,16 @@ class RobotError(Exception):
 
 
 class RobotRefused(RobotError):
-    """The service refused a command; nothing changed. `.reason` is its text, `.owner` who holds the
-    robot when that is why (else None)."""
+    """The service refused a command; nothing changed. `.reason` is its text (for people), `.code`
+    the kind of refusal (`p3dx_rt.authority.Refusal`'s values: "not_owner", "busy", "anonymous",
+    "estop_latched", "invalid", ...; for programs) and `.owner` who holds the robot when that is
+    why (else None). Both come from the reply's own fields, never from the text."""
 
-    def __init__(self, command: str, reason: str, owner: str | None = None) -> None:
+    def __init__(self, command: str, reason: str, owner: str | None = None, code: str | None = None) -> None:
         self.command = command
         self.reason = reason
-        m = _OWNER.search(reason)
-        self.owner = owner if owner is not None else (next(g for g in m.groups() if g) if m else None)
+        self.owner = owner
+        self.code = code
         super().__init__(reason if reason.startswith(f"{command} refused") else f"{command} refused: {reason}")
 
 

@@ -185,7 +185,7 @@ class Teleop(_Motion):
             raise RobotLost(self.robot._no_answer())
         if not reply.ok:
             if not self.sent:
-                raise RobotRefused("teleop", reply.reason)
+                raise RobotRefused("teleop", reply.reason, reply.owner, reply.code)
             self._finish(self.outcome or Outcome.STOPPED, self.reason or reply.reason)
             raise MotionStopped(describe_stop(self.outcome or Outcome.STOPPED, self.reason), self._outcome_name())
         if not self.sent:

@@ -79,6 +79,8 @@ class ServiceHandle:
         self._lat: collections.deque[float] = collections.deque(maxlen=100_000)
         self._ticks = 0
         self._test_start = (time.monotonic(), 0, 0)
+        #: the fake robot's truth log length when this test began (its clearance is this test's)
+        self.truth_from = 0
         self.svc: Any = None
         self.server: Any = None
         self.bridge: Any = None
@@ -185,7 +187,7 @@ class ServiceHandle:
         self._test_start = (time.monotonic(), self.svc.stats.misses, self._ticks)
         self._lat.clear()
         if self.server is not None:
-            self.on_loop(lambda: setattr(self, "_truth_from", len(self.server.robot.truth_history)))
+            self.on_loop(lambda: setattr(self, "truth_from", len(self.server.robot.truth_history)))
 
     def end_test(self, nodeid: str) -> TestStats:
         _, misses0, ticks0 = self._test_start
@@ -204,12 +206,12 @@ class ServiceHandle:
         if self.server is not None:
             self._clear_faults()
         t_end = time.monotonic() + timeout
-        bucket = self.bridge._build_bucket  # the next test gets the full burst of trajectory starts
+        burst = self.bridge.limits.build_rate[1]  # the next test gets the full burst of trajectory starts
         while time.monotonic() < t_end:
             st = svc.state
             try:
                 if st is S.IDLE:
-                    if bucket.tokens + (time.monotonic() - bucket.t) * bucket.rate >= bucket.burst:
+                    if self.bridge.trajectory_builds_available >= burst:
                         return
                 if st is S.RUNNING:
                     svc.stop()
@@ -258,7 +260,7 @@ class FakeHandle:
         truth log; inf with nothing in the world)."""
 
         def calc() -> float:
-            hist = list(self._robot.truth_history)[getattr(self._s, "_truth_from", 0) :]
+            hist = list(self._robot.truth_history)[self._s.truth_from :]
             world = self._robot.world
             if not hist:
                 x, y, th = self._robot.true_pose

@@ -92,7 +92,7 @@ def test_refused_while_owned(p3dx_robot_sync, p3dx_service):
     with connect_sync(robot=p3dx_service.robot_id, connect=p3dx_service.endpoint, owner="other") as other:
         with pytest.raises(RobotRefused) as exc:
             other.start(line_from(other.status()), arm=False)
-    assert exc.value.owner == "pytest"
+    assert exc.value.owner == "pytest" and exc.value.code == "not_owner"
     run.cancel()
 
 

@@ -34,9 +34,8 @@ async def zs() -> AsyncIterator[ZenohService]:
 async def at_rest(zs: ZenohService) -> AsyncIterator[None]:
     """Each test starts from a robot at rest, IDLE or READY, nothing latched, and the service's
     trajectory-build rate bucket refilled (it allows 2/s, burst 4)."""
-    bucket = zs.bridge._build_bucket
     t_end = time.monotonic() + 3
-    while bucket.tokens + (time.monotonic() - bucket.t) * bucket.rate < 2 and time.monotonic() < t_end:
+    while zs.bridge.trajectory_builds_available < 2 and time.monotonic() < t_end:
         await asyncio.sleep(0.02)
     yield
     svc = zs.svc
@@ -107,7 +106,43 @@ async def test_refusal_names_the_owner_and_changes_nothing(zs: ZenohService) -> 
         with pytest.raises(RobotRefused) as exc:
             await bob.start(circle_here(bob), arm=False)
         assert exc.value.owner == "alice" and "alice" in exc.value.reason
+        assert exc.value.code == "not_owner"
         assert not run.done and zs.svc.state is ServiceState.RUNNING
+        res = await run.cancel()
+    assert res.outcome is Outcome.STOPPED
+
+
+async def test_refusals_carry_their_code_and_owner_as_fields_over_zenoh(zs: ZenohService) -> None:
+    """While alice runs: bob's start and teleop are `not_owner`, a second session under alice's name
+    is `name_taken`, a forged lease is `lease_mismatch`; each names alice in the reply's own `owner`
+    field (the SDK reads no text). The raw `reply_err` keeps its old fields beside the new ones and
+    says which session answered."""
+    async with (
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice,
+        p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="bob") as bob,
+    ):
+        await wait_telemetry(alice)
+        run = await alice.start(circle_here(alice))
+        with pytest.raises(RobotRefused) as start:
+            await bob.start(circle_here(bob), arm=False)
+        with pytest.raises(RobotRefused) as teleop:
+            async with bob.teleop(arm=False) as t:
+                await t.send(0.1, 0.0)
+        # the name is checked after the (rate-limited) build: wait for one
+        await wait_for(lambda: zs.bridge.trajectory_builds_available >= 1, timeout=3)
+        async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as alice2:
+            with pytest.raises(RobotRefused) as taken:
+                await alice2.start(circle_here(alice2), arm=False)
+        assert (start.value.code, start.value.owner) == ("not_owner", "alice")
+        assert (teleop.value.code, teleop.value.owner) == ("not_owner", "alice")
+        assert (taken.value.code, taken.value.owner) == ("name_taken", "alice")
+
+        forged = await asyncio.to_thread(bob.remote.command, "heartbeat", owner="bob", lease="0" * 32, seq=1)
+        assert forged is not None and not forged.ok
+        assert {"ok", "command", "reason", "errors"} <= set(forged.body)  # the old fields stay
+        assert (forged.body["code"], forged.body["owner"]) == ("lease_mismatch", "alice")
+        assert forged.replier == (await bob.status_dict())["served_by"]["zid"]
+        assert not run.done and zs.svc.state is ServiceState.RUNNING  # nothing changed
         res = await run.cancel()
     assert res.outcome is Outcome.STOPPED
 
@@ -140,6 +175,10 @@ async def test_an_estop_says_who_sent_it(zs: ZenohService) -> None:
         with pytest.raises(RobotRefused) as refused:  # the default policy: only who latched it resets it
             await alice.reset()
         assert "latched by zenoh 'bob'" in refused.value.reason
+        assert (refused.value.code, refused.value.owner) == ("not_latcher", "bob")
+        with pytest.raises(RobotRefused) as latched:
+            await alice.arm()
+        assert (latched.value.code, latched.value.owner) == ("estop_latched", None)
         await bob.reset()
 
 

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from p3dx_rt.authority import Refusal
 from p3dx_rt.collision import CollisionGuard, describe_bumpers
 
 from .limits import Counters, Lease, SafetyLimits, SafetyTimeouts, VelocityLimiter
@@ -147,33 +148,37 @@ class _SupervisorRules:
             self._go(out, reason)
         return out
 
-    def reject(self, command: str, reason: str) -> CommandRejected:
+    def reject(
+        self, command: str, reason: str, *, code: Refusal = Refusal.STATE, owner: str | None = None
+    ) -> CommandRejected:
         """Count and publish a refused command; returns the exception for the caller to raise."""
         self.counters.rejected += 1
         self._emit("rejected", {"command": command, "reason": reason, "state": self.state.value})
-        return CommandRejected(reason)
+        return CommandRejected(reason, code=code, owner=owner)
 
     def _command(self, event: Event, command: str) -> Outcome:
         out = TABLE[self.state, event]
         if out == REFUSE:
-            raise self.reject(command, self._refusal(event))
+            reason, code, owner = self._refusal(event)
+            raise self.reject(command, reason, code=code, owner=owner)
         return out
 
-    def _refusal(self, event: Event) -> str:
+    def _refusal(self, event: Event) -> tuple[str, Refusal, str | None]:
         st = self.state
         if self.estop_latched and event in (E.ARM, E.START):
-            return f"e-stop latched ({self.estop_source}); reset first"
+            return f"e-stop latched ({self.estop_source}); reset first", Refusal.ESTOP_LATCHED, None
         if event is E.ARM:
-            return f"cannot arm in {st.value}"
+            return f"cannot arm in {st.value}", Refusal.STATE, None
         if event is E.DISARM:
-            return f"cannot disarm in {st.value} (stop first)"
+            return f"cannot disarm in {st.value} (stop first)", Refusal.STATE, None
         if event is E.START:
             if st is S.RUNNING and self.lease is not None:
-                return f"robot owned by {self.lease.describe(self.clock())}; stop it first"
-            return f"cannot start in {st.value} (arm first)"
+                lease = self.lease
+                return f"robot owned by {lease.describe(self.clock())}; stop it first", Refusal.BUSY, lease.owner
+            return f"cannot start in {st.value} (arm first)", Refusal.STATE, None
         if event is E.RESET:
-            return f"nothing to reset in {st.value}"
-        return f"{event.value} not allowed in {st.value}"
+            return f"nothing to reset in {st.value}", Refusal.STATE, None
+        return f"{event.value} not allowed in {st.value}", Refusal.STATE, None
 
     # ------------------------------------------------------------------ connection events
     def on_connecting(self) -> None:

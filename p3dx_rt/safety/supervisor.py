@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from p3dx_rt.authority import Refusal
+
 from .limits import Lease
 from .rules import _Motion, _SupervisorRules
 from .stops import StopReason
@@ -26,14 +28,14 @@ class SafetySupervisor(_SupervisorRules):
         """IDLE -> READY (motors on). Also the explicit re-arm after a latched stop or a cleared FAULT."""
         st = self.state
         if self.estop_latched:
-            raise self.reject("arm", f"e-stop latched ({self.estop_source}); reset first")
+            raise self.reject("arm", f"e-stop latched ({self.estop_source}); reset first", code=Refusal.ESTOP_LATCHED)
         out = self._command(E.ARM, "arm")
         if st is S.FAULT and not (self.linked and self.fault_cleared):
             raise self.reject("arm", f"fault not cleared: {self.fault_reason}")
         if out is not STAY:
             blockers = self.move_blockers(held_rest=st is S.FAULT)
             if blockers:
-                raise self.reject("arm", "cannot arm: " + "; ".join(blockers))
+                raise self.reject("arm", "cannot arm: " + "; ".join(blockers), code=Refusal.BLOCKED)
         cleared = self.stop_latch
         self.stop_latch = None
         self.limiter.reset()
@@ -51,14 +53,14 @@ class SafetySupervisor(_SupervisorRules):
 
     def check_can_start(self, command: str, *, v: float = 0.0, omega: float = 0.0) -> None:
         if self.estop_latched:
-            raise self.reject(command, f"e-stop latched ({self.estop_source}); reset first")
+            raise self.reject(command, f"e-stop latched ({self.estop_source}); reset first", code=Refusal.ESTOP_LATCHED)
         self._command(E.START, command)
         if self.stop_latch is not None:
-            raise self.reject(command, f"stop latched ({self.stop_latch}); re-arm first")
+            raise self.reject(command, f"stop latched ({self.stop_latch}); re-arm first", code=Refusal.STOP_LATCHED)
         kind = "teleop" if command == "teleop" else "trajectory"
         blockers = self.move_blockers(kind=kind, v=v, omega=omega)
         if blockers:
-            raise self.reject(command, "cannot start: " + "; ".join(blockers))
+            raise self.reject(command, "cannot start: " + "; ".join(blockers), code=Refusal.BLOCKED)
 
     def start_trajectory(
         self, owner: str | None = None, token: str | None = None, *, source: str = "zenoh"
@@ -87,20 +89,28 @@ class SafetySupervisor(_SupervisorRules):
         A stream started with an owner is held by its lease: later setpoints must carry its token.
         """
         if not (math.isfinite(v_m_s) and math.isfinite(omega_rad_s)):
-            raise self.reject("teleop", "setpoint must be finite")
+            raise self.reject("teleop", "setpoint must be finite", code=Refusal.INVALID)
         now = self.clock()
         m = self.motion
         if self.state is S.RUNNING and m is not None:
             if m.kind != "teleop":
+                holder = self.lease.owner if self.lease is not None else m.owner
                 who = f" (owned by {self.lease.describe(now)})" if self.lease is not None else ""
-                raise self.reject("teleop", f"a trajectory is running{who}; stop it first")
+                raise self.reject(
+                    "teleop", f"a trajectory is running{who}; stop it first", code=Refusal.BUSY, owner=holder
+                )
             lease = self.lease
             if lease is not None and lease.token is not None:
                 if not lease.matches(token):
                     self.counters.lease_refusals += 1
-                    raise self.reject("teleop", f"robot owned by {lease.describe(now)}; your lease does not match")
+                    raise self.reject(
+                        "teleop",
+                        f"robot owned by {lease.describe(now)}; your lease does not match",
+                        code=Refusal.LEASE_MISMATCH,
+                        owner=lease.owner,
+                    )
             elif m.owner is not None and owner is not None and owner != m.owner:
-                raise self.reject("teleop", f"teleop stream owned by {m.owner!r}")
+                raise self.reject("teleop", f"teleop stream owned by {m.owner!r}", code=Refusal.BUSY, owner=m.owner)
         else:
             self.check_can_start("teleop", v=float(v_m_s), omega=float(omega_rad_s))
             self.lease = Lease(owner, token, now, now, "teleop", source) if owner is not None else None
@@ -173,7 +183,10 @@ class SafetySupervisor(_SupervisorRules):
             return {"owner": owner, "lease": "renewed"}
         self.counters.lease_refusals += 1
         raise self.reject(
-            "heartbeat", f"robot owned by {lease.describe(self.clock())}; this heartbeat's lease does not match"
+            "heartbeat",
+            f"robot owned by {lease.describe(self.clock())}; this heartbeat's lease does not match",
+            code=Refusal.LEASE_MISMATCH,
+            owner=lease.owner,
         )
 
     def owner_lost(self, owner: str, token: str | None = None) -> dict[str, Any]:
@@ -194,7 +207,12 @@ class SafetySupervisor(_SupervisorRules):
             return {"state": self.state.value, "released": False}
         if not lease.matches(token):
             self.counters.lease_refusals += 1
-            raise self.reject("release", f"robot owned by {lease.describe(self.clock())}; lease does not match")
+            raise self.reject(
+                "release",
+                f"robot owned by {lease.describe(self.clock())}; lease does not match",
+                code=Refusal.LEASE_MISMATCH,
+                owner=lease.owner,
+            )
         self.latch_stop(StopReason.RELEASED, detail=f"owner {lease.owner!r}")
         return {"state": self.state.value, "released": True}
 

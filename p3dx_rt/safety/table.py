@@ -11,6 +11,8 @@ import enum
 from dataclasses import dataclass
 from typing import Any
 
+from p3dx_rt.authority import Refusal
+
 
 class ServiceState(enum.StrEnum):
     """Service states; the string values are what status JSON and Zenoh show."""
@@ -126,11 +128,14 @@ CONNECTED_STATES = frozenset({S.IDLE, S.READY, S.RUNNING, S.STOPPING, S.ESTOP})
 
 
 class CommandRejected(Exception):
-    """A command was refused; `reason` says why in words an operator understands."""
+    """A command was refused; `reason` says why in words an operator understands, `code` the kind
+    of refusal for programs, `owner` who holds the robot when that is why."""
 
-    def __init__(self, reason: str) -> None:
+    def __init__(self, reason: str, *, code: Refusal = Refusal.STATE, owner: str | None = None) -> None:
         super().__init__(reason)
         self.reason = reason
+        self.code = code
+        self.owner = owner
 
 
 class IllegalTransition(CommandRejected):

@@ -70,6 +70,18 @@ class Reply:
         return str(self.body.get("reason", self.body))
 
     @property
+    def code(self) -> str | None:
+        """A refusal's kind (`CommandError.code`, e.g. "not_owner"); None when ok or not given."""
+        v = self.body.get("code")
+        return v if isinstance(v, str) and not self.ok else None
+
+    @property
+    def owner(self) -> str | None:
+        """Who holds the robot when that is why it refused (`CommandError.owner`)."""
+        v = self.body.get("owner")
+        return v if isinstance(v, str) and not self.ok else None
+
+    @property
     def result(self) -> dict[str, Any]:
         r = self.body.get("result")
         return r if isinstance(r, dict) else {}
@@ -175,11 +187,14 @@ class RemoteRobot:
             }
         out = []
         for r in self.session.get(key, payload=payload, timeout=self.timeout if timeout is None else timeout, **kw):
-            rid = getattr(r, "replier_id", None)
+            # zenoh 1.x: the replying entity's id (marked unstable, present since 1.0); its zid is the
+            # replying session, what the service's status shows as `served_by.zid`
+            rid = r.replier_id
+            replier = str(rid.zid) if rid is not None else None
             if r.ok is not None:
-                out.append(Reply(True, loads(r.ok.payload.to_bytes()), str(rid) if rid else None))
-            else:
-                out.append(Reply(False, loads(r.err.payload.to_bytes()), str(rid) if rid else None))
+                out.append(Reply(True, loads(r.ok.payload.to_bytes()), replier))
+            elif r.err is not None:
+                out.append(Reply(False, loads(r.err.payload.to_bytes()), replier))
         if out:
             self.live.last_answer = time.monotonic()
         return out

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-from p3dx_rt.authority import LOCAL, Front, Principal, anonymous
+from p3dx_rt.authority import LOCAL, Front, Principal, Refusal, anonymous
 from p3dx_rt.safety import SafetySupervisor, ServiceState
 from p3dx_rt.state import RobotState
 
@@ -26,6 +26,7 @@ __all__ = [
     "JSON",
     "Principal",
     "Front",
+    "Refusal",
     "LOCAL",
     "anonymous",
     "Arm",
@@ -121,7 +122,11 @@ Request = (
 
 @dataclass(frozen=True, slots=True)
 class Reply:
-    """What the service answers. `result` is the command's own data (JSON-able)."""
+    """What the service answers. `result` is the command's own data (JSON-able).
+
+    A refusal says which rule refused it (`rule`), the kind of refusal for programs (`code`, a
+    `Refusal`) and, when someone holding the robot is why, who (`owner`: the Zenoh owner name or
+    the principal's key). The `reason` is for people."""
 
     ok: bool
     command: str
@@ -129,6 +134,8 @@ class Reply:
     result: JSON = field(default_factory=dict)
     reason: str = ""
     rule: str | None = None  # which rule refused it (None when ok)
+    code: Refusal | None = None  # None when ok
+    owner: str | None = None
 
     @property
     def lease(self) -> str | None:

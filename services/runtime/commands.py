@@ -14,7 +14,7 @@ import secrets
 from collections.abc import Callable
 from typing import TYPE_CHECKING, cast
 
-from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal
+from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal, Refusal
 from p3dx_rt.collision import Reason
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.runtime import api
@@ -65,9 +65,9 @@ class CommandAPI(ServiceCore):
                     "state": self.state.value,
                 },
             )
-            return api.Reply(False, name, self.state, {}, exc.reason, exc.rule)
+            return api.Reply(False, name, self.state, {}, exc.reason, exc.rule, exc.code, exc.owner)
         except CommandRejected as exc:
-            return api.Reply(False, name, self.state, {}, exc.reason, "safety")
+            return api.Reply(False, name, self.state, {}, exc.reason, "safety", exc.code, exc.owner)
         return api.Reply(True, name, self.state, result)
 
     def _owner_name(self, p: Principal) -> str | None:
@@ -98,7 +98,7 @@ class CommandAPI(ServiceCore):
             auth.check_live("odometry_reset", p)
             return self.odometry_reset()
         if isinstance(r, api.Teleop):
-            auth.check_motion("teleop", p, running_key)
+            auth.check_motion("teleop", p, running_key, holder=owner)
             res = self.teleop(
                 r.v_m_s,
                 r.omega_rad_s,
@@ -112,7 +112,7 @@ class CommandAPI(ServiceCore):
                 self._motion_by = p
             return res
         if isinstance(r, api.StartTrajectory):
-            auth.check_motion("start_trajectory", p, running_key)
+            auth.check_motion("start_trajectory", p, running_key, holder=owner)
             res = self.start_trajectory(r.spec, owner=self._owner_name(p))
             self._motion_by = p
             return res
@@ -124,7 +124,7 @@ class CommandAPI(ServiceCore):
             if owner is not None and owner.key is not None and owner.key != p.key:
                 return {"stopped": False, "state": self.state.value}
             return self.owner_lost(self._owner_name(p) or "", r.lease)
-        raise CommandRejected(f"unknown request {type(r).__name__}")
+        raise CommandRejected(f"unknown request {type(r).__name__}", code=Refusal.INVALID)
 
     # ================================================================= in-process API
 
@@ -180,9 +180,9 @@ class CommandAPI(ServiceCore):
         try:
             prep = prepare_trajectory(spec, sup.limits)
         except CommandRejected as e:
-            raise sup.reject("start_trajectory", e.reason) from None
+            raise sup.reject("start_trajectory", e.reason, code=e.code) from None
         except (ValueError, TypeError) as e:
-            raise sup.reject("start_trajectory", f"invalid trajectory: {e}") from None
+            raise sup.reject("start_trajectory", f"invalid trajectory: {e}", code=Refusal.INVALID) from None
         st = self.latest
         if st is not None:
             sx, sy, _ = prep.start
@@ -193,10 +193,11 @@ class CommandAPI(ServiceCore):
                     f"trajectory starts {dist:.2f} m from the robot (at ({sx:.2f}, {sy:.2f}); robot at "
                     f"({st.x:.2f}, {st.y:.2f})); the limit is {sup.limits.max_start_distance_m:.2f} m "
                     "(safety.max_start_distance_m)",
+                    code=Refusal.INVALID,
                 )
         blocked = self._first_segment_blocked(prep.built)
         if blocked is not None:
-            raise sup.reject("start_trajectory", blocked)
+            raise sup.reject("start_trajectory", blocked, code=Refusal.BLOCKED)
         if self._controller is None:
             self._controller, self._mapper = self._controller_factory(self.config)
         self._reset_motion()

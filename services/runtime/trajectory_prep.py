@@ -6,6 +6,7 @@ import logging
 import math
 from typing import TYPE_CHECKING, TypeGuard
 
+from p3dx_rt.authority import Refusal
 from p3dx_rt.safety import CommandRejected, SafetyLimits, ServiceState
 
 if TYPE_CHECKING:
@@ -20,6 +21,8 @@ if TYPE_CHECKING:
 
 
 log = logging.getLogger("p3dx_rt.service")
+#: every refusal here is about the trajectory itself: change the request, not the robot's state
+INVALID = Refusal.INVALID
 S = ServiceState
 
 
@@ -144,14 +147,14 @@ def _build_trajectory(spec: object, limits: Limits | None = None) -> tuple[Traje
     except ValidationError as e:
         first = e.errors()[0]
         loc = ".".join(str(p) for p in first["loc"]) or "(spec)"
-        raise CommandRejected(f"invalid trajectory: {loc}: {first['msg']}") from None
+        raise CommandRejected(f"invalid trajectory: {loc}: {first['msg']}", code=INVALID) from None
     try:
         if limits is not None and _smooth(parsed):
             built = parsed.build(limits=service_profile_limits(limits))
         else:
             built = parsed.build()
     except (ValueError, TypeError) as e:
-        raise CommandRejected(f"invalid trajectory: {e}") from None
+        raise CommandRejected(f"invalid trajectory: {e}", code=INVALID) from None
     return parsed, built
 
 
@@ -216,7 +219,7 @@ def check_feasible(built: Trajectory, limits: SafetyLimits) -> None:
     ts = np.linspace(0.0, horizon, n)
     arr = built.sample_many(ts)
     if not np.all(np.isfinite(arr)):
-        raise CommandRejected("infeasible trajectory: the reference is not finite everywhere")
+        raise CommandRejected("infeasible trajectory: the reference is not finite everywhere", code=INVALID)
     speed = np.hypot(arr[:, 3], arr[:, 4])
     omega = arr[:, 5]
     problems = []
@@ -248,7 +251,7 @@ def check_feasible(built: Trajectory, limits: SafetyLimits) -> None:
                 f"the limit {math.degrees(wamax):.0f} deg/s^2"
             )
     if problems:
-        raise CommandRejected("infeasible trajectory: " + "; ".join(problems))
+        raise CommandRejected("infeasible trajectory: " + "; ".join(problems), code=INVALID)
 
 
 def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> PreparedTrajectory:
@@ -272,7 +275,8 @@ def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> Prep
             )
             raise CommandRejected(
                 f"infeasible trajectory: the path fits the limits only at {scale * 100:.1f} % of its nominal "
-                f"timing{what}; widen its tightest turn or lengthen its period"
+                f"timing{what}; widen its tightest turn or lengthen its period",
+                code=INVALID,
             )
         try:
             # a smooth path is slowed to the limits where its nominal timing asks for more, so what is
@@ -280,5 +284,5 @@ def prepare_trajectory(spec: object, limits: SafetyLimits | None = None) -> Prep
             check_feasible(built, limits)
         except CommandRejected as e:
             hint = " (profile 'smooth' slows a path to the limits)" if _path(spec) and spec.profile == "none" else ""
-            raise CommandRejected(e.reason + hint) from None
+            raise CommandRejected(e.reason + hint, code=INVALID) from None
     return PreparedTrajectory(spec, built, limits)

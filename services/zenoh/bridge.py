@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from p3dx_rt import schemas as S
+from p3dx_rt.authority import Refusal
 from p3dx_rt.payloads import _state_name
 from p3dx_rt.services.remote.fleet import FLEET_ESTOP_TOKENS, FleetLatch
 from p3dx_rt.services.runtime.api import HostedService
@@ -183,6 +184,12 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
     def owners(self) -> set[str]:
         """Owner names with a live token."""
         return set(self.tokens)
+
+    @property
+    def trajectory_builds_available(self) -> float:
+        """Trajectory builds the rate limit would allow right now (up to `limits.build_rate`'s burst):
+        a test harness waits on it so its next test starts with the full burst."""
+        return self._build_bucket.available()
 
     # ------------------------------------------------------------------ lifecycle
     def check_duplicate(self) -> None:
@@ -429,7 +436,9 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
             return
         if not self._inbox.offer(command or "?", (query, command, pl.to_bytes() if pl is not None else b"")):
             self.counters["inbox_dropped"] += 1
-            self._reply_err(query, command, S.PayloadError(f"busy: cmd/{command} queue full, try again"))
+            self._reply_err(
+                query, command, S.PayloadError(f"busy: cmd/{command} queue full, try again", code=Refusal.RATE_LIMITED)
+            )
 
     def _z_on_status(self, query: zenoh.Query) -> None:
         if not self._inbox.offer("status", (query, "status", b"")):

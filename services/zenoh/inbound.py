@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from p3dx_rt import schemas as S
-from p3dx_rt.authority import Front, Principal, anonymous
+from p3dx_rt.authority import Front, Principal, Refusal, anonymous
 from p3dx_rt.safety import CommandRejected
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.zenoh.outbound import BridgeParts
@@ -58,6 +58,10 @@ class TokenBucket:
         self.rate, self.burst, self.clock = float(rate), float(burst), clock
         self.tokens = float(burst)
         self.t = clock()
+
+    def available(self) -> float:
+        """Tokens a `take` would find now (read-only: the bucket is not touched)."""
+        return min(self.burst, self.tokens + (self.clock() - self.t) * self.rate)
 
     def take(self) -> bool:
         now = self.clock()
@@ -302,7 +306,8 @@ class CommandPath(BridgeParts):
                 self.counters["rate_limited"] += 1
                 raise S.PayloadError(
                     f"rate limited: cmd/{command} arrives faster than "
-                    f"{self.limits.rate.get(command, self.limits.default_rate)[0]:g}/s"
+                    f"{self.limits.rate.get(command, self.limits.default_rate)[0]:g}/s",
+                    code=Refusal.RATE_LIMITED,
                 )
             self._execute(command, data, query)
         except (S.PayloadError, CommandRejected) as exc:
@@ -325,7 +330,7 @@ class CommandPath(BridgeParts):
                 self._owner_buckets.popitem(last=False)
         if not b.take():
             self.counters["rate_limited"] += 1
-            raise S.PayloadError(f"rate limited: cmd/{command} from owner {owner!r}")
+            raise S.PayloadError(f"rate limited: cmd/{command} from owner {owner!r}", code=Refusal.RATE_LIMITED)
 
     def _principal(self, owner: str | None, tag: str | None) -> Principal:
         """Who sent it, as far as this bridge can tell: a name backed by a live token of that tag.
@@ -349,7 +354,7 @@ class CommandPath(BridgeParts):
         """Through the seam; a refusal becomes the CommandRejected the reply path expects."""
         reply = self.service.submit(request)
         if not reply.ok:
-            raise CommandRejected(reply.reason)
+            raise CommandRejected(reply.reason, code=reply.code or Refusal.STATE, owner=reply.owner)
         return reply.result
 
     def _execute(self, command: str, data: bytes, query: zenoh.Query | None) -> None:
@@ -408,7 +413,8 @@ class CommandPath(BridgeParts):
                 if not self._build_bucket.take():
                     self.counters["rate_limited"] += 1
                     raise S.PayloadError(
-                        f"rate limited: trajectories are built at most {self.limits.build_rate[0]:g}/s"
+                        f"rate limited: trajectories are built at most {self.limits.build_rate[0]:g}/s",
+                        code=Refusal.RATE_LIMITED,
                     )
             return tr, _prepare_spec(tr.trajectory, limits)
 
@@ -417,7 +423,7 @@ class CommandPath(BridgeParts):
                 if isinstance(err, (S.PayloadError, CommandRejected)):
                     self._refused(command, err, query)
                 else:
-                    self._refused(command, CommandRejected(f"invalid trajectory: {err}"), query)
+                    self._refused(command, CommandRejected(f"invalid trajectory: {err}", code=Refusal.INVALID), query)
                 return
             assert res is not None  # no error: the job returned its pair
             tr, prepared = res
@@ -432,7 +438,7 @@ class CommandPath(BridgeParts):
 
         if not self._worker.submit(job, done):
             self.counters["worker_busy"] += 1
-            raise S.PayloadError("busy: another trajectory is being prepared, try again")
+            raise S.PayloadError("busy: another trajectory is being prepared, try again", code=Refusal.RATE_LIMITED)
 
     def _with_owner(
         self,
@@ -447,12 +453,14 @@ class CommandPath(BridgeParts):
         if owner is not None and tag is None:
             raise S.PayloadError(
                 f"{command} from {owner!r} names no liveliness token: give `tag`, the tag of your live token "
-                f"{self.prefix}/clients/{owner}/<tag> (the dead-man and the sender's identity)"
+                f"{self.prefix}/clients/{owner}/<tag> (the dead-man and the sender's identity)",
+                code=Refusal.ANONYMOUS,
             )
         if owner is None or tag is None:
             raise S.PayloadError(
                 f"{command} needs an owner and the tag of its liveliness token "
-                f"{self.prefix}/clients/<owner>/<tag> (the dead-man and the sender's identity)"
+                f"{self.prefix}/clients/<owner>/<tag> (the dead-man and the sender's identity)",
+                code=Refusal.ANONYMOUS,
             )
         held = self.tokens.get(owner, set()) - {tag}
         if held:
@@ -462,7 +470,7 @@ class CommandPath(BridgeParts):
                 f"{self.prefix}/clients/{owner}/{sorted(held)[0]}); pick another --owner"
             )
             self._bridge_event("claim_refused", reason, {"owner": owner, "command": command})
-            raise CommandRejected(reason)
+            raise CommandRejected(reason, code=Refusal.NAME_TAKEN, owner=owner)
         if tag in self.tokens.get(owner, set()):
             self._commit(command, owner, tag, query, run)
             return
@@ -487,7 +495,8 @@ class CommandPath(BridgeParts):
         try:
             if not live and tag not in self.tokens.get(owner, set()):
                 raise S.PayloadError(
-                    f"owner {owner!r} has no liveliness token {key}; declare it before commanding (it is the dead-man)"
+                    f"owner {owner!r} has no liveliness token {key}; declare it before commanding (it is the dead-man)",
+                    code=Refusal.ANONYMOUS,
                 )
             self.tokens.setdefault(owner, set()).add(tag)
             self._commit(command, owner, tag, query, run)

@@ -26,7 +26,9 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from p3dx_rt import schemas as S
+from p3dx_rt.authority import Refusal
 from p3dx_rt.payloads import _num, _state_name, odom_payload, telemetry_payload
+from p3dx_rt.safety import CommandRejected
 from p3dx_rt.services.runtime.lanes import BoundedLane
 
 if TYPE_CHECKING:
@@ -119,6 +121,26 @@ class BridgeParts:
 _JSON = zenoh.Encoding("application/json")
 
 
+def refusal_body(command: str, exc: Exception) -> S.CommandError:
+    """The `reply_err` payload of a refusal: the reason for people, `code` and `owner` for programs."""
+    errors: list[dict[str, object]] = []
+    code: Refusal | None = None
+    owner: str | None = None
+    if isinstance(exc, CommandRejected):
+        reason, code, owner = exc.reason, exc.code, exc.owner
+    elif isinstance(exc, S.PayloadError):
+        reason, errors, code = exc.reason, exc.errors, exc.code
+    else:
+        reason = str(exc)
+    return S.CommandError(
+        command=command[:32] or "?",
+        reason=reason[:2000],
+        errors=S.sanitize(errors),
+        code=code,
+        owner=None if owner is None else owner[:200],
+    )
+
+
 class BridgeOutput(BridgeParts):
     """The bridge's replies, events and publications (a part of `ZenohBridge`)."""
 
@@ -150,9 +172,7 @@ class BridgeOutput(BridgeParts):
             query.drop()
 
     def _reply_err(self, query: zenoh.Query, command: str, exc: Exception) -> None:
-        reason = getattr(exc, "reason", str(exc))
-        errors = getattr(exc, "errors", [])
-        body = S.CommandError(command=command[:32] or "?", reason=reason[:2000], errors=S.sanitize(errors)).to_json()
+        body = refusal_body(command, exc).to_json()
 
         def send() -> None:
             try:
