@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SkipValidation, field_validator, model_validator
 
 from p3dx_rt.control_step import control_step
 from p3dx_rt.controller import ControllerConfig, SlidingModeController
@@ -42,7 +42,8 @@ from p3dx_rt.model import (
 )
 from p3dx_rt.params import MassSchedule, RobotParams
 from p3dx_rt.plant import ServoConfig, ServoPlant, TorquePlant
-from p3dx_rt.trajectories import ProfileLimits, StartPose, plan
+from p3dx_rt.reference import Trajectory
+from p3dx_rt.trajectories import ProfileLimits, StartPose, TrajectorySpec, plan
 
 __all__ = ["SimConfig", "SimResult", "simulate", "initial_state", "compute_metrics", "as_sampler", "IC_CHOICES"]
 
@@ -50,14 +51,15 @@ IC_CHOICES = ("paper", "paper-raw", "reference", "reference-rest")
 
 
 class SimConfig(BaseModel):
-    """One simulated run. ``trajectory`` is a ``trajectories.TrajectorySpec`` (or anything with ``sample``)."""
+    """One simulated run. ``trajectory`` is a ``trajectories.TrajectorySpec`` or a built ``Trajectory``
+    (taken as given: a spec is validated where it was made, a sampler has nothing to validate)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
 
     controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig.preset("tuned"))
     plant: Literal["torque", "arcos", "euler"] = "torque"
     measurement: Literal["true", "odometry"] = Field("true", description="what the controller sees (arcos only)")
-    trajectory: Any
+    trajectory: SkipValidation[TrajectorySpec | Trajectory]
     duration_s: float = Field(90.0, gt=0.0, le=24 * 3600.0)
     mass: MassSchedule = Field(default_factory=lambda: MassSchedule.constant(10.0))
     ic: str | tuple[float, float, float, float, float, float] = "paper"

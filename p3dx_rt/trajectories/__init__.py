@@ -31,7 +31,7 @@ from .base import MAX_SPEED_M_S, START_TOL_M, START_TOL_RAD, START_TOL_SPEED, Pr
 from .paths import Circle, CircleTrajectory, Figure8, Figure8Trajectory, Line, LineTrajectory
 from .preview import describe_plan, format_plan
 from .profile import ProfiledTrajectory, reference_peaks
-from .registry import SPEC_TYPES, TrajectorySpec, build, parse_trajectory, plan, trajectory_json_schema
+from .registry import SPEC_TYPES, TrajectorySpec, build, is_spec, parse_trajectory, plan, trajectory_json_schema
 from .velocity import VelocityMode, VelocityTrajectory
 from .waypoints import Waypoints, WaypointsTrajectory
 
@@ -52,6 +52,7 @@ __all__ = [
     "SPEC_TYPES",
     "TrajectorySpec",
     "parse_trajectory",
+    "is_spec",
     "build",
     "MAX_SPEED_M_S",
     "START_TOL_M",

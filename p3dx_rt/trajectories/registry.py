@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated, Any, Union, cast
+from typing import TYPE_CHECKING, Annotated, Any, TypeGuard, Union
 
 from pydantic import BaseModel, Field, TypeAdapter
 
@@ -53,13 +53,18 @@ else:
 _ADAPTER: TypeAdapter[TrajectorySpec] = TypeAdapter(TrajectorySpec)
 
 
+def is_spec(obj: object) -> TypeGuard[TrajectorySpec]:
+    """True for a trajectory spec (one of `SPEC_TYPES`), not a built sampler or a dict of one."""
+    return isinstance(obj, SPEC_TYPES)
+
+
 def parse_trajectory(obj: object) -> TrajectorySpec:
     """Validate a dict (or JSON str/bytes, or an existing spec) into a trajectory spec.
 
     Raises ``pydantic.ValidationError`` (a ``ValueError``) naming the offending field.
     """
-    if isinstance(obj, SPEC_TYPES):
-        return cast("TrajectorySpec", obj)  # one of the union's members (SPEC_TYPES is the union)
+    if is_spec(obj):
+        return obj
     if isinstance(obj, (str, bytes, bytearray)):
         return _ADAPTER.validate_json(obj)
     return _ADAPTER.validate_python(obj)

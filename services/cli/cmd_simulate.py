@@ -21,6 +21,9 @@ from typing import TYPE_CHECKING, Any
 from p3dx_rt.services.cli.options import TRAJECTORIES, add_trajectory_arguments, build_trajectory_spec  # noqa: F401 - re-exported
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from rich.progress import Progress, TaskID
+
     from p3dx_rt.services.runtime.api import JSON
     from p3dx_rt.sim import SimConfig, SimResult
 
@@ -92,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_trajectory_arguments(parser)
 
 
-def _parse_value(text: str) -> Any:
+def _parse_value(text: str) -> float | str | None:
     low = text.strip().lower()
     if low in ("none", "null", "off"):
         return None
@@ -124,7 +127,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     controller = ControllerConfig.preset(args.preset, **overrides)
     mass = MassSchedule.parse(args.mass, args.duration)
     if args.ic in IC_CHOICES:
-        ic: Any = args.ic
+        ic: Any = args.ic  # SimConfig checks the count of an explicit state (6 numbers)
     else:
         try:
             ic = tuple(float(v) for v in args.ic.split(","))
@@ -157,8 +160,8 @@ class _Progress:
         self.delay_s = delay_s
         self.t0 = time.monotonic()
         self.tty = sys.stdout.isatty()
-        self._bar: Any = None
-        self._task: Any = None
+        self._bar: Progress | None = None
+        self._task: TaskID | None = None
         self._last_plain = -1
 
     def __call__(self, fraction: float) -> None:
@@ -177,7 +180,8 @@ class _Progress:
                 )
                 self._bar.start()
                 self._task = self._bar.add_task("sim", total=1.0)
-            self._bar.update(self._task, completed=fraction)
+            if self._task is not None:
+                self._bar.update(self._task, completed=fraction)
         else:
             step = int(fraction * 4)
             if step > self._last_plain:
@@ -211,12 +215,15 @@ def write_plots(result: SimResult, out: Path, *, label: str = "", dpi: int = 100
     m = result.metrics
     cfg = result.config
     t = s["t"]
-    title = (f"{label}, " if label else "") + f"{cfg.plant} plant, {getattr(cfg.trajectory, 'type', 'trajectory')}"
+    from p3dx_rt.trajectories import is_spec
+
+    kind = cfg.trajectory.type if is_spec(cfg.trajectory) else "trajectory"
+    title = (f"{label}, " if label else "") + f"{cfg.plant} plant, {kind}"
     if m["diverged"]:
         title += f" - DIVERGED at t = {m['diverged_at_s']:.1f} s"
     paths: list[Path] = []
 
-    def save(fig: Any, name: str) -> None:
+    def save(fig: Figure, name: str) -> None:
         fig.tight_layout()
         p = out / name
         fig.savefig(p, dpi=dpi)
@@ -319,7 +326,7 @@ def write_plots(result: SimResult, out: Path, *, label: str = "", dpi: int = 100
     return paths
 
 
-def _fmt(v: Any, scale: float = 1.0, unit: str = "") -> str:
+def _fmt(v: float | None, scale: float = 1.0, unit: str = "") -> str:
     return "-" if v is None else f"{v * scale:.4g}{unit}"
 
 
