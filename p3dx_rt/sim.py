@@ -42,8 +42,9 @@ from p3dx_rt.model import (
 )
 from p3dx_rt.params import MassSchedule, RobotParams
 from p3dx_rt.plant import ServoConfig, ServoPlant, TorquePlant
-from p3dx_rt.reference import Trajectory
-from p3dx_rt.trajectories import ProfileLimits, StartPose, TrajectorySpec, plan
+from p3dx_rt.reference import Trajectory, TrajectoryBase
+from p3dx_rt.trajectories import ProfileLimits, StartPose, TrajectorySpec, is_spec, plan
+from p3dx_rt.trajectories.pathspec import _PathSpec
 
 __all__ = ["SimConfig", "SimResult", "simulate", "initial_state", "compute_metrics", "as_sampler", "IC_CHOICES"]
 
@@ -127,16 +128,16 @@ class SimConfig(BaseModel):
         }
 
 
-def as_sampler(spec: Any) -> Any:
-    """A sampler (``sample(t) -> RefSample``) from a spec or an already built trajectory."""
-    if hasattr(spec, "sample"):
+def as_sampler(spec: object) -> Trajectory:
+    """The sampler a run drives before planning: a spec's build, or an already built trajectory."""
+    if is_spec(spec):
+        return spec.build()
+    if isinstance(spec, TrajectoryBase):
         return spec
-    build = getattr(spec, "build", None)
-    if callable(build):
-        built = build()
-        if hasattr(built, "sample"):
-            return built
-    raise ValueError(f"trajectory must have sample(t) or build() -> trajectory, got {type(spec).__name__}")
+    raise ValueError(
+        "trajectory must be a trajectory spec or a built trajectory (a p3dx_rt.reference.TrajectoryBase), "
+        f"got {type(spec).__name__}"
+    )
 
 
 def _state6(values: Sequence[float]) -> State:
@@ -392,12 +393,12 @@ def simulate(cfg: SimConfig, progress: Callable[[float], None] | None = None) ->
     return SimResult(cfg, metrics, series, wall)
 
 
-def planned_sampler(cfg: SimConfig, x0: Sequence[float], traj: Any = None) -> Any:
+def planned_sampler(cfg: SimConfig, x0: Sequence[float], traj: Trajectory | None = None) -> Trajectory:
     """The reference the run drives: a path spec with the smooth profile is planned from the
     initial state (approach segment if the robot is off the path's start), as the service does."""
     spec = cfg.trajectory
     traj = traj if traj is not None else as_sampler(spec)
-    if getattr(spec, "profile", None) != "smooth" or not hasattr(spec, "nominal"):
+    if not (isinstance(spec, _PathSpec) and spec.profile == "smooth"):
         return traj
     return plan(spec, start_pose(cfg, x0), cfg.limits)
 

@@ -213,7 +213,7 @@ class Robot:
             return
         self._zenoh.append(sess.liveliness().declare_subscriber(r.keys.alive, self._on_alive, history=True))
         for kind in ("telemetry", "odom", "state", "events"):
-            self._zenoh.append(sess.declare_subscriber(getattr(r.keys, kind), self._from_zenoh(kind)))
+            self._zenoh.append(sess.declare_subscriber(r.keys.of(kind), self._from_zenoh(kind)))
         r.declare_token()
         if require_service:
             st = await self._call(r.status)

@@ -103,3 +103,19 @@ def test_a_path_slowed_below_the_floor_is_refused_with_what_binds() -> None:
     tight = SafetyLimits(max_turn_rate_rad_s=0.02)
     with pytest.raises(Exception, match=r"fits the limits only at .* \(turn_rate .* against .* at nominal t = "):
         prepare_trajectory(spec, tight)
+
+
+def test_the_simulator_takes_a_spec_or_a_built_sampler_and_names_what_else_it_wants() -> None:
+    from p3dx_rt.sim import SimConfig, as_sampler, planned_sampler
+
+    assert isinstance(as_sampler(tr.Circle()), tr.ProfiledTrajectory)
+    s = _OnlySample()
+    assert as_sampler(s) is s and planned_sampler(SimConfig(trajectory=s), (0.0,) * 6) is s
+
+    class Duck:  # has `sample` but is no Trajectory: refused, with the base to derive from
+        def sample(self, t: float) -> RefSample:
+            return RefSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    for bad in (Duck(), {"type": "circle"}, 42):
+        with pytest.raises(ValueError, match="a trajectory spec or a built trajectory .*TrajectoryBase"):
+            SimConfig(trajectory=bad)
