@@ -47,7 +47,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import zenoh
 
@@ -62,7 +62,9 @@ from p3dx_rt.services.zenoh.inbound import (
     QUERY_ONLY,
     CommandPath,
     Inbox,
+    Leaked,
     Limits,
+    Received,
     TokenBucket,
     Worker,
     _max_bytes,
@@ -88,6 +90,12 @@ log = logging.getLogger("p3dx_rt.zenoh")
 
 #: the robot's own flags in the status reply (from the latest SIP)
 _JSON = zenoh.Encoding("application/json")
+
+
+class _Declared(Protocol):
+    """A declared Zenoh entity (subscriber, queryable, token, listener): closing undeclares it."""
+
+    def undeclare(self) -> None: ...
 
 
 def key_prefix(robot_id: str) -> str:
@@ -157,7 +165,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self.fatal: str | None = None
         self.session_plan: SessionPlan | None = None  # set when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
-        self._entities: list[Any] = []
+        self._entities: list[_Declared] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._unlisten: list[Callable[[], None]] = []
         self._out = Outbound()
@@ -409,12 +417,12 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         if command in QUERY_ONLY:
             self.counters["motion_puts_refused"] += 1
             if command != "start" and command != "trajectory" and len(pl) <= _max_bytes(command):
-                self._inbox.offer("leak", (command, pl.to_bytes()))  # a lease seen in public is revoked
+                self._inbox.offer("leak", Leaked(command, pl.to_bytes()))  # a lease seen in public is revoked
             return
         if len(pl) > _max_bytes(command):
             self.counters["oversize"] += 1
             return
-        if not self._inbox.offer(command or "?", (None, command, pl.to_bytes())):
+        if not self._inbox.offer(command or "?", Received(None, command, pl.to_bytes())):
             self.counters["inbox_dropped"] += 1
 
     def _z_on_query(self, query: zenoh.Query) -> None:
@@ -434,14 +442,14 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
                 S.PayloadError(f"payload too large: {size} bytes > {_max_bytes(command)} allowed for cmd/{command}"),
             )
             return
-        if not self._inbox.offer(command or "?", (query, command, pl.to_bytes() if pl is not None else b"")):
+        if not self._inbox.offer(command or "?", Received(query, command, pl.to_bytes() if pl is not None else b"")):
             self.counters["inbox_dropped"] += 1
             self._reply_err(
                 query, command, S.PayloadError(f"busy: cmd/{command} queue full, try again", code=Refusal.RATE_LIMITED)
             )
 
     def _z_on_status(self, query: zenoh.Query) -> None:
-        if not self._inbox.offer("status", (query, "status", b"")):
+        if not self._inbox.offer("status", Received(query, "status", b"")):
             self.counters["inbox_dropped"] += 1
 
     def _z_on_client(self, sample: zenoh.Sample) -> None:

@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import zenoh
 
@@ -100,22 +100,40 @@ class Limits:
     batch: int = 4
 
 
+class Received(NamedTuple):
+    """A command as a Zenoh callback saw it: the query (None for a put), the command, its payload."""
+
+    query: zenoh.Query | None
+    command: str
+    data: bytes
+
+
+class Leaked(NamedTuple):
+    """A lease-carrying command that arrived as a put (everyone saw it): its lease is revoked."""
+
+    command: str
+    data: bytes
+
+
+InboxItem = Received | Leaked
+
+
 class Inbox:
     """Per-key bounded queues from Zenoh threads to the loop. `offer` never blocks or grows."""
 
     def __init__(
         self,
         loop: asyncio.AbstractEventLoop,
-        handle: Callable[[str, Any], None],
+        handle: Callable[[str, InboxItem], None],
         limits: Limits,
         count: Callable[[str], None],
     ) -> None:
         self.loop, self.handle, self.limits, self.count = loop, handle, limits, count
         self._lock = threading.Lock()
-        self._q: dict[str, collections.deque[Any]] = {}
+        self._q: dict[str, collections.deque[InboxItem]] = {}
         self._scheduled = False
 
-    def offer(self, key: str, item: Any) -> bool:
+    def offer(self, key: str, item: InboxItem) -> bool:
         """Queue `item` under `key`; False (and nothing queued) when that key's queue is full."""
         with self._lock:
             q = self._q.get(key)
@@ -136,7 +154,7 @@ class Inbox:
 
     def _drain(self) -> None:
         """On the loop: a few items round-robin over the keys, then yield (reschedule)."""
-        batch: list[tuple[str, Any]] = []
+        batch: list[tuple[str, InboxItem]] = []
         with self._lock:
             while len(batch) < self.limits.batch:
                 took = False
@@ -289,13 +307,13 @@ class CommandPath(BridgeParts):
     def _command_of(self, key: str) -> str:
         return key[len(self.prefix) + len("/cmd/") :] if key.startswith(self.prefix + "/cmd/") else ""
 
-    def _handle(self, key: str, item: Any) -> None:
+    def _handle(self, key: str, item: InboxItem) -> None:
         """One inbox item, on the loop."""
-        if key == "leak":
-            self._revoke_exposed(*item)
+        if isinstance(item, Leaked):
+            self._revoke_exposed(item.command, item.data)
             return
         query, command, data = item
-        if command == "status":
+        if command == "status" and query is not None:  # a put on cmd/status is an unknown command
             self._handle_status(query)
             return
         try:
