@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 from p3dx_rt.authority import LOCAL, Front, Principal, Refusal, anonymous
 from p3dx_rt.safety import SafetySupervisor, ServiceState
@@ -153,7 +153,7 @@ class StateChange:
     reason: str
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> StateChange | None:
+    def from_dict(cls, d: Mapping[str, object]) -> StateChange | None:
         try:
             new = ServiceState(str(d.get("to") or d.get("state")))
         except ValueError:
@@ -175,10 +175,10 @@ class ServiceEvent:
     kind: str
     t: float
     message: str
-    data: Mapping[str, Any]
+    data: Mapping[str, object]
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> ServiceEvent:
+    def from_dict(cls, d: Mapping[str, object]) -> ServiceEvent:
         rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
         message = str(rest.pop("reason", rest.pop("message", "")))
         t = d.get("t")

@@ -492,7 +492,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         }
 
 
-def _close_opened(fut: asyncio.Future[Any]) -> None:
+def _close_opened(fut: asyncio.Future[zenoh.Session]) -> None:
     if not fut.cancelled() and fut.exception() is None:
         fut.result().close()
 
@@ -509,7 +509,12 @@ def _num(v: object, default: float | None = None) -> float | None:
 
 
 def attach_zenoh(
-    service: HostedService, session_or_config: Any, robot_id: str, *, check_duplicate: bool = True, **kw: Any
+    service: HostedService,
+    session_or_config: zenoh.Session | zenoh.Config | str | os.PathLike[str] | None,
+    robot_id: str,
+    *,
+    check_duplicate: bool = True,
+    **kw: Any,
 ) -> ZenohBridge:
     """Bind `service` to Zenoh now, on the running loop (blocking briefly to open a session).
 

@@ -19,7 +19,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -62,7 +62,7 @@ def normalize_endpoint(ep: str, *, listen: bool = False) -> str:
     return text
 
 
-def _set(cfg: zenoh.Config, key: str, value: Any) -> None:
+def _set(cfg: zenoh.Config, key: str, value: object) -> None:
     try:
         cfg.insert_json5(key, json.dumps(value))
     except Exception as exc:  # zenoh raises ZError with the reason
@@ -170,7 +170,7 @@ def load_config(
     return cfg
 
 
-def _get(cfg: zenoh.Config, key: str) -> Any:
+def _get(cfg: zenoh.Config, key: str) -> object:
     try:
         value = cfg.get_json(key)
     except Exception:
@@ -223,7 +223,7 @@ def endpoints(cfg: zenoh.Config, which: str = "listen") -> list[str]:
         value = value.get(mode_of(cfg), [])
     if which == "listen" and mode_of(cfg) == "client":
         return []  # a client does not listen, whatever the file says
-    return list(value or [])
+    return [str(e) for e in value] if isinstance(value, list) else []
 
 
 # ---------------------------------------------------------------------------- rmw_zenoh sessions

@@ -16,7 +16,10 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
 
 from p3dx_rt.services.zenoh import config as zc
 from p3dx_rt.services.zenoh.router import RouterProcess, free_port
@@ -94,7 +97,7 @@ class LocalMesh:
         path.write_text(text)
         return path
 
-    def session(self, role: str, first: str) -> Any:
+    def session(self, role: str, first: str) -> zenoh.Session:
         import zenoh
 
         return zenoh.open(zenoh.Config.from_file(str(self.client_file(role, first, "-session"))))
