@@ -187,8 +187,8 @@ class RemoteRobot:
             }
         out = []
         for r in self.session.get(key, payload=payload, timeout=self.timeout if timeout is None else timeout, **kw):
-            # zenoh 1.x: the replying entity's id (marked unstable, present since 1.0); its zid is the
-            # replying session, what the service's status shows as `served_by.zid`
+            # `Reply.replier_id` (an `EntityGlobalId | None`, marked unstable in zenoh's 1.10 stubs): its
+            # zid is the replying session, what the service's status shows as `served_by.zid`
             rid = r.replier_id
             replier = str(rid.zid) if rid is not None else None
             if r.ok is not None:
