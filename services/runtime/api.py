@@ -13,9 +13,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
-from p3dx_rt.authority import LOCAL, Front, Principal, anonymous
+from p3dx_rt.authority import LOCAL, Front, Principal, Refusal, anonymous
 from p3dx_rt.safety import SafetySupervisor, ServiceState
 from p3dx_rt.state import RobotState
 
@@ -26,6 +26,7 @@ __all__ = [
     "JSON",
     "Principal",
     "Front",
+    "Refusal",
     "LOCAL",
     "anonymous",
     "Arm",
@@ -121,7 +122,11 @@ Request = (
 
 @dataclass(frozen=True, slots=True)
 class Reply:
-    """What the service answers. `result` is the command's own data (JSON-able)."""
+    """What the service answers. `result` is the command's own data (JSON-able).
+
+    A refusal says which rule refused it (`rule`), the kind of refusal for programs (`code`, a
+    `Refusal`) and, when someone holding the robot is why, who (`owner`: the Zenoh owner name or
+    the principal's key). The `reason` is for people."""
 
     ok: bool
     command: str
@@ -129,6 +134,8 @@ class Reply:
     result: JSON = field(default_factory=dict)
     reason: str = ""
     rule: str | None = None  # which rule refused it (None when ok)
+    code: Refusal | None = None  # None when ok
+    owner: str | None = None
 
     @property
     def lease(self) -> str | None:
@@ -146,7 +153,7 @@ class StateChange:
     reason: str
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> StateChange | None:
+    def from_dict(cls, d: Mapping[str, object]) -> StateChange | None:
         try:
             new = ServiceState(str(d.get("to") or d.get("state")))
         except ValueError:
@@ -168,10 +175,10 @@ class ServiceEvent:
     kind: str
     t: float
     message: str
-    data: Mapping[str, Any]
+    data: Mapping[str, object]
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> ServiceEvent:
+    def from_dict(cls, d: Mapping[str, object]) -> ServiceEvent:
         rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
         message = str(rest.pop("reason", rest.pop("message", "")))
         t = d.get("t")

@@ -47,11 +47,12 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import zenoh
 
 from p3dx_rt import schemas as S
+from p3dx_rt.authority import Refusal
 from p3dx_rt.payloads import _state_name
 from p3dx_rt.services.remote.fleet import FLEET_ESTOP_TOKENS, FleetLatch
 from p3dx_rt.services.runtime.api import HostedService
@@ -61,7 +62,9 @@ from p3dx_rt.services.zenoh.inbound import (
     QUERY_ONLY,
     CommandPath,
     Inbox,
+    Leaked,
     Limits,
+    Received,
     TokenBucket,
     Worker,
     _max_bytes,
@@ -87,6 +90,12 @@ log = logging.getLogger("p3dx_rt.zenoh")
 
 #: the robot's own flags in the status reply (from the latest SIP)
 _JSON = zenoh.Encoding("application/json")
+
+
+class _Declared(Protocol):
+    """A declared Zenoh entity (subscriber, queryable, token, listener): closing undeclares it."""
+
+    def undeclare(self) -> None: ...
 
 
 def key_prefix(robot_id: str) -> str:
@@ -156,7 +165,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         self.fatal: str | None = None
         self.session_plan: SessionPlan | None = None  # set when opened by attach()
         self.served_by = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "zid": None}
-        self._entities: list[Any] = []
+        self._entities: list[_Declared] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._unlisten: list[Callable[[], None]] = []
         self._out = Outbound()
@@ -183,6 +192,12 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
     def owners(self) -> set[str]:
         """Owner names with a live token."""
         return set(self.tokens)
+
+    @property
+    def trajectory_builds_available(self) -> float:
+        """Trajectory builds the rate limit would allow right now (up to `limits.build_rate`'s burst):
+        a test harness waits on it so its next test starts with the full burst."""
+        return self._build_bucket.available()
 
     # ------------------------------------------------------------------ lifecycle
     def check_duplicate(self) -> None:
@@ -402,12 +417,12 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         if command in QUERY_ONLY:
             self.counters["motion_puts_refused"] += 1
             if command != "start" and command != "trajectory" and len(pl) <= _max_bytes(command):
-                self._inbox.offer("leak", (command, pl.to_bytes()))  # a lease seen in public is revoked
+                self._inbox.offer("leak", Leaked(command, pl.to_bytes()))  # a lease seen in public is revoked
             return
         if len(pl) > _max_bytes(command):
             self.counters["oversize"] += 1
             return
-        if not self._inbox.offer(command or "?", (None, command, pl.to_bytes())):
+        if not self._inbox.offer(command or "?", Received(None, command, pl.to_bytes())):
             self.counters["inbox_dropped"] += 1
 
     def _z_on_query(self, query: zenoh.Query) -> None:
@@ -427,12 +442,14 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
                 S.PayloadError(f"payload too large: {size} bytes > {_max_bytes(command)} allowed for cmd/{command}"),
             )
             return
-        if not self._inbox.offer(command or "?", (query, command, pl.to_bytes() if pl is not None else b"")):
+        if not self._inbox.offer(command or "?", Received(query, command, pl.to_bytes() if pl is not None else b"")):
             self.counters["inbox_dropped"] += 1
-            self._reply_err(query, command, S.PayloadError(f"busy: cmd/{command} queue full, try again"))
+            self._reply_err(
+                query, command, S.PayloadError(f"busy: cmd/{command} queue full, try again", code=Refusal.RATE_LIMITED)
+            )
 
     def _z_on_status(self, query: zenoh.Query) -> None:
-        if not self._inbox.offer("status", (query, "status", b"")):
+        if not self._inbox.offer("status", Received(query, "status", b"")):
             self.counters["inbox_dropped"] += 1
 
     def _z_on_client(self, sample: zenoh.Sample) -> None:
@@ -475,7 +492,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         }
 
 
-def _close_opened(fut: asyncio.Future[Any]) -> None:
+def _close_opened(fut: asyncio.Future[zenoh.Session]) -> None:
     if not fut.cancelled() and fut.exception() is None:
         fut.result().close()
 
@@ -492,7 +509,12 @@ def _num(v: object, default: float | None = None) -> float | None:
 
 
 def attach_zenoh(
-    service: HostedService, session_or_config: Any, robot_id: str, *, check_duplicate: bool = True, **kw: Any
+    service: HostedService,
+    session_or_config: zenoh.Session | zenoh.Config | str | os.PathLike[str] | None,
+    robot_id: str,
+    *,
+    check_duplicate: bool = True,
+    **kw: Any,
 ) -> ZenohBridge:
     """Bind `service` to Zenoh now, on the running loop (blocking briefly to open a session).
 
