@@ -136,7 +136,7 @@ async def test_ticks_run_inline_on_the_sip_without_the_worker(tcp_robot) -> None
     r = await _running(url, ctl)
     svc = r.svc
     try:
-        assert svc.state is S.RUNNING and svc._guard is not None
+        assert svc.state is S.RUNNING and svc.ticker.step.guard is not None
         loop = svc.status()["loop"]
         assert svc.inline_steps >= 4 and svc.worker_steps == 0 and svc.compute_timeouts == 0
         assert loop["inline_steps"] == svc.inline_steps and loop["worker_steps"] == 0
@@ -156,14 +156,14 @@ async def test_phase_locked_ticks_leave_the_tick_task_asleep_and_a_silent_window
     r = await _running(url, ctl)
     svc = r.svc
     waits = 0
-    real_wait = svc._wait_sip
+    real_wait = svc.ticker._wait_sip
 
     async def counting(loop: Any) -> Any:
         nonlocal waits
         waits += 1
         return await real_wait(loop)
 
-    svc._wait_sip = counting  # type: ignore[method-assign]
+    svc.ticker._wait_sip = counting  # type: ignore[method-assign]
     ticks: list[dict[str, Any]] = []
     svc.add_listener("telemetry", lambda d: ticks.append(d["tick"]))
     try:
@@ -245,7 +245,7 @@ async def test_estop_from_another_thread_aborts_a_slow_inline_step(tcp_robot) ->
         assert t_wire - marks["put"] < 0.03  # not after the 40 ms step
         # the step that was running when the e-stop came never returned
         assert not [t for t in ctl.returned if marks["put"] < t < t_wire]
-        assert svc._guard is not None and svc._guard.interrupts >= 1
+        assert svc.ticker.step.guard is not None and svc.ticker.step.guard.interrupts >= 1
     finally:
         await r.close()
 
@@ -270,8 +270,8 @@ async def test_inline_overrun_falls_back_to_the_worker_then_returns(tcp_robot) -
         await wait_for(lambda: svc.compute_timeouts >= 1, timeout=2)
         ctl.delay = 0.0
         await wait_for(lambda: svc.state is S.FAULT, timeout=2)  # counted as hung: the safe stop
-        assert svc._fallback_left > 0  # the worker runs steps for a while
-        assert not svc._inline_ok()
+        assert svc.ticker.step.fallback_left > 0  # the worker runs steps for a while
+        assert not svc.ticker.step.inline_ok()
     finally:
         await r.close()
 
@@ -304,7 +304,7 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
 
 def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -> None:
     """sample -> controller -> mapper -> quantise is one function (`p3dx_rt.control_step`)."""
-    import p3dx_rt.control_step as cs
+    import p3dx_rt.services.runtime.stepping as stepping
     import p3dx_rt.services.runtime.ticking as ticking
     import p3dx_rt.sim as sim
     from p3dx_rt.trajectories import Circle

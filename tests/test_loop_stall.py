@@ -174,12 +174,12 @@ def test_a_stale_verdict_waits_for_the_queued_sips_to_be_read() -> None:
     clock = VirtualClock()
     svc = _service(clock)
     clock.advance(0.37)  # the loop was held 0.37 s; its check timer runs before the socket is read
-    svc._run_check()
+    svc.ticker.run_check()
     assert svc.safety.state is S.READY and svc.stats.stale_deferred == 1
     clock.advance(0.0005)
     _sip(svc, clock)  # the SIPs that queued meanwhile: the state is fresh
     clock.advance(0.002)
-    svc._run_check()
+    svc.ticker.run_check()
     assert svc.safety.state is S.READY and svc.safety.counters.stale_faults == 0
 
 
@@ -189,13 +189,13 @@ def test_a_link_that_is_really_silent_still_faults_one_io_turn_later() -> None:
     clock = VirtualClock()
     svc = _service(clock)
     clock.advance(0.37)
-    svc._run_check()
+    svc.ticker.run_check()
     assert svc.safety.state is S.READY
     clock.advance(IO_TURN_S / 2)
-    svc._run_check()
+    svc.ticker.run_check()
     assert svc.safety.state is S.READY  # still within the turn
     clock.advance(IO_TURN_S)
-    svc._run_check()
+    svc.ticker.run_check()
     assert svc.safety.state is S.FAULT and "stale state" in (svc.safety.fault_reason or "")
 
 
@@ -208,19 +208,19 @@ def test_a_tick_that_finds_the_state_stale_before_the_read_is_a_miss_not_a_fault
     timing = TickTiming(
         k=5, deadline=clock.t - 0.3, wake_at=clock.t, woke=clock.t, started=clock.t, trigger="timer", skipped_before=0
     )
-    ctx = svc._tick_prepare(timing, clock.t - 0.3)
-    assert ctx.job is None and ctx.st is None and svc._miss_flag
+    ctx = svc.ticker._tick_prepare(timing, clock.t - 0.3)
+    assert ctx.job is None and ctx.st is None and svc.ticker.step.missed
     assert svc.safety.state is S.READY
 
 
 def test_a_step_that_starts_with_its_budget_spent_is_skipped_not_aborted() -> None:
     from p3dx_rt.services.runtime.loop_tools import StepGuard
-    from p3dx_rt.services.runtime.ticking import STEP_FLOOR_S, _TickCtx
+    from p3dx_rt.services.runtime.stepping import STEP_FLOOR_S, TickCtx
 
     clock = VirtualClock()
     svc = _service(clock)
-    svc._guard = StepGuard.create()
-    assert svc._guard is not None
+    svc.ticker.step.guard = StepGuard.create()
+    assert svc.ticker.step.guard is not None
     calls: list[float] = []
 
     def slow_job() -> Any:
@@ -230,14 +230,19 @@ def test_a_step_that_starts_with_its_budget_spent_is_skipped_not_aborted() -> No
 
     try:
         for left in (0.0, STEP_FLOOR_S / 2, -0.2):
-            ctx = _TickCtx(None, clock.t - svc.stats.error_s + left, None)  # type: ignore[arg-type]
+            ctx = TickCtx(None, clock.t - svc.stats.error_s + left, None)  # type: ignore[arg-type]
             ctx.job = slow_job
-            assert svc._compute_inline(ctx) is None
-        assert calls == [] and svc.compute_timeouts == 0 and svc._quarantine_left == 0 and svc._fallback_left == 0
-        assert svc._miss_flag and svc.stats.late_starts == 3
+            assert svc.ticker.step.run_inline(ctx) is None
+        assert (
+            calls == []
+            and svc.compute_timeouts == 0
+            and svc.ticker.step.quarantine_left == 0
+            and svc.ticker.step.fallback_left == 0
+        )
+        assert svc.ticker.step.missed and svc.stats.late_starts == 3
         # with the floor left the step runs
-        ctx = _TickCtx(None, clock.t - svc.stats.error_s + 0.05, None)  # type: ignore[arg-type]
+        ctx = TickCtx(None, clock.t - svc.stats.error_s + 0.05, None)  # type: ignore[arg-type]
         ctx.job = lambda: "stepped"
-        assert svc._compute_inline(ctx) == "stepped"
+        assert svc.ticker.step.run_inline(ctx) == "stepped"
     finally:
-        svc._guard.close()
+        svc.ticker.step.guard.close()

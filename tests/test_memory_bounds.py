@@ -14,7 +14,7 @@ import pytest
 
 from p3dx_rt.config import load_config
 from p3dx_rt.services.runtime.robot_service import _default_controller
-from p3dx_rt.services.runtime.ticking import _make_job
+from p3dx_rt.services.runtime.stepping import make_job as _make_job
 from p3dx_rt.services.runtime.trajectory_prep import PREFETCH_BATCH, _build_trajectory, _Trajectory
 from p3dx_rt.state import RobotState
 

@@ -309,13 +309,15 @@ async def test_bridge_close_withdraws_the_alive_token(rig):
 
 async def test_telemetry_and_odom_are_built_only_while_someone_subscribes(rig):
     svc, c = rig.svc, rig.client
-    await wait_for(lambda: svc._listeners["odom"] and svc._listeners["telemetry"])  # the rig's client subscribes
+    await wait_for(
+        lambda: svc.telemetry.wants("odom") and svc.telemetry.wants("telemetry")
+    )  # the rig's client subscribes
     await wait_for(lambda: c.got("odom"))
     for sub in c.subs:
         sub.undeclare()
     c.subs = []
     # the last subscriber gone: the service no longer builds them at all (a quiet robot costs less)
-    await wait_for(lambda: not svc._listeners["odom"] and not svc._listeners["telemetry"])
+    await wait_for(lambda: not svc.telemetry.wants("odom") and not svc.telemetry.wants("telemetry"))
     assert rig.bridge.counters["odom_subscribed"] == 0
     ok, st = await c.query("status")
     assert ok and st["robot"]["battery_v"] > 10 and st["robot"]["age_s"] < 1.0  # status still tells the truth
@@ -324,11 +326,11 @@ async def test_telemetry_and_odom_are_built_only_while_someone_subscribes(rig):
         got: list[bytes] = []
         other.declare_subscriber(f"p3dx/{svc.config.robot_id}/odom", lambda s: got.append(s.payload.to_bytes()))
         await wait_for(lambda: got)  # a new subscriber brings it back
-        assert svc._listeners["odom"] and not svc._listeners["telemetry"]
+        assert svc.telemetry.wants("odom") and not svc.telemetry.wants("telemetry")
         assert json.loads(got[-1])["robot_id"] == svc.config.robot_id
     finally:
         other.close()
-    await wait_for(lambda: not svc._listeners["odom"])  # its session closed: gone again
+    await wait_for(lambda: not svc.telemetry.wants("odom"))  # its session closed: gone again
 
 
 async def test_cli_status_watch_record_against_the_service(rig, tmp_path):

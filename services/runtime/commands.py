@@ -19,7 +19,7 @@ from p3dx_rt.collision import Reason
 from p3dx_rt.safety import CommandRejected, ServiceState
 from p3dx_rt.services.runtime import api
 from p3dx_rt.services.runtime.service_core import ServiceCore
-from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, _jsonable
+from p3dx_rt.services.runtime.telemetry import _jsonable
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
 
 if TYPE_CHECKING:
@@ -130,10 +130,7 @@ class CommandAPI(ServiceCore):
 
     def add_listener(self, kind: str, callback: Callable[[JSON], None]) -> Callable[[], None]:
         """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
-        if kind not in self._listeners:
-            raise ValueError(f"unknown listener kind {kind!r}; choose one of {LISTENER_KINDS}")
-        self._listeners[kind].append(callback)
-        return lambda: self._listeners[kind].remove(callback) if callback in self._listeners[kind] else None
+        return self.telemetry.add_listener(kind, callback)
 
     def subscribe_state(self, callback: Callable[[api.StateChange], None]) -> Callable[[], None]:
         """Typed state changes (the seam's side of the `state` listener)."""

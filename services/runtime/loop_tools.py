@@ -300,3 +300,14 @@ class StepGuard:
         with contextlib.suppress(ValueError, TypeError, OSError):
             signal.signal(signal.SIGALRM, self._prev_alarm if self._prev_alarm is not None else signal.SIG_DFL)
             signal.signal(INTERRUPT_SIGNAL, self._prev_int if self._prev_int is not None else signal.SIG_DFL)
+
+
+def tune_process(switch_interval_s: float = 0.0005) -> None:
+    """Process-wide settings for the service process (called by `p3dx-rt run`, not by the class).
+
+    A shorter GIL switch interval bounds how long the controller worker thread can
+    wait for the interpreter while the loop thread is busy (default 5 ms -> 0.5 ms).
+    """
+    import sys
+
+    sys.setswitchinterval(switch_interval_s)

@@ -1,15 +1,16 @@
 """The robot service: one asyncio loop that owns the link, the tick, the safety state and systemd.
 
-`RobotService` is a composition of named parts (one file each): `CommandAPI` (commands.py),
-`TickLoop` (ticking.py), `TelemetryPublisher` (telemetry.py), with the loop tools (loop_tools.py)
-and the trajectory preparation (trajectory_prep.py); it holds a `LinkSupervisor`
-(link_supervisor.py, an object of its own) and answers its callbacks. This file holds what ties
-them together: construction, `run()` and the shutdown, SIP intake and the wire writes.
+`RobotService` holds its parts, each an object with its own tests: the `Ticker` (ticking.py: the
+tick task, the step, the safety timer), the `Telemetry` (telemetry.py: listeners, events, the
+per-tick record) and the `LinkSupervisor` (link_supervisor.py: connect and reconnect). It answers
+their callbacks (it is the ticker's `TickHost`); the command methods are the `CommandAPI` mixin
+(commands.py) over the declarations of service_core.py. This file holds what ties them together:
+construction, `run()` and the shutdown, SIP intake, state changes and the wire writes.
 
 Concurrency model (docs/service.md has the full story)
 - One event loop owns all state. SIPs arrive as transport callbacks (`_on_sip`); commands arrive as
   plain method calls on the loop (Zenoh callbacks hop over with `call_soon_threadsafe`).
-- Phase-locked, the tick runs inside `_on_sip`; the controller step runs inline under a SIGALRM
+- Phase-locked, the tick runs inside `_on_sip` (`Ticker.offer`); the controller step runs inline under a SIGALRM
   budget (`StepGuard`), on the worker thread after an overrun. An e-stop from another thread
   interrupts a step in progress (`interrupt_step`) so its E_STOP bytes never wait for it.
 - Every velocity passes `SafetySupervisor.gate()`; every transition out of RUNNING writes zero
@@ -23,7 +24,6 @@ import contextlib
 import functools
 import gc
 import logging
-import math
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -38,15 +38,16 @@ from p3dx_rt.safety import (
     CommandRejected,
     SafetySupervisor,
     ServiceState,
+    Transition,
 )
 from p3dx_rt.schedule import TickScheduler
 from p3dx_rt.services.runtime.commands import CommandAPI
 from p3dx_rt.services.runtime.link_supervisor import LinkCallbacks, LinkSupervisor, arcos_link_factory, describe_error
-from p3dx_rt.services.runtime.loop_tools import PreciseTimer, StepGuard, Worker
+from p3dx_rt.services.runtime.loop_tools import tune_process
 from p3dx_rt.services.runtime.robot_link import RobotLink
-from p3dx_rt.services.runtime.service_core import ControllerFactory, Notifier
-from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, TelemetryPublisher, state_dict
-from p3dx_rt.services.runtime.ticking import TickLoop
+from p3dx_rt.services.runtime.service_core import ControllerFactory, _default_controller
+from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, Telemetry
+from p3dx_rt.services.runtime.ticking import Notifier, Ticker
 from p3dx_rt.services.runtime.trajectory_prep import (
     PreparedTrajectory,
     _Trajectory,
@@ -80,38 +81,7 @@ class ServiceFailure(RuntimeError):
     """The service cannot go on (a permanent link error, a crashed task): the process must exit non-zero."""
 
 
-def _default_controller(config: ServiceConfig) -> tuple[Controller, VelocityMapper | None]:
-    """The configured controller preset at the loop's period, plus its velocity mapper."""
-    from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
-    from p3dx_rt.mapping import MappingConfig, VelocityMapper
-
-    T = config.loop.period_s
-    base = PRESETS[config.controller_preset]
-    # keep the preset's dimensionless error-dynamics gains delta*T when T changes
-    overrides: JSON = {"T": T}
-    for key in ("delta1", "delta2"):
-        overrides[key] = base[key] * base["T"] / T
-    ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
-    params = config.robot_params()  # nominal P3-DX with the config's [robot] / [servo]
-    ctl = SlidingModeController(ccfg, params)
-    lim = config.limits
-    mcfg = MappingConfig(mode=ccfg.mapping, v_max_m_s=lim.max_speed_m_s, omega_max_deg_s=lim.max_turn_rate_deg_s)
-    mapper = VelocityMapper(mcfg, T=T, alpha_n=ctl.alpha_n, pi_n=ctl.pi_n)
-    return ctl, mapper
-
-
-def tune_process(switch_interval_s: float = 0.0005) -> None:
-    """Process-wide settings for the service process (called by `p3dx-rt run`, not by the class).
-
-    A shorter GIL switch interval bounds how long the controller worker thread can
-    wait for the interpreter while the loop thread is busy (default 5 ms -> 0.5 ms).
-    """
-    import sys
-
-    sys.setswitchinterval(switch_interval_s)
-
-
-class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
+class RobotService(CommandAPI):
     """Loop + safety + driver + controller + systemd notify for one robot.
 
     Commands (`arm`, `disarm`, `start_trajectory`, `teleop`, `stop`, `estop`, `reset`, `heartbeat`,
@@ -137,8 +107,6 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
 
             notifier = SdNotifier(clock=clock)
         self.notifier = notifier
-        self._listeners: dict[str, list[Callable[[JSON], None]]] = {k: [] for k in LISTENER_KINDS}
-        self.listener_errors = 0
         self.collision = CollisionGuard(
             config.safety.collision, period_s=self.T, max_speed_m_s=config.limits.max_speed_m_s
         )
@@ -152,6 +120,9 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
             stop_on_bumper=config.safety.stop_on_bumper,
             collision=self.collision,
         )
+        self.telemetry = Telemetry(
+            clock, state_name=lambda: self.safety.state.value, guard_view=self.collision.telemetry
+        )
         self.authority = Authority(ResetPolicy(config.safety.reset_by))
         self._motion_by: Principal | None = None
         self.status_parts: dict[str, Callable[[], JSON]] = {}  # front-ends' parts of status()
@@ -161,38 +132,21 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
             escalate_after=config.loop.escalate_after_misses,
             window=config.loop.stats_window,
         )
-        self.scheduler: TickScheduler | None = None
         self.client: RobotLink | None = None
         self.latest: RobotState | None = None
         self.commands_written = 0
         self.write_errors = 0
         self.estop_writes = 0
         self.last_command: tuple[int, int] = (0, 0)
-        self.last_telemetry: JSON | None = None
         self._traj: _Trajectory | None = None
         self._controller: Controller | None = None
         self._mapper: VelocityMapper | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._worker: Worker | None = None
-        self._timer: PreciseTimer | None = None
-        self._guard: StepGuard | None = None
-        self._fallback_left = 0
-        self._quarantine_left = 0
-        self._window_end_handle: asyncio.TimerHandle | None = None
         self._shutdown = asyncio.Event()
-        self._sip_waiter: asyncio.Future[RobotState | None] | None = None
-        self._last_used_seq: int | None = None
         self._last_cmd_t: float | None = None
-        self._check_timer: asyncio.TimerHandle | None = None
-        self._check_at = math.inf
         self._started_at = clock()
-        self.compute_timeouts = 0
         self.guard_corrections = 0  # commands lowered after the write by the same SIP's sonar readings
         self._wire: tuple[float, float] = (0.0, 0.0)  # the last gated command written (m/s, rad/s)
-        self.inline_steps = 0  # controller steps run inline on the loop (the normal path)
-        self.worker_steps = 0  # ... and on the worker thread (after an overrun, or without a guard)
-        self.compute_errors = 0
-        self._miss_flag = False
         self.exit_clean: bool | None = None
         self.failure: str | None = None  # why the service gave up (non-zero exit)
         self._tasks: list[asyncio.Task[None]] = []
@@ -201,7 +155,19 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         else:
             factory = functools.partial(client_factory, config.port, clock=clock)
         self.link = LinkSupervisor(factory, self._link_callbacks(), config.reconnect, clock=clock)
+        self.ticker = Ticker(
+            self,
+            period_s=self.T,
+            loop_config=config.loop,
+            limits=config.limits,
+            clock=clock,
+            safety=self.safety,
+            stats=self.stats,
+            notifier=notifier,
+            telemetry=self.telemetry,
+        )
 
+    # ================================================================= views of the parts (read-only)
     @property
     def connects(self) -> int:
         return self.link.connects
@@ -210,16 +176,98 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
     def connect_failures(self) -> int:
         return self.link.connect_failures
 
+    @property
+    def scheduler(self) -> TickScheduler | None:
+        return self.ticker.scheduler
+
+    @property
+    def inline_steps(self) -> int:
+        return self.ticker.step.inline_steps
+
+    @property
+    def worker_steps(self) -> int:
+        return self.ticker.step.worker_steps
+
+    @property
+    def compute_timeouts(self) -> int:
+        return self.ticker.step.compute_timeouts
+
+    @property
+    def compute_errors(self) -> int:
+        return self.ticker.step.compute_errors
+
+    @property
+    def listener_errors(self) -> int:
+        return self.telemetry.listener_errors
+
+    @property
+    def last_telemetry(self) -> JSON | None:
+        """The newest tick's telemetry dict (None before the first tick anyone listened to)."""
+        rec = self.telemetry.last
+        return None if rec is None else rec.as_dict()
+
+    def add_record_listener(self, kind: str, callback: Callable[[object], None]) -> Callable[[], None]:
+        """Typed records: `TelemetryRecord` per tick ("telemetry"), `RobotState` per SIP ("odom")."""
+        return self.telemetry.add_record_listener(kind, callback)
+
+    def interrupt_step(self) -> bool:
+        """Thread-safe: abort an inline step in progress (call it before handing `estop()` to the loop)."""
+        return self.ticker.interrupt_step()
+
+    def estop_threadsafe(self, source: str = "remote") -> None:
+        """E-stop from any thread: abort a step in progress, then run `estop()` on the loop."""
+        loop = self._loop
+        if loop is not None:
+            loop.call_soon_threadsafe(self.estop, source)
+        self.interrupt_step()  # after queueing: the loop runs estop() as soon as the step is aborted
+
+    # ================================================================= the ticker's host
+    def current_trajectory(self) -> _Trajectory | None:
+        return self._traj
+
+    def end_trajectory(self) -> None:
+        self._traj = None
+
+    def current_controller(self) -> tuple[Controller | None, VelocityMapper | None]:
+        return self._controller, self._mapper
+
+    def tasks_alive(self) -> bool:
+        return self.failure is None and all(not t.done() for t in self._tasks)
+
+    def write_velocity(self, v: float, w: float) -> None:
+        self._write_velocity(v, w)
+
+    def write_zero(self) -> None:
+        self._write_zero()
+
+    def _schedule_check(self) -> None:
+        self.ticker.schedule_check()
+
+    def _event(self, kind: str, payload: JSON) -> None:
+        self.telemetry.event(kind, payload)
+
+    # ================================================================= state changes
+    def _on_transition(self, tr: Transition) -> None:
+        log.info("state %s -> %s (%s)", tr.old.value, tr.new.value, tr.reason)
+        if tr.old is S.RUNNING and tr.new is not S.RUNNING:
+            self._traj = None
+            if tr.new is not S.ESTOP:
+                self._write_zero()  # now, not at the next tick
+        self.telemetry.publish("state", tr.as_dict())
+        with contextlib.suppress(Exception):
+            self.notifier.status(tr.new.value)
+
+    def _on_safety_event(self, kind: str, payload: JSON) -> None:
+        if kind in ("fault", "estop", "warning"):
+            log.warning("%s: %s", kind, payload)
+        self._event(kind, payload)
+
     # ================================================================= run
     async def run(self) -> None:
         """Connect (and reconnect), tick, until `request_shutdown()`; then stop the robot cleanly."""
         self._loop = asyncio.get_running_loop()
-        self._worker = Worker(self._loop)
         for warning in self.config.warnings():
             log.warning("%s", warning)
-        lc = self.config.loop
-        if lc.controller_thread and lc.inline_step:
-            self._guard = StepGuard.create()  # None off the main thread: the worker then runs every step
         # build the controller (and import numpy/pydantic models) now, not inside the first command
         if self._controller is None:
             self._controller, self._mapper = self._controller_factory(self.config)
@@ -232,15 +280,10 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         gc.collect()
         gc.freeze()
         # the precise timer needs our clock to be the real monotonic clock it sleeps on
-        if self.config.loop.precise_timer and self.clock is time.monotonic:
-            self._timer = PreciseTimer.create(self._loop)
-        now = self.clock()
-        lc = self.config.loop
-        self.scheduler = TickScheduler(
-            self.T, origin=now + self.T, phase_lock=lc.phase_lock, window_s=lc.effective_window_s
-        )
+        precise = self.config.loop.precise_timer and self.clock is time.monotonic
+        self.ticker.start(self._loop, precise_timer=precise)
         conn = asyncio.create_task(self.link.run(), name="p3dx-connection")
-        tick = asyncio.create_task(self._tick_task(), name="p3dx-tick")
+        tick = asyncio.create_task(self.ticker.run(), name="p3dx-tick")
         self._tasks = [conn, tick]
         for task in self._tasks:
             task.add_done_callback(self._task_ended)
@@ -295,15 +338,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(client.disconnect(), timeout=0.1)
         self.safety.finish_shutdown()
-        if self._check_timer is not None:
-            self._check_timer.cancel()
-        if self._worker is not None:
-            self._worker.close()
-        if self._timer is not None:
-            self._timer.close()
-        if self._guard is not None:
-            self._guard.close()
-            self._guard = None
+        self.ticker.close()
         self.exit_clean = clean
         log.info("service stopped in %.3f s (clean=%s)", self.clock() - t0, clean)
 
@@ -323,7 +358,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         self.client = client
         self.latest = None
         self.collision.forget()  # a new session restarts odometry: old readings cannot be aged
-        self._last_used_seq = None
+        self.ticker.link_changed()
 
     def _link_detached(self) -> None:
         self.client = None
@@ -362,9 +397,7 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
             return
         self.safety.on_link_lost(why)
         self.latest = None
-        waiter = self._sip_waiter
-        if waiter is not None and not waiter.done():
-            waiter.set_result(None)
+        self.ticker.link_lost()
 
     # ================================================================= SIPs
     def _on_sip(self, st: RobotState) -> None:
@@ -385,21 +418,10 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         self.collision.observe_pose(st.t, st.x, st.y, st.theta, st.v, sonar_on=bool(st.sonar or st.flags & 0b11110))
         if sup.state is S.STOPPING and not sup.shutting_down:
             sup.check(st.t)
-        waiter = self._sip_waiter
-        sched = self.scheduler
-        # a SIP before the window opens is only the latest state; the wait goes on
-        if waiter is not None and not waiter.done() and sched is not None and st.t >= sched.wake_at():
-            if self._fresh(st) and self._inline_ok():
-                # the hot path: the tick runs here, the command is written before we return; the
-                # tick task sleeps on, now until the end of the next window
-                self._tick_on_sip(st)
-                self._rearm_window_end()
-            else:
-                waiter.set_result(st)
-                # the waiting tick resumes first; odom publishing (JSON, Zenoh) queues behind it
-                if self._loop is not None:
-                    self._loop.call_soon(self._after_sip, st)
-                    return
+        if self.ticker.offer(st) and self._loop is not None:
+            # the waiting tick resumes first; odom publishing (JSON, Zenoh) queues behind it
+            self._loop.call_soon(self._after_sip, st)
+            return
         self._after_sip(st)
 
     def _after_sip(self, st: RobotState) -> None:
@@ -407,9 +429,9 @@ class RobotService(CommandAPI, TickLoop, TelemetryPublisher):
         if st.sonar:
             self.collision.observe_readings(st.sonar)
             self._recheck_command()
-        if self._listeners["odom"]:
-            self._publish("odom", state_dict(st))
-        self._schedule_check()
+        if self.telemetry.wants("odom"):
+            self.telemetry.odom(st)
+        self.ticker.schedule_check()
 
     def _recheck_command(self) -> None:
         """Lower the command on the wire at once if the readings that just arrived ask for it.
