@@ -305,11 +305,10 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
 def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -> None:
     """sample -> controller -> mapper -> quantise is one function (`p3dx_rt.control_step`)."""
     import p3dx_rt.services.runtime.stepping as stepping
-    import p3dx_rt.services.runtime.ticking as ticking
     import p3dx_rt.sim as sim
     from p3dx_rt.trajectories import Circle
 
-    assert sim.control_step is cs.control_step and ticking.control_step is cs.control_step
+    assert sim.control_step is cs.control_step and stepping.control_step is cs.control_step
     calls: list[bool] = []
     real = cs.control_step
 
