@@ -304,6 +304,7 @@ def test_the_hot_path_holds_on_uvloop_too() -> None:
 
 def test_the_simulator_and_the_service_call_the_same_control_step(monkeypatch) -> None:
     """sample -> controller -> mapper -> quantise is one function (`p3dx_rt.control_step`)."""
+    import p3dx_rt.control_step as cs
     import p3dx_rt.services.runtime.stepping as stepping
     import p3dx_rt.sim as sim
     from p3dx_rt.trajectories import Circle
