@@ -383,6 +383,9 @@ async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp
         def add_listener(self, kind, cb):
             return lambda: None
 
+        def add_record_listener(self, kind, cb):
+            return lambda: None
+
         def status(self):
             return {"state": "IDLE"}
 

@@ -202,7 +202,8 @@ class ServiceAPI(Protocol):
 class HostedService(ServiceAPI, Protocol):
     """What a front-end hosted in the service's own process (the Zenoh bridge) may use beyond the seam:
     the latest robot state (status reports), the limits a plan must fit (planned off the loop), a hold
-    of the e-stop hop (abort an inline step) and shutdown. None of it commands the robot."""
+    of the e-stop hop (abort an inline step), shutdown, and the typed telemetry records (a
+    `TelemetryRecord` per tick, a `RobotState` per SIP). None of it commands the robot."""
 
     latest: RobotState | None
     safety: SafetySupervisor
@@ -210,6 +211,8 @@ class HostedService(ServiceAPI, Protocol):
     def request_shutdown(self) -> None: ...
 
     def interrupt_step(self) -> bool: ...
+
+    def add_record_listener(self, kind: str, callback: Callable[[Any], None]) -> Callable[[], None]: ...
 
 
 def command_name(request: Request) -> str:

@@ -289,7 +289,7 @@ class ZenohBridge(CommandPath, FleetLatch, BridgeOutput):
         if unsub is not None:
             unsub()
         if on:
-            unsub = self.service.add_listener(kind, self._on_telemetry if kind == "telemetry" else self._on_odom)
+            unsub = self.service.add_record_listener(kind, self._on_telemetry if kind == "telemetry" else self._on_odom)
             if callable(unsub):
                 self._streams[kind] = unsub
         self.counters[f"{kind}_subscribed"] = int(on)

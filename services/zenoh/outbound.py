@@ -26,13 +26,15 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from p3dx_rt import schemas as S
-from p3dx_rt.payloads import _num, _state_name, odom_payload, telemetry_payload
+from p3dx_rt.payloads import _num, _state_name
+from p3dx_rt.records import TelemetryRecord, odom_fields
 from p3dx_rt.services.runtime.lanes import BoundedLane
 
 if TYPE_CHECKING:
     from p3dx_rt.authority import Principal
     from p3dx_rt.services.runtime.api import JSON, HostedService, Request, ServiceEvent, StateChange
     from p3dx_rt.services.zenoh.inbound import Inbox, Limits, TokenBucket, Worker
+    from p3dx_rt.state import RobotState
 
 log = logging.getLogger("p3dx_rt.zenoh")
 
@@ -196,12 +198,12 @@ class BridgeOutput(BridgeParts):
             {"robot_id": self.robot_id, "t": self.clock(), "kind": kind, "message": message[:2000], "data": data},
         )
 
-    # the service's dicts are built fresh for each tick / SIP and never changed: the lane may read them
-    def _on_telemetry(self, d: JSON) -> None:
-        self._publish("telemetry", S.Telemetry, lambda: telemetry_payload(self.robot_id, d))
+    # the service's records are immutable: the lane builds the payload from them, off the loop
+    def _on_telemetry(self, rec: TelemetryRecord) -> None:
+        self._publish("telemetry", S.Telemetry, lambda: rec.payload(self.robot_id))
 
-    def _on_odom(self, d: JSON) -> None:
-        self._publish("odom", S.Odom, lambda: odom_payload(self.robot_id, d))
+    def _on_odom(self, st: RobotState) -> None:
+        self._publish("odom", S.Odom, lambda: odom_fields(self.robot_id, st))
 
     def _on_state(self, sc: StateChange) -> None:
         """A typed `StateChange` from the seam: publish it; a motion's end voids its lease."""
