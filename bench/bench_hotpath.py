@@ -127,19 +127,20 @@ HOT_PARTS = (
     ("p3dx_rt.services.runtime.robot_service", "RobotService._on_sip"),
     ("p3dx_rt.safety", "SafetySupervisor.on_robot_state"),
     ("p3dx_rt.collision", "CollisionGuard.observe_pose"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_on_sip"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._begin"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_prepare"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._compute_inline"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker.offer"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker._tick_on_sip"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker._begin"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker._tick_prepare"),
+    ("p3dx_rt.services.runtime.stepping", "Stepper.run_inline"),
     ("p3dx_rt.services.runtime.loop_tools", "StepGuard.run"),
-    ("p3dx_rt.services.runtime.ticking", "control_step"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._tick_complete"),
+    ("p3dx_rt.services.runtime.stepping", "control_step"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker._tick_complete"),
     ("p3dx_rt.safety", "SafetySupervisor.gate"),
     ("p3dx_rt.services.runtime.robot_service", "RobotService._write_velocity"),
     ("p3dx_rt.drivers.client", "ArcosClient.set_velocity"),
     ("p3dx_rt.drivers.link", "AsyncioTransport._write"),
     ("p3dx_rt.services.runtime.robot_service", "RobotService._after_sip"),
-    ("p3dx_rt.services.runtime.ticking", "TickLoop._emit_telemetry"),
+    ("p3dx_rt.services.runtime.ticking", "Ticker._emit_telemetry"),
 )
 
 
@@ -372,9 +373,9 @@ def cpu_parts(seconds: float) -> dict[str, Any]:
         wrap(cl.ArcosClient, "_on_bytes", "SIP intake, all (framing .. command write)")
         wrap(rs.RobotService, "_on_sip", "  _on_sip (safety, collision, the tick)")
         wrap(co.CollisionGuard, "observe_readings", "  collision guard: the SIP's sonar readings (after the write)")
-        wrap(tk.TickLoop, "_tick_on_sip", "    the tick (step, gate, write, stats)")
+        wrap(tk.Ticker, "_tick_on_sip", "    the tick (step, gate, write, stats)")
         wrap(tp._Trajectory, "prefetch", "      reference prefetch")
-        wrap(tk.TickLoop, "_emit_telemetry", "telemetry build + bridge publish")
+        wrap(tk.Ticker, "_emit_telemetry", "telemetry record + hand-out to the bridge")
         wrap(rs.RobotService, "_after_sip", "after the write: readings, guard re-check, odom, safety timer")
         wrap(cl.ArcosClient, "check_timers", "driver keep-alive timer")
         robot, where = start_robot("tcp")

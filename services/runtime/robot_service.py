@@ -110,6 +110,9 @@ class RobotService(CommandAPI):
         self.collision = CollisionGuard(
             config.safety.collision, period_s=self.T, max_speed_m_s=config.limits.max_speed_m_s
         )
+        self.telemetry = Telemetry(
+            clock, state_name=lambda: self.safety.state.value, guard_view=self.collision.telemetry
+        )
         self.safety = SafetySupervisor(
             config.safety_limits(),
             config.safety_timeouts(),
@@ -119,9 +122,6 @@ class RobotService(CommandAPI):
             stop_on_stall=config.safety.stop_on_stall,
             stop_on_bumper=config.safety.stop_on_bumper,
             collision=self.collision,
-        )
-        self.telemetry = Telemetry(
-            clock, state_name=lambda: self.safety.state.value, guard_view=self.collision.telemetry
         )
         self.authority = Authority(ResetPolicy(config.safety.reset_by))
         self._motion_by: Principal | None = None
