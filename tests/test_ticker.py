@@ -56,7 +56,8 @@ class _Notifier:
 
 
 class _Link:
-    sip_cycle_s = T
+    def __init__(self, sip_cycle_s: float) -> None:
+        self.sip_cycle_s = sip_cycle_s
 
 
 class _Controller:
@@ -85,7 +86,7 @@ class Host:
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
         self.latest: RobotState | None = None
-        self.client: _Link | None = _Link()
+        self.client: _Link | None = _Link(rig.T)
         self.last_command = (0, 0)
         self.writes: list[tuple[float, float]] = []
         self.traj: _Trajectory | None = None
@@ -112,8 +113,9 @@ class Host:
 
 
 class Rig:
-    def __init__(self, **loop: Any) -> None:
-        self.config = service_config("fake://", loop={"period_s": T, "precise_timer": False, **loop})
+    def __init__(self, period_s: float = T, **loop: Any) -> None:
+        self.T = period_s
+        self.config = service_config("fake://", loop={"period_s": period_s, "precise_timer": False, **loop})
         self.clock = VirtualClock()
         self.events: list[dict[str, Any]] = []
         self.ticks: list[dict[str, Any]] = []
@@ -129,7 +131,7 @@ class Rig:
         self.notifier = _Notifier()
         self.ticker = Ticker(
             self.host,
-            period_s=T,
+            period_s=period_s,
             loop_config=self.config.loop,
             limits=self.config.limits,
             clock=self.clock,
@@ -148,7 +150,7 @@ class Rig:
     def deadline(self, k: int) -> float:
         sched = self.ticker.scheduler
         assert sched is not None
-        return sched.origin + k * T
+        return sched.origin + k * self.T
 
     def sip(self, t: float | None = None) -> bool:
         """A SIP at virtual time `t` (now by default), taken in as the service's SIP callback does."""
@@ -347,28 +349,25 @@ async def test_a_stop_that_lands_during_the_step_writes_zero_not_the_steps_comma
 
 
 async def test_an_estop_interrupts_the_step_in_progress_and_nothing_is_written_after_it() -> None:
+    """The interrupt lands while the step is blocked (sent from the step itself, so no thread has to
+    be scheduled in time; tests/test_hot_path.py sends it from another thread to a real service)."""
     rig = Rig(controller_thread=True, inline_step=True)
-    entered, release = threading.Event(), threading.Event()
+    release = threading.Event()
 
     def hang() -> None:
-        entered.set()
+        assert rig.ticker.interrupt_step() is True  # a step is running: the guard takes it
         release.wait(5.0)
-
-    def estop_from_another_thread() -> None:
-        entered.wait(5.0)
-        rig.ticker.interrupt_step()
 
     async with running(rig):
         rig.start_line()
+        assert rig.ticker.interrupt_step() is False  # no step in progress: nothing to abort
         rig.sip(rig.deadline(0))
         n = len(rig.host.writes)
         rig.ctl.hook = hang
-        th = threading.Thread(target=estop_from_another_thread)
-        th.start()
         rig.sip(rig.deadline(1))
-        th.join(5.0)
         step = rig.ticker.step
         assert len(rig.host.writes) == n  # the aborted tick wrote nothing: the E_STOP bytes stand
-        assert step.guard is not None and step.guard.interrupts == 1
+        assert step.guard is not None and step.guard.interrupts == 1 and step.guard.overruns == 0
         assert step.compute_timeouts == 0 and step.fallback_left == 0  # an e-stop is not an overrun
+        assert rig.ctl.resets == 0  # nor a half-updated controller to reset
     release.set()

@@ -26,7 +26,7 @@ import gc
 import logging
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.authority import Authority, Principal, ResetPolicy
 from p3dx_rt.collision import CollisionGuard
@@ -206,7 +206,7 @@ class RobotService(CommandAPI):
         rec = self.telemetry.last
         return None if rec is None else rec.as_dict()
 
-    def add_record_listener(self, kind: str, callback: Callable[[object], None]) -> Callable[[], None]:
+    def add_record_listener(self, kind: str, callback: Callable[[Any], None]) -> Callable[[], None]:
         """Typed records: `TelemetryRecord` per tick ("telemetry"), `RobotState` per SIP ("odom")."""
         return self.telemetry.add_record_listener(kind, callback)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 from p3dx_rt.records import TelemetryRecord
 from p3dx_rt.state import RobotState
@@ -60,6 +60,16 @@ class Telemetry:
             raise ValueError(f"unknown listener kind {kind!r}; choose one of {LISTENER_KINDS}")
         return _subscribe(self._plain[kind], callback)
 
+    @overload
+    def add_record_listener(
+        self, kind: Literal["telemetry"], callback: Callable[[TelemetryRecord], None]
+    ) -> Callable[[], None]: ...
+    @overload
+    def add_record_listener(
+        self, kind: Literal["odom"], callback: Callable[[RobotState], None]
+    ) -> Callable[[], None]: ...
+    @overload
+    def add_record_listener(self, kind: str, callback: Callable[[Any], None]) -> Callable[[], None]: ...
     def add_record_listener(self, kind: str, callback: Callable[[Any], None]) -> Callable[[], None]:
         """Typed records: `TelemetryRecord` per tick ("telemetry"), `RobotState` per SIP ("odom")."""
         if kind not in self._typed:
