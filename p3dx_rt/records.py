@@ -44,7 +44,7 @@ class TelemetryRecord:
     tick: TickStats
     misses: int
     guard: JSON  # the collision guard's compact view
-    controller: JSON | None  # the controller output's scalar fields (None: no step)
+    out: ControlOutput | None  # the controller's output (None: no step); immutable, read when rendered
     position_error_m: float | None
     heading_error_rad: float | None
 
@@ -65,11 +65,16 @@ class TelemetryRecord:
         if st is not None and ref is not None:
             err = math.hypot(st.x - ref.x, st.y - ref.y)
             head = math.remainder(_num(st.theta, 0.0) - _num(ref.theta, 0.0), 2 * math.pi)
-        ctl = None
-        if out is not None:
-            ctl = {k: v for k, v in out.as_dict().items() if isinstance(v, (int, float, str))}
         v, w, v_mm, w_deg = command
-        return cls(tick.t, tick.k, state, st, ref, v, w, v_mm, w_deg, tick, misses, guard, ctl, err, head)
+        return cls(tick.t, tick.k, state, st, ref, v, w, v_mm, w_deg, tick, misses, guard, out, err, head)
+
+    @property
+    def controller(self) -> JSON | None:
+        """The controller output's scalar fields (None: no step), as the listener dict carries them."""
+        out = self.out
+        if out is None:
+            return None
+        return {k: v for k, v in out.as_dict().items() if isinstance(v, (int, float, str))}
 
     def as_dict(self) -> JSON:
         """The listener dict (`add_listener("telemetry")`), key for key as it has always been."""
@@ -93,13 +98,15 @@ class TelemetryRecord:
             "misses": self.misses,
             "guard": self.guard,
         }
-        if self.controller is not None:
-            d["controller"] = self.controller
+        ctl = self.controller
+        if ctl is not None:
+            d["controller"] = ctl
         return d
 
     def payload(self, robot_id: str) -> JSON:
         """The `Telemetry` schema's fields, from the typed fields (no dict round trip)."""
-        st, ref, tick, ctl = self.st, self.ref, self.tick, self.controller or {}
+        st, ref, tick = self.st, self.ref, self.tick
+        ctl = {} if self.out is None else self.out.as_dict()
         command = {"v_m_s": self.v_m_s, "omega_rad_s": self.omega_rad_s, "v_mm_s": self.v_mm_s}
         command["omega_deg_s"] = self.omega_deg_s
         return {
