@@ -2,7 +2,7 @@
 
 An owned part of `RobotService` (`service.telemetry`), built from a clock and two readers (the
 service state's name, the guard's compact view) so it is tested on its own
-(tests/test_telemetry_part.py). It holds the listener tables and builds each tick's
+(tests/test_telemetry_records.py). It holds the listener tables and builds each tick's
 `TelemetryRecord` once: typed listeners (`add_record_listener`) get the record or the
 `RobotState`; plain listeners (`add_listener`) get the dicts they always had, rendered once per
 tick or SIP and shared by all of them. A listener that raises is counted (`listener_errors`) and
