@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from p3dx_rt.authority import LOCAL, Front, Principal, Refusal, anonymous
 from p3dx_rt.safety import SafetySupervisor, ServiceState
