@@ -66,7 +66,7 @@ def test_console_script_runs() -> None:
 
 
 def test_every_subcommand_module_exists_and_speaks_the_cli_protocol() -> None:
-    """`p3dx-rt --help` imports every module in SUBCOMMANDS: a missing or half-written one must
+    """The full parser imports every module in SUBCOMMANDS: a missing or half-written one must
     fail here, not hide its subcommand."""
     import importlib
 
@@ -79,6 +79,22 @@ def test_every_subcommand_module_exists_and_speaks_the_cli_protocol() -> None:
     parser = build_parser()
     choices = next(a for a in parser._actions if a.dest == "command").choices
     assert set(choices) == set(SUBCOMMANDS)
+
+
+def test_running_one_subcommand_imports_only_that_subcommand() -> None:
+    """Every test and operator that starts `p3dx-rt router` or `p3dx-rt run` pays its start-up;
+    the client command's SDK (and numpy, pydantic) are not part of it."""
+    code = (
+        "import sys\n"
+        "from p3dx_rt.services import cli\n"
+        "try:\n"
+        "    cli.main(['router', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(sorted(m for m in sys.modules if m.startswith('p3dx_rt.services.cli.cmd_') or m == 'numpy'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "['p3dx_rt.services.cli.cmd_router']", out.stdout
 
 
 def _setuptools_layout() -> tuple[list[str], dict[str, str]]:

@@ -35,18 +35,30 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with `only`, just that subcommand's module is imported and the others
+    are listed by name and help line (what `main` needs: a process that runs one command
+    should not pay for importing all of them, the SDK and numpy included)."""
     parser = argparse.ArgumentParser(prog="p3dx-rt", description="Pioneer 3-DX real-time driver service")
     from p3dx_rt import __version__
 
     parser.add_argument("--version", action="version", version=f"p3dx-rt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, helptext) in SUBCOMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=helptext)
+            continue
         module = importlib.import_module(mod)
         p = sub.add_parser(name, help=helptext, description=_description(module.__doc__, helptext))
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
+
+
+def _command_of(argv: Sequence[str]) -> str:
+    """The subcommand `argv` names: its first word that is not an option (the top level has
+    only flags), or "" when there is none."""
+    return next((a for a in argv if not a.startswith("-")), "")
 
 
 def _description(doc: str | None, helptext: str) -> str:
@@ -63,8 +75,9 @@ EXIT_BROKEN_PIPE = 141
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
+        words = list(sys.argv[1:] if argv is None else argv)
+        parser = build_parser(only=_command_of(words))
+        args = parser.parse_args(words)
         if not vars(args).get("_run"):  # no subcommand given: no subparser set it
             parser.print_help()
             return 2
