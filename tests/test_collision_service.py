@@ -1,4 +1,8 @@
-"""The collision guard with the service in the loop: fake robot in a map, real ARCOS over TCP.
+"""The collision guard with the service in the loop: fake robot in a map, real ARCOS bytes.
+
+The fastest drive at a wall runs in real time over TCP (the latency between a SIP's echoes and the
+next command is real there); the other cases run the same service and fake on simulated time
+(`support.virtual`), where a 10 s drive takes a fraction of a second and ends the same way each run.
 
 Each case drives the robot (teleop, as an operator would) at something and measures the *true*
 clearance between the fake's footprint and the map's walls, which the service never sees: the
@@ -9,12 +13,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 from support import wait_for
+from support.virtual import now, run_virtual, virtual_service
 
 from p3dx_rt.arcos import commands as C
 from p3dx_rt.arcos.commands import Cmd
@@ -55,7 +60,12 @@ class Rig:
     """Fake robot (TCP) + service task + the truth recorder."""
 
     def __init__(
-        self, robot: FakeRobot, server: FakeRobotServer, svc: RobotService, task: asyncio.Task[None], segs: list[Seg]
+        self,
+        robot: FakeRobot,
+        server: FakeRobotServer,
+        svc: RobotService,
+        task: asyncio.Task[None] | None,
+        segs: list[Seg],
     ) -> None:
         self.robot, self.server, self.svc, self.task, self.segs = robot, server, svc, task, segs
         self.min_clearance = math.inf
@@ -73,42 +83,60 @@ class Rig:
     async def drive(self, v: float, omega: float = 0.0, *, until_s: float, stop_when_still: bool = True) -> float:
         """Teleop (v, omega) at 10 Hz for at most `until_s`; ends early once the robot stood still
         for 0.5 s after moving. Returns the time driven."""
-        t0 = time.monotonic()
+        t0 = now()
         moved = False
         still_since = None
         next_cmd = t0
-        while time.monotonic() - t0 < until_s:
-            now = time.monotonic()
-            if now >= next_cmd and self.svc.state in (S.READY, S.RUNNING):
+        while now() - t0 < until_s:
+            t = now()
+            if t >= next_cmd and self.svc.state in (S.READY, S.RUNNING):
                 try:
                     self.svc.teleop(v, omega)
                 except CommandRejected:
                     break
-                next_cmd = now + 0.1
+                next_cmd = t + 0.1
             self.sample()
             speed = abs(self.robot.speeds[0])
             moved |= speed > 0.03
             if moved and speed < 0.005:
-                still_since = still_since or now
-                if stop_when_still and now - still_since > 0.5:
+                still_since = still_since or t
+                if stop_when_still and t - still_since > 0.5:
                     break
             else:
                 still_since = None
             await asyncio.sleep(0.02)
-        return time.monotonic() - t0
+        return now() - t0
 
     async def close(self) -> None:
+        if self.task is None:  # virtual_service shuts its own service down
+            return
         self.svc.request_shutdown()
         await asyncio.wait_for(self.task, timeout=3)
         await self.server.aclose()
 
 
-async def rig(tmp_path: Path, segs: list[Seg], **collision: Any) -> Rig:
+def _robot_config(tmp_path: Path, segs: list[Seg]) -> FakeRobotConfig:
     # the real ring's traits: +-15 deg cones, 4-6 readings per SIP in ARCOS's firing order
     far = [(30.0, -1.0, 30.0, 1.0)]  # an open floor: a map needs at least one wall, this one out of range
-    robot = FakeRobot(
-        FakeRobotConfig(seed=3, map_path=write_map(tmp_path / "world.txt", segs or far), sonar_model="p3dx")
-    )
+    return FakeRobotConfig(seed=3, map_path=write_map(tmp_path / "world.txt", segs or far), sonar_model="p3dx")
+
+
+def on_virtual_time(tmp_path: Path, segs: list[Seg], case: Callable[[Rig], Awaitable[None]], **collision: Any) -> None:
+    """Run `case` on a rig whose service and fake robot live on simulated time."""
+
+    async def main() -> None:
+        safety = {"collision": {"clearance_m": CLEARANCE, **collision}}
+        async with virtual_service(_robot_config(tmp_path, segs), safety=safety) as (svc, robot, server):
+            svc.arm()
+            await asyncio.sleep(0.5)  # motors on, a full sonar ring read
+            await case(Rig(robot, server, svc, None, segs))
+
+    run_virtual(main)
+
+
+async def rig(tmp_path: Path, segs: list[Seg], **collision: Any) -> Rig:
+    """Real time: the fake robot on TCP, the service as a task of the test's loop."""
+    robot = FakeRobot(_robot_config(tmp_path, segs))
     server = FakeRobotServer(robot)
     host, port = await server.serve_tcp("127.0.0.1", 0)
     svc = RobotService(cfg(f"tcp://{host}:{port}", **collision), notifier=SdNotifier({}))
@@ -129,11 +157,22 @@ def wall_ahead(distance: float, angle_deg: float = 90.0, length: float = 6.0) ->
 
 
 # ------------------------------------------------------------------ cases
-@pytest.mark.parametrize(("speed", "start_gap"), [(0.2, 0.9), (0.5, 1.6), (0.75, 2.6)])
-async def test_straight_at_a_wall_stops_before_the_clearance(tmp_path: Path, speed: float, start_gap: float) -> None:
-    segs = wall_ahead(start_gap)
+async def _real_time(tmp_path: Path, segs: list[Seg], case: Callable[[Rig], Awaitable[None]]) -> None:
     r = await rig(tmp_path, segs)
     try:
+        await case(r)
+    finally:
+        await r.close()
+
+
+@pytest.mark.parametrize(("speed", "start_gap", "real_time"), [(0.2, 0.9, False), (0.5, 1.6, False), (0.75, 2.6, True)])
+def test_straight_at_a_wall_stops_before_the_clearance(
+    tmp_path: Path, speed: float, start_gap: float, real_time: bool
+) -> None:
+    """The fastest approach (the longest stop) in real time over TCP, the slower ones on simulated time."""
+    segs = wall_ahead(start_gap)
+
+    async def case(r: Rig) -> None:
         await r.drive(speed, until_s=12)
         final = clearance(r.robot.true_pose, segs)
         assert r.max_speed > 0.8 * speed  # it really got going
@@ -141,40 +180,42 @@ async def test_straight_at_a_wall_stops_before_the_clearance(tmp_path: Path, spe
         assert final < CLEARANCE + 0.15  # ... and went close, not stopped far away
         assert not r.bumped and r.svc.safety.stop_latch is None
         assert any(t.get("guard", {}).get("limited") for t in r.telemetry)
-    finally:
-        await r.close()
+
+    if real_time:
+        asyncio.run(_real_time(tmp_path, segs, case))
+    else:
+        on_virtual_time(tmp_path, segs, case)
 
 
 @pytest.mark.parametrize("angle", [30.0, 60.0])
-async def test_angled_approach_stops_before_the_clearance(tmp_path: Path, angle: float) -> None:
+def test_angled_approach_stops_before_the_clearance(tmp_path: Path, angle: float) -> None:
     segs = wall_ahead(1.2, angle)
-    r = await rig(tmp_path, segs)
-    try:
+
+    async def case(r: Rig) -> None:
         await r.drive(0.5, until_s=12)
         assert r.min_clearance >= 0.8 * CLEARANCE, r.min_clearance
         assert not r.bumped
         x, _, _ = r.robot.true_pose
         assert x > 0.2  # it moved toward the wall before stopping
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, segs, case)
 
 
-async def test_a_doorway_0_9_m_wide_is_passable_at_a_crawl(tmp_path: Path) -> None:
+def test_a_doorway_0_9_m_wide_is_passable_at_a_crawl(tmp_path: Path) -> None:
     door_x = 1.0
     segs = [(door_x, 0.45, door_x, 3.0), (door_x, -0.45, door_x, -3.0)]  # 0.9 m opening on the centre line
-    r = await rig(tmp_path, segs)
-    try:
+
+    async def case(r: Rig) -> None:
         await r.drive(0.3, until_s=10, stop_when_still=True)
         x, y, _ = r.robot.true_pose
         assert x > door_x + BODY_REAR + 0.1, (x, y)  # the whole body is through
         assert r.min_clearance > 0.1 and not r.bumped
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, segs, case)
 
 
-async def test_sonar_off_caps_the_speed_to_a_crawl(tmp_path: Path) -> None:
-    r = await rig(tmp_path, [])
-    try:
+def test_sonar_off_caps_the_speed_to_a_crawl(tmp_path: Path) -> None:
+    async def case(r: Rig) -> None:
         r.svc.client.send(C.sonar(0))  # over the wire: no readings, FLAGS bits clear
         await asyncio.sleep(0.3)
         await r.drive(0.5, until_s=2.0, stop_when_still=False)
@@ -182,30 +223,28 @@ async def test_sonar_off_caps_the_speed_to_a_crawl(tmp_path: Path) -> None:
         tel = r.telemetry[-1]["guard"]
         assert tel["reason_fwd"] == "sonar_off" and tel["v_max_fwd"] == pytest.approx(0.08)
         assert r.svc.status()["safety"]["collision"]["sonar_on"] is False
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, [], case)
 
 
-async def test_stale_sonar_caps_the_speed_to_a_crawl(tmp_path: Path) -> None:
-    r = await rig(tmp_path, [])
-    try:
+def test_stale_sonar_caps_the_speed_to_a_crawl(tmp_path: Path) -> None:
+    async def case(r: Rig) -> None:
         # the slowest firing cycle: each sonar is read every 8 x 255 ms, older than max_age_s most of the time
         r.svc.client.send(C.encode_command(Cmd.SONARCYCLE, 255))
         await asyncio.sleep(0.8)
         await r.drive(0.5, until_s=2.0, stop_when_still=False)
         assert 0.04 < r.max_speed <= 0.09
         assert r.telemetry[-1]["guard"]["reason_fwd"] == "unknown"
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, [], case)
 
 
-async def test_a_box_appearing_in_front_stops_the_robot(tmp_path: Path) -> None:
-    r = await rig(tmp_path, [])
-    try:
+def test_a_box_appearing_in_front_stops_the_robot(tmp_path: Path) -> None:
+    async def case(r: Rig) -> None:
         drive = asyncio.create_task(r.drive(0.4, until_s=10))
-        t_end = time.monotonic() + 5
+        t_end = now() + 5
         while r.robot.true_pose[0] < 0.3:
-            assert time.monotonic() < t_end
+            assert now() < t_end
             await asyncio.sleep(0.02)
         x, _, _ = r.robot.true_pose
         bx = x + BODY_FRONT + 1.2
@@ -222,16 +261,16 @@ async def test_a_box_appearing_in_front_stops_the_robot(tmp_path: Path) -> None:
         assert clearance(r.robot.true_pose, box) < CLEARANCE + 0.2
         # each SIP's readings arrive after its command is written; nearer echoes corrected it at once
         assert r.svc.guard_corrections >= 1
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, [], case)
 
 
-async def test_backing_into_a_wall_with_the_rear_guard_off_latches_a_stop_with_its_reason(tmp_path: Path) -> None:
+def test_backing_into_a_wall_with_the_rear_guard_off_latches_a_stop_with_its_reason(tmp_path: Path) -> None:
     segs = [(-BODY_REAR - 0.4, -3.0, -BODY_REAR - 0.4, 3.0)]  # 0.4 m behind the rear face
-    r = await rig(tmp_path, segs, rear=False)
-    events: list[dict[str, Any]] = []
-    r.svc.add_listener("event", events.append)
-    try:
+
+    async def case(r: Rig) -> None:
+        events: list[dict[str, Any]] = []
+        r.svc.add_listener("event", events.append)
         await r.drive(-0.3, until_s=6)
         assert r.bumped  # the wall was hit: the guard was told not to look behind
         await asyncio.sleep(0.3)
@@ -246,5 +285,5 @@ async def test_backing_into_a_wall_with_the_rear_guard_off_latches_a_stop_with_i
         r.svc.arm()
         r.svc.teleop(0.15, 0.0)
         assert r.svc.state is S.RUNNING
-    finally:
-        await r.close()
+
+    on_virtual_time(tmp_path, segs, case, rear=False)
