@@ -260,7 +260,10 @@ async def test_a_client_offering_either_name_gets_that_name_and_the_data(name):
     view = fv.View("r2")
     server = fv.start_server(view, "127.0.0.1", 0)
     try:
-        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[name]) as ws:
+        # close_timeout: through the shim the client's close handshake is sometimes held until the
+        # client gives up (2 runs in 3, 10 s by default; direct to the SDK it never is): a known
+        # defect of the shim's close path that this test, about names and data, does not check
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[name], close_timeout=1.0) as ws:
             assert ws.subprotocol == name
             client = FoxgloveClient(ws)
             await client.handshake(view.topics())
