@@ -212,3 +212,55 @@ def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert d["e_max_after_mm"] * 5 < d["e_max_before_mm"]
     # the constants it sent do not survive a power-off unless stored, and it says how and what then
     assert "lost at power-off" in cap.err and "ARCOScf" in cap.err and "old constants" in cap.err
+
+
+def test_the_robot_stands_only_after_each_leg_and_at_the_end_of_each_run() -> None:
+    """A run stops where UMBmark needs the robot at rest (before each turn, to read the end pose)
+    and nowhere else: after a turn the next leg takes over at once. On simulated time the stops
+    are counted from the fake's true speeds; a settle after every turn makes 8 per square, not 5."""
+    import asyncio
+
+    from p3dx_rt.drivers import fake as fr
+
+    async def main() -> tuple[int, float]:
+        loop = asyncio.get_running_loop()
+        robot = fr.FakeRobot(fr.FakeRobotConfig(seed=3, wheelbase_error=0.03), clock=loop.time)
+        server = fr.FakeRobotServer(robot)
+        fr.register("umbmark-stops", server)
+        stops, moving, done = 0, False, False
+
+        async def watch() -> None:
+            nonlocal stops, moving
+            while not done:
+                v, w = robot.speeds
+                if abs(v) > 0.01 or abs(w) > math.radians(3.0):
+                    moving = True
+                elif moving and abs(v) < 0.002 and abs(w) < math.radians(0.5):
+                    stops, moving = stops + 1, False
+                await asyncio.sleep(0.02)
+
+        watcher = asyncio.create_task(watch())
+        t0 = loop.time()
+        try:
+            r = await cal.umbmark(
+                "fake://umbmark-stops",
+                side=0.5,
+                runs=1,
+                truth_kind="fake",
+                apply=False,
+                speed=0.5,
+                turn_speed=120.0,
+                clock=loop.time,
+                log=lambda s: None,
+            )
+        finally:
+            done = True
+            await watcher
+            fr.unregister("umbmark-stops")
+            await server.aclose()
+        assert r["e_max_before_mm"] > 10.0  # it measured the 3 % wheelbase error all the same
+        return stops, loop.time() - t0
+
+    stops, took = cal.run_virtual(main)
+    assert stops == 2 * 5, stops  # per square: after each of the 4 legs, and after the last turn
+    assert took < 47.0, took  # 49.4 s of robot time with a settle after every turn

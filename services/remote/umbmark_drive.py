@@ -141,7 +141,7 @@ class Driver:
             self._check(st, deadline, "stopping")
         raise CalibrationError("the link ended while stopping")
 
-    async def leg(self, heading: float, length: float) -> None:
+    async def leg(self, heading: float, length: float) -> Any:
         st0 = self.client.latest
         if st0 is None:  # settle() has seen a SIP before any leg
             raise CalibrationError("leg: no odometry from the robot yet")
@@ -158,9 +158,16 @@ class Driver:
             lateral = -dx * uy + dy * ux
             w = HEADING_GAIN * _wrap(heading - st.theta) - LATERAL_GAIN * lateral
             self._send(v, max(-0.5, min(0.5, w)))
-        await self.settle()
+        return await self.settle()
 
-    async def turn_to(self, heading: float) -> None:
+    async def turn_to(self, heading: float, *, stop: bool = True) -> Any:
+        """Turn in place to `heading`; with `stop=False` the next leg takes over at once.
+
+        A turn that ends inside TURN_TOL is rotating at the 2 deg/s floor: stopping it moves the
+        heading by hundredths of a degree, and the leg holds the heading anyway, so waiting for
+        the robot to stand between a turn and a leg only idles (about 0.5 s per corner through
+        the service). The stop before a turn stays: a leg ends moving forward.
+        """
         wmax = math.radians(self.turn_speed)
         deadline = self.clock() + 20.0
         async for st in self.client.states():
@@ -170,19 +177,19 @@ class Driver:
                 break
             w = math.copysign(max(math.radians(2.0), min(wmax, math.sqrt(2.0 * TURN_DECEL * abs(err)))), err)
             self._send(0.0, w)
-        await self.settle()
+        return await self.settle() if stop else st
 
     async def square(
-        self, side: float, direction: str
+        self, side: float, direction: str, settled: Any = None
     ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """One UMBmark run; returns the odometry (start, end) poses."""
-        st = await self.settle()
+        """One UMBmark run from `settled` (a state `settle()` just returned; without one it
+        settles first); returns the odometry (start, end) poses, the end one at rest."""
+        st = settled if settled is not None else await self.settle()
         start = (st.x, st.y, st.theta)
         turn = math.pi / 2 if direction == "ccw" else -math.pi / 2
         for k in range(4):
             await self.leg(start[2] + k * turn, side)
-            await self.turn_to(start[2] + (k + 1) * turn)
-        st = await self.settle()
+            st = await self.turn_to(start[2] + (k + 1) * turn, stop=k == 3)
         return start, (st.x, st.y, st.theta)
 
 
@@ -192,6 +199,8 @@ class Driver:
 
 class FakeTruth:
     """The in-process fake robot's true pose."""
+
+    moves_robot = False
 
     def __init__(self, robot: FakeRobot) -> None:
         self.robot = robot
@@ -207,6 +216,8 @@ class FakeTruth:
 
 class OperatorTruth:
     """The operator measures the end position from the start mark (x forward, y left, mm)."""
+
+    moves_robot = True  # the operator puts it on the start mark before each run
 
     def __init__(self, ask: Callable[[str], str] = input, out: TextIO | None = None) -> None:
         self.ask = ask
@@ -290,7 +301,8 @@ async def measure(
         for i in range(1, runs + 1):
             st = await driver.settle()
             t0 = await truth.start(direction, i, (st.x, st.y, st.theta))
-            o0, o1 = await driver.square(side, direction)
+            # an operator places the robot by hand after this settle: the square reads it again
+            o0, o1 = await driver.square(side, direction, None if truth.moves_robot else st)
             t1 = await truth.end(direction, i, o0, o1)
             e = run_error(direction, o0, o1, t0, t1)
             log(f"  {direction} run {i}: return error x = {e.x * 1000:+.1f} mm, y = {e.y * 1000:+.1f} mm")
