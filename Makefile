@@ -37,13 +37,17 @@ format: $(STAMP)
 # tests/conftest.py orders the long tests first so that no worker ends alone on a slow file.
 # --durations: every run (CI's too) lists the slowest tests, where the suite's time goes.
 TEST_WORKERS ?= 3
+# Each xdist worker collects the whole suite, and pytest's assertion rewriting of ~100 test modules is
+# most of that (8 s a worker without a bytecode cache, 2.3 s with one): keep the cache, in the venv,
+# even where PYTHONDONTWRITEBYTECODE is set (it leaves no __pycache__ in the tree).
+PYTEST := PYTHONDONTWRITEBYTECODE= PYTHONPYCACHEPREFIX=$(abspath $(VENV))/pycache $(BIN)/python -m pytest
 test: check
-	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist worksteal --durations=25
+	$(PYTEST) tests -n $(TEST_WORKERS) --dist worksteal --durations=25
 
 # The unit tier (about a minute, no `make check`): tests/conftest.py marks every test that brings up
 # processes, sockets, ptys, Zenoh or a running service `integration`; this runs the rest.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest tests -n 2 --dist worksteal -m "not integration and not slow"
+	$(PYTEST) tests -n 2 --dist worksteal -m "not integration and not slow"
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
