@@ -89,14 +89,48 @@ def _tier(item: pytest.Item) -> int:
     return 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("integration") else 2
 
 
+def _deal(items: list[pytest.Item], n: int) -> list[pytest.Item]:
+    """`items` dealt across the n blocks that xdist's worksteal gives its workers.
+
+    worksteal hands worker i the i-th contiguous block of the list (sized as below) and an idle
+    worker later steals from the tail of the longest queue. Sorted by tier alone, every long test
+    sat in worker 0's block, run one after another while the others ran unit tests; dealt, each
+    block starts with its share of the long tests and ends with unit tests, the ones stolen."""
+    sizes, left = [], len(items)
+    for i in range(n):
+        sizes.append(left // (n - i))
+        left -= sizes[-1]
+    blocks: list[list[pytest.Item]] = [[] for _ in range(n)]
+    k = 0
+    for item in items:
+        while len(blocks[k % n]) >= sizes[k % n]:
+            k += 1
+        blocks[k % n].append(item)
+        k += 1
+    return [item for block in blocks for item in block]
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Mark the integration tests, then run the long ones first: the xdist workers start on the
     multi-second scenarios and fill the end with unit tests, instead of one worker finishing
-    alone on the Zenoh files that sort last (a stable sort keeps each tier in file order)."""
+    alone on a slow test (a stable sort keeps each tier in file order)."""
     for item in items:
         if _is_integration(item):
             item.add_marker(pytest.mark.integration)
     items.sort(key=_tier)
+    winput = getattr(config, "workerinput", {})
+    if int(winput.get("workercount", 0)) > 1 and _dist_of(winput.get("mainargv", [])) == "worksteal":
+        items[:] = _deal(items, int(winput["workercount"]))
+
+
+def _dist_of(argv: list[str]) -> str | None:
+    """The controller's --dist (a worker's own option reads "no")."""
+    for i, a in enumerate(argv):
+        if a == "--dist" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--dist="):
+            return a.split("=", 1)[1]
+    return None
 
 
 @pytest.fixture

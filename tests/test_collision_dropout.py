@@ -112,6 +112,7 @@ def test_without_the_hold_the_same_approach_hits_the_box() -> None:
     assert hits >= 4
 
 
+@pytest.mark.slow
 async def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> None:
     """The same approach with the service in the loop: fake robot over TCP, teleop at 0.75 m/s."""
     import asyncio

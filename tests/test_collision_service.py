@@ -165,7 +165,10 @@ async def _real_time(tmp_path: Path, segs: list[Seg], case: Callable[[Rig], Awai
         await r.close()
 
 
-@pytest.mark.parametrize(("speed", "start_gap", "real_time"), [(0.2, 0.9, False), (0.5, 1.6, False), (0.75, 2.6, True)])
+@pytest.mark.parametrize(
+    ("speed", "start_gap", "real_time"),
+    [(0.2, 0.9, False), (0.5, 1.6, False), pytest.param(0.75, 2.6, True, marks=pytest.mark.slow)],
+)
 def test_straight_at_a_wall_stops_before_the_clearance(
     tmp_path: Path, speed: float, start_gap: float, real_time: bool
 ) -> None:

@@ -439,6 +439,7 @@ async def test_calibrate_row_sigstop_the_services_dead_man_stops_the_robot():
         del server
 
 
+@pytest.mark.slow
 async def test_calibrate_row_a_wall_in_the_way_the_guard_stops_it_before_contact():
     """0.7 m from the box in room_box, a 2 m square: the service's collision guard holds the robot
     and calibrate ends naming the guard; the true pose never reaches the box."""

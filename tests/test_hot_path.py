@@ -277,6 +277,7 @@ async def test_inline_overrun_falls_back_to_the_worker_then_returns(tcp_robot) -
 
 
 # ------------------------------------------------------------------------- one control step
+@pytest.mark.slow
 def test_the_hot_path_holds_on_uvloop_too() -> None:
     """`p3dx-rt run` picks uvloop where it is installed (loop.event_loop = auto): the inline step,
     the guard's signals, the e-stop interrupt and the worker fallback must not depend on the loop.

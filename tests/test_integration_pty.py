@@ -18,6 +18,7 @@ from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
 pytestmark = pytest.mark.timeout(60)
 
 
+@pytest.mark.slow
 async def test_pty_handshake_drive_disconnect_and_reconnect(pty_robot) -> None:
     server, path = pty_robot
     robot = server.robot

@@ -26,6 +26,7 @@ async def tcp_robot():
         yield pair
 
 
+@pytest.mark.slow
 async def test_tcp_handshake_drive_disconnect_and_second_connect(tcp_robot) -> None:
     server, url = tcp_robot
     robot = server.robot

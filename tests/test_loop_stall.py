@@ -127,6 +127,7 @@ async def _stalled_run(
 
 
 # ------------------------------------------------------------------ real stalls on the fake robot
+@pytest.mark.slow
 @pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
 def test_a_0_3_s_stall_right_after_start_with_a_slow_first_step_never_faults(loop: str) -> None:
     """The stall ends past the tick's whole budget and the first step is slow (5 ms, cold): the
@@ -141,6 +142,7 @@ def test_a_0_3_s_stall_right_after_start_with_a_slow_first_step_never_faults(loo
         assert r["timeouts"] == 0 and r["loop"]["late_starts"] >= 1 and 1 <= r["loop"]["misses"] < 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["tcp", "pty"])
 def test_a_0_3_s_stall_right_after_start_at_any_phase_never_faults(kind: str) -> None:
     for _ in range(3):

@@ -133,6 +133,7 @@ async def _stream(node: RosNode, v: float, seconds: float) -> None:
         await asyncio.sleep(0.05)
 
 
+@pytest.mark.slow
 async def test_operator_drives_over_ros2_viewer_only_watches(open_as: Opener) -> None:
     name = f"acl{free_port()}"
     server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=2)))

@@ -298,6 +298,7 @@ def test_bad_override_is_refused_before_anything_starts(tmp_path: Path) -> None:
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_router_started_after_the_service_is_found(tmp_path: Path, ports: dict[str, int]) -> None:
     """The wrong order on a robot PC: the service first (it warns), the router a few seconds
     later; Zenoh keeps trying the connect endpoint and ROS nodes then see the robot."""

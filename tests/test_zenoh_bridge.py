@@ -331,6 +331,7 @@ async def test_telemetry_and_odom_are_built_only_while_someone_subscribes(rig):
     await wait_for(lambda: not svc._listeners["odom"])  # its session closed: gone again
 
 
+@pytest.mark.slow
 async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
     import subprocess
     import sys
