@@ -5,6 +5,7 @@ wraps `services.remote`, and the CLI's client commands are built on it)."""
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -86,10 +87,17 @@ def _imports(name: str, path: Path, known: set[str]) -> set[str]:
     return found
 
 
-def _graph() -> dict[str, set[str]]:
+@functools.cache
+def _parsed() -> dict[str, frozenset[str]]:
+    """Every module parsed once per test process (the files do not change during a run)."""
     mods = _modules()
     known = set(mods)
-    return {m: _imports(m, p, known) for m, p in mods.items()}
+    return {m: frozenset(_imports(m, p, known)) for m, p in mods.items()}
+
+
+def _graph() -> dict[str, set[str]]:
+    """A fresh copy of the graph: tests plant edges in theirs."""
+    return {m: set(deps) for m, deps in _parsed().items()}
 
 
 def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
