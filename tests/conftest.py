@@ -89,25 +89,28 @@ def _tier(item: pytest.Item) -> int:
     return 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("integration") else 2
 
 
-def _deal(items: list[pytest.Item], n: int) -> list[pytest.Item]:
-    """`items` dealt across the n blocks that xdist's worksteal gives its workers.
+def _deal(items: list[pytest.Item], n: int, long: Callable[[pytest.Item], bool]) -> list[pytest.Item]:
+    """`items` (long ones first) laid out over the n blocks that xdist's worksteal gives its workers.
 
     worksteal hands worker i the i-th contiguous block of the list (sized as below) and an idle
-    worker later steals from the tail of the longest queue. Sorted by tier alone, every long test
-    sat in worker 0's block, run one after another while the others ran unit tests; dealt, each
-    block starts with its share of the long tests and ends with unit tests, the ones stolen."""
+    worker later steals from the tail of the longest queue. Sorted alone, every long test sat in
+    worker 0's block, run one after another while the others ran unit tests. Here each block
+    starts with its share of the long tests (dealt round) and goes on with a contiguous run of the
+    others, so a module's tests still share its module-scoped fixtures on one worker."""
     sizes, left = [], len(items)
     for i in range(n):
         sizes.append(left // (n - i))
         left -= sizes[-1]
-    blocks: list[list[pytest.Item]] = [[] for _ in range(n)]
-    k = 0
-    for item in items:
-        while len(blocks[k % n]) >= sizes[k % n]:
-            k += 1
-        blocks[k % n].append(item)
-        k += 1
-    return [item for block in blocks for item in block]
+    longs = [it for it in items if long(it)]
+    if -(-len(longs) // n) > min(sizes):  # more long tests than a block holds: leave the order
+        return items
+    rest = iter([it for it in items if not long(it)])
+    out: list[pytest.Item] = []
+    for i, size in enumerate(sizes):
+        share = longs[i::n][:size]
+        out += share
+        out += [next(rest) for _ in range(size - len(share))]
+    return out
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -120,7 +123,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=_tier)
     winput = getattr(config, "workerinput", {})
     if int(winput.get("workercount", 0)) > 1 and _dist_of(winput.get("mainargv", [])) == "worksteal":
-        items[:] = _deal(items, int(winput["workercount"]))
+        items[:] = _deal(items, int(winput["workercount"]), lambda it: _tier(it) == 0)
 
 
 def _dist_of(argv: list[str]) -> str | None:

@@ -1,4 +1,5 @@
-"""The suite's own scheduling: worksteal's blocks each start with their share of the long tests."""
+"""The suite's own scheduling: worksteal's blocks each start with their share of the long tests
+and keep the other tests in file order (a module's tests stay together, sharing its fixtures)."""
 
 from __future__ import annotations
 
@@ -17,15 +18,22 @@ def _blocks(items: list[Any], n: int) -> list[list[Any]]:
     return out
 
 
-def test_every_worker_starts_on_long_tests_and_ends_on_short_ones() -> None:
+def test_every_worker_starts_on_long_tests_and_the_rest_stays_in_order() -> None:
     items = [("slow", i) for i in range(7)] + [("unit", i) for i in range(50)]  # sorted long first
     for n in (2, 3, 4):
-        blocks = _blocks(_deal(items, n), n)  # type: ignore[arg-type]
+        blocks = _blocks(_deal(items, n, lambda it: it[0] == "slow"), n)  # type: ignore[arg-type]
         assert sorted(x for b in blocks for x in b) == sorted(items)  # nothing lost or doubled
         for b in blocks:
             assert b[0][0] == "slow" and b[-1][0] == "unit", (n, b)
         counts = [sum(1 for kind, _ in b if kind == "slow") for b in blocks]
         assert max(counts) - min(counts) <= 1, (n, counts)
+        units = [i for b in blocks for kind, i in b if kind == "unit"]
+        assert units == sorted(units)  # contiguous runs, in file order
+
+
+def test_too_many_long_tests_for_the_blocks_leave_the_order_alone() -> None:
+    items = [("slow", i) for i in range(5)] + [("unit", 0)]
+    assert _deal(items, 3, lambda it: it[0] == "slow") == items  # type: ignore[arg-type]
 
 
 def test_the_controllers_dist_option_is_read_from_its_argv() -> None:
