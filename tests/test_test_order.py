@@ -32,7 +32,7 @@ def test_every_worker_starts_on_long_tests_and_the_rest_stays_in_order() -> None
 
 
 def test_too_many_long_tests_for_the_blocks_leave_the_order_alone() -> None:
-    items = [("slow", i) for i in range(5)] + [("unit", 0)]
+    items = [("slow", i) for i in range(7)] + [("unit", 0)]  # blocks of 2, 3, 3: 3 long ones in each
     assert _deal(items, 3, lambda it: it[0] == "slow") == items  # type: ignore[arg-type]
 
 
