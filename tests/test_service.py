@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -209,20 +210,29 @@ async def test_watchdog_stops_when_the_event_loop_is_stalled(pty_robot, tmp_path
     r = await start(
         cfg(f"serial://{path}"), notifier=SdNotifier({"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "400000"})
     )
+    # marks through the same socket bracket the stall in the reader's arrival order (datagrams
+    # on one socket keep their order): a ping sent during the stall lands between them, however
+    # late a loaded machine lets the reader stamp what was sent before it
+    mark = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     try:
         await asyncio.sleep(0.5)
+        mark.sendto(b"TEST=stall-begins", sock_path)
         t_block = time.monotonic()
         time.sleep(0.8)  # the whole loop is stuck (a blocking call on it)
         t_unblock = time.monotonic()
+        mark.sendto(b"TEST=stall-ends", sock_path)
         await asyncio.sleep(0.6)
     finally:
+        mark.close()
         await r.close()
         await asyncio.sleep(0.1)
         rx.close()
     got = [(t, "\n".join(m)) for t, m in rx.msgs]
+    order = [m for _, m in got]
+    begins, ends = order.index("TEST=stall-begins"), order.index("TEST=stall-ends")
     dogs = [t for t, m in got if m == "WATCHDOG=1"]
     assert any(t < t_block for t in dogs)
-    assert not any(t_block < t < t_unblock for t in dogs)
+    assert "WATCHDOG=1" not in order[begins:ends], order[begins : ends + 1]
     # the stall skipped deadlines (counted as misses); the first tick after it is not "healthy",
     # later healthy ticks feed the watchdog again
     assert r.svc.stats.skipped >= 5
