@@ -31,12 +31,14 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): ~95 s of CPU in ~230 s
-# on 2 workers. 3 workers on 2 cores: ~160 s with every test passing (shared machine, load ~3);
-# 4 starve the in-process 10 Hz loops under load (deadline escalations seen). TEST_WORKERS=0: serial.
-# tests/conftest.py orders the long tests first so that no worker ends alone on a slow file.
+# The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): ~190 s of CPU, so 2 cores
+# are not the limit and more workers overlap the waits. Measured side by side on a shared 2-core
+# machine (same code, same load): 4 workers 279 s vs 3 workers 308 s under an external CPU hog,
+# 223 s vs 250 s without; 6 workers 173-188 s, but with 2 timing failures under the CPU hog (a
+# starved 10 Hz loop stopping a line, a client crashing at exit), so not the default.
+# TEST_WORKERS=0: serial. tests/conftest.py deals the long tests to the head of every worker's block.
 # --durations: every run (CI's too) lists the slowest tests, where the suite's time goes.
-TEST_WORKERS ?= 3
+TEST_WORKERS ?= 4
 # Each xdist worker collects the whole suite, and pytest's assertion rewriting of ~100 test modules is
 # most of that (8 s a worker without a bytecode cache, 2.3 s with one): keep the cache, in the venv,
 # even where PYTHONDONTWRITEBYTECODE is set (it leaves no __pycache__ in the tree).
