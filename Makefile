@@ -32,10 +32,9 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 
 # The suite mostly waits on real time (ptys, TCP, Zenoh, child processes): ~190 s of CPU, so 2 cores
-# are not the limit and more workers overlap the waits. Measured side by side on a shared 2-core
-# machine (same code, same load): 4 workers 279 s vs 3 workers 308 s under an external CPU hog,
-# 223 s vs 250 s without; 6 workers 173-188 s, but with 2 timing failures under the CPU hog (a
-# starved 10 Hz loop stopping a line, a client crashing at exit), so not the default.
+# are not the limit and more workers overlap the waits. Measured on a shared 2-core machine, back
+# to back under an external CPU hog: 3 workers 308 s, 4 workers 279 s, 6 workers 188 s but with 2
+# timing failures (a starved 10 Hz loop stopping a line, a client crashing at exit), so 4.
 # TEST_WORKERS=0: serial. tests/conftest.py deals the long tests to the head of every worker's block.
 # --durations: every run (CI's too) lists the slowest tests, where the suite's time goes.
 TEST_WORKERS ?= 4
