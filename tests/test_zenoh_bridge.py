@@ -357,10 +357,12 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
     assert any(f"{rid}: t=" in ln and "RUNNING" in ln for ln in lines), lines  # plain lines: no TTY
     keys = [json.loads(ln)["key"].rsplit("/", 1)[-1] for ln in rec.read_text().splitlines()]
     assert {"telemetry", "odom", "state"} <= set(keys)
-    out = await run("plot", str(rec))
-    assert out.returncode == 0 and rec.with_suffix(".png").exists(), out.stderr
-    out = await run("record", str(tmp_path / "x.mcap"), "--duration", "0.5")
-    assert out.returncode == 0 and (tmp_path / "x.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n", out.stderr
+    # the plot reads the file, the MCAP recording listens: independent, so side by side
+    plot, mcap = await asyncio.gather(
+        run("plot", str(rec)), run("record", str(tmp_path / "x.mcap"), "--duration", "0.5")
+    )
+    assert plot.returncode == 0 and rec.with_suffix(".png").exists(), plot.stderr
+    assert mcap.returncode == 0 and (tmp_path / "x.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n", mcap.stderr
 
 
 async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp_path):
