@@ -54,7 +54,7 @@ def test_wheel_has_only_the_p3dx_rt_top_level(built_wheel: tuple[Path, str]) -> 
     assert {"p3dx_rt/testing/__init__.py", "p3dx_rt/testing/plugin.py"} <= set(names)
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
-    assert "p3dx-rt = p3dx_rt.services.cli:main" in text
+    assert "p3dx-rt = p3dx_rt.services.cli:entry" in text
     assert "[pytest11]" in text and "p3dx = p3dx_rt.testing.plugin" in text
 
 

@@ -297,11 +297,16 @@ async def test_bridge_close_withdraws_the_alive_token(rig):
         lambda: [str(r.ok.key_expr) for r in c.session.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok]
     )
     assert alive == [f"p3dx/{rig.svc.config.robot_id}/alive"]
-    gone = asyncio.Event()
+    seen, gone = asyncio.Event(), asyncio.Event()
     loop = asyncio.get_running_loop()
-    sub = c.session.liveliness().declare_subscriber(
-        "p3dx/*/alive", lambda s: s.kind == zenoh.SampleKind.DELETE and loop.call_soon_threadsafe(gone.set)
-    )
+
+    def on_token(s: zenoh.Sample) -> None:
+        loop.call_soon_threadsafe((gone if s.kind == zenoh.SampleKind.DELETE else seen).set)
+
+    # with history, the live token arrives first: then the subscription is known to the service's
+    # side too, and the DELETE of the close cannot overtake it
+    sub = c.session.liveliness().declare_subscriber("p3dx/*/alive", on_token, history=True)
+    await asyncio.wait_for(seen.wait(), timeout=5.0)
     await rig.bridge.aclose()
     await asyncio.wait_for(gone.wait(), timeout=2.0)
     sub.undeclare()

@@ -1,7 +1,5 @@
 """`python -m p3dx_rt.services.cli`."""
 
-import sys
+from p3dx_rt.services.cli import entry
 
-from p3dx_rt.services.cli import main
-
-sys.exit(main())
+entry()
