@@ -185,3 +185,16 @@ def test_parser_with_commands() -> None:
     stream = c.open_(1) + c.enable(True) + c.vel(-300) + c.vel2(-100, 100) + c.pulse()
     frames = StreamParser(None).feed(stream)
     assert [decode_command(f)[:2] for f in frames] == [(1, 1), (4, 1), (11, -300), (32, -1275), (0, None)]
+
+
+@given(st.sampled_from([Cmd.VEL, Cmd.RVEL, Cmd.ROTATE, Cmd.HEAD, Cmd.SETV]), st.integers(-32767, 32767))
+def test_the_one_step_int_packet_is_the_general_encoders_bytes(cmd: Cmd, value: int) -> None:
+    assert c.int_packet(cmd, value) == encode_command(cmd, value)
+
+
+@pytest.mark.parametrize("bad", [32768, -32768, 10**6])
+def test_the_one_step_int_packet_refuses_what_the_general_one_refuses(bad: int) -> None:
+    with pytest.raises(ValueError, match="outside"):
+        c.int_packet(Cmd.VEL, bad)
+    with pytest.raises(ValueError, match="outside"):
+        c.vel(bad)

@@ -153,3 +153,56 @@ def test_robot_state_is_frozen_and_slotted() -> None:
     with pytest.raises(AttributeError):
         u.dist_conv = 2.0  # type: ignore[misc]
     assert not hasattr(u, "__dict__")
+
+
+@given(
+    st.sampled_from([0x32, 0x33]),
+    st.integers(-32768, 32767),
+    st.integers(-32768, 32767),
+    st.integers(0, 4095),
+    st.integers(-1500, 1500),
+    st.integers(-1500, 1500),
+    st.integers(0, 0xFFFF),
+    st.integers(0, 0xFFFF),
+    st.one_of(st.none(), st.integers(-3000, 3000)),
+    st.sampled_from(["p3dx-sh", "p3dx"]),
+)
+def test_sip_to_state_agrees_with_the_units_and_the_sips_own_properties(
+    kind: int, x: int, y: int, th: int, lv: int, rv: int, sb: int, flags: int, rotvel: int | None, sub: str
+) -> None:
+    """The hot path writes the conversions out; every field must be what the named ones give."""
+    from p3dx_rt.arcos.packets import Sip
+    from p3dx_rt.arcos.units import Odometry, sip_to_state, units_for_subclass
+    from p3dx_rt.model import wrap_angle
+
+    u = units_for_subclass(sub)
+    sip = Sip(
+        type=kind,
+        xpos=x,
+        ypos=y,
+        thpos=th,
+        l_vel=lv,
+        r_vel=rv,
+        battery=120,
+        stall_bumpers=sb,
+        flags=flags,
+        rotvel=rotvel,
+        sonar=((0, 1200), (5, 300)),
+    )
+    s = sip_to_state(sip, u, Odometry(u), 1.0, 1)
+    odo = Odometry(u)
+    odo.update(sip)
+    ex, ey, eth = odo.pose
+    assert (s.x, s.y, s.theta) == (ex, ey, eth) and eth == wrap_angle(u.heading_to_rad(th))
+    assert (s.v_left, s.v_right) == (u.vel_to_m_s(lv), u.vel_to_m_s(rv))
+    omega = u.rotvel_to_rad_s(rotvel) if rotvel is not None else u.omega_from_wheels(lv, rv)
+    assert s.omega == omega
+    assert (s.motors_enabled, s.stall_left, s.stall_right, s.estop_pressed) == (
+        sip.motors_enabled,
+        sip.stall_left,
+        sip.stall_right,
+        sip.estop_pressed,
+    )
+    assert (s.bumpers_front, s.bumpers_rear) == (sip.bumpers_front, sip.bumpers_rear)
+    assert s.moving == (sip.moving or lv != 0 or rv != 0 or bool(rotvel))
+    assert s.sonar == tuple((n, u.range_to_m(r)) for n, r in sip.sonar)

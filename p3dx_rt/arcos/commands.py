@@ -318,19 +318,30 @@ def seto() -> bytes:
     return encode_command(Cmd.SETO)
 
 
+def int_packet(cmd: Cmd, value: int) -> bytes:
+    """`encode_command(cmd, value)` for a known command and an int, in one step: the motion
+    commands go out every SIP, and the general path costs eight calls a packet."""
+    if not INT_MIN <= value <= INT_MAX:
+        raise ValueError(f"integer argument {value} of command {int(cmd)} outside {INT_MIN}..{INT_MAX}")
+    arg, m = (ARG_POS, value) if value >= 0 else (ARG_NEG, -value)
+    lo, hi = m & 0xFF, m >> 8
+    c = ((cmd << 8 | arg) + (lo << 8 | hi)) & 0xFFFF  # the body's two big-endian words
+    return bytes((0xFA, 0xFB, 6, cmd, arg, lo, hi, c >> 8, c & 0xFF))
+
+
 def vel(mm_s: int) -> bytes:
     """VEL: translational velocity, mm/s, + forward."""
-    return encode_command(Cmd.VEL, int(mm_s))
+    return int_packet(Cmd.VEL, int(mm_s))
 
 
 def rvel(deg_s: int) -> bytes:
     """RVEL: rotational velocity, deg/s, + counter-clockwise."""
-    return encode_command(Cmd.RVEL, int(deg_s))
+    return int_packet(Cmd.RVEL, int(deg_s))
 
 
 def rotate(deg_s: int) -> bytes:
     """ROTATE: rotational velocity, deg/s (same as RVEL)."""
-    return encode_command(Cmd.ROTATE, int(deg_s))
+    return int_packet(Cmd.ROTATE, int(deg_s))
 
 
 def vel2(left_mm_s: float, right_mm_s: float, divisor: float = VEL2_DIVISOR) -> bytes:

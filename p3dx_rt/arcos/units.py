@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from ..model import wrap_angle
 from ..state import RobotState
-from .packets import Sip
+from .packets import FLAG_ESTOP, FLAG_MOTORS_ENABLED, SIP_MOVING, Sip
 
 #: Exact angle unit: 4096 units per turn (ARIA's 0.001534 rounds this).
 ANGLE_CONV = 2 * math.pi / 4096
@@ -151,9 +151,10 @@ class Odometry:
             self.y_units += unwrap_delta15(y15, self._last_y)
         self._last_x = x15
         self._last_y = y15
-        self.theta = self.units.heading_to_rad(sip.thpos)
+        u = self.units
+        self.theta = wrap_angle(sip.thpos * u.angle_conv)  # `heading_to_rad`, inline: once per SIP
         self.count += 1
-        return self.pose
+        return self.x_units * u.dist_conv * 1e-3, self.y_units * u.dist_conv * 1e-3, self.theta  # `pose`
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -169,13 +170,22 @@ def sip_omega(sip: Sip, units: RobotUnits) -> float:
 
 
 def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq: int) -> RobotState:
-    """SIP -> `RobotState` (updates ``odometry``). ``t`` is the arrival time on the caller's clock."""
+    """SIP -> `RobotState` (updates ``odometry``). ``t`` is the arrival time on the caller's clock.
+
+    Once per SIP on the hot path, so the unit conversions and flag reads are written out here
+    (the same expressions as `RobotUnits` and `Sip`'s properties, so the same floats)."""
     x, y, theta = odometry.update(sip)
-    v_left = units.vel_to_m_s(sip.l_vel)
-    v_right = units.vel_to_m_s(sip.r_vel)
+    k_vel = units.vel_conv
+    v_left = sip.l_vel * k_vel * 1e-3
+    v_right = sip.r_vel * k_vel * 1e-3
     battery = sip.battery_x10 if sip.battery_x10 is not None else sip.battery
-    omega = sip_omega(sip, units)
+    rotvel = sip.rotvel
+    if rotvel is not None:
+        omega = math.radians(rotvel * units.rotvel_conv)
+    else:
+        omega = units.omega_from_wheels(sip.l_vel, sip.r_vel)
     k_range = units.range_conv * 1e-3  # as `range_to_m`, once per SIP rather than per reading
+    flags, sb = sip.flags, sip.stall_bumpers
     return RobotState(
         t=t,
         seq=seq,
@@ -187,15 +197,15 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         v_left=v_left,
         v_right=v_right,
         battery_v=battery / 10.0,
-        motors_enabled=sip.motors_enabled,
+        motors_enabled=bool(flags & FLAG_MOTORS_ENABLED),
         # MobileSim reports 0x32 even while driving, so the wheel speeds count too.
-        moving=sip.moving or sip.l_vel != 0 or sip.r_vel != 0 or (sip.rotvel is not None and sip.rotvel != 0),
-        stall_left=sip.stall_left,
-        stall_right=sip.stall_right,
-        bumpers_front=sip.bumpers_front,
-        bumpers_rear=sip.bumpers_rear,
-        estop_pressed=sip.estop_pressed,
-        flags=sip.flags,
+        moving=sip.type == SIP_MOVING or sip.l_vel != 0 or sip.r_vel != 0 or (rotvel is not None and rotvel != 0),
+        stall_left=bool(sb & 0x0001),
+        stall_right=bool(sb & 0x0100),
+        bumpers_front=(sb >> 9) & 0x7F,
+        bumpers_rear=(sb >> 1) & 0x7F,
+        estop_pressed=bool(flags & FLAG_ESTOP),
+        flags=flags,
         sonar=tuple([(number, rng * k_range) for number, rng in sip.sonar]),
         fault_flags=sip.fault_flags,
     )
