@@ -461,7 +461,8 @@ class CollisionGuard:
         who: int | None = None
         unknown: list[int] = []
         for i in idx:
-            if abs(_wrap(th - self._pth[i])) > max_turn:
+            turn = th - self._pth[i]
+            if abs(math.atan2(math.sin(turn), math.cos(turn))) > max_turn:  # `_wrap`, inline: per SIP x sonars
                 unknown.append(i)
                 continue
             age = now - self._t[i]

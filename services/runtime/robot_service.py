@@ -234,12 +234,6 @@ class RobotService(CommandAPI):
     def tasks_alive(self) -> bool:
         return self.failure is None and all(not t.done() for t in self._tasks)
 
-    def write_velocity(self, v: float, w: float) -> None:
-        self._write_velocity(v, w)
-
-    def write_zero(self) -> None:
-        self._write_zero()
-
     def _schedule_check(self) -> None:
         self.ticker.schedule_check()
 
@@ -466,6 +460,10 @@ class RobotService(CommandAPI):
     def _write_zero(self) -> None:
         self.safety.limiter.reset()
         self._write_velocity(0.0, 0.0)
+
+    # the ticker's names for the same two (`TickHost`): no extra hop on the hot path
+    write_velocity = _write_velocity
+    write_zero = _write_zero
 
     def _write_estop(self) -> None:
         client = self.client
