@@ -412,17 +412,15 @@ async def test_an_anonymous_enable_motors_is_refused(rig: Rig) -> None:
     assert not [c for t, c in list(rig.robot.received_commands) if t >= t0 and c.cmd == Cmd.ENABLE and c.int_arg]
 
 
-async def test_a_call_that_overtakes_its_client_token_waits_for_it(rig: Rig) -> None:
-    """Through a router the client's token can arrive after the call itself (the call may come
-    straight from the peer). The node holds such a call until the token comes, so the operator's
-    first `enable_motors` arms, instead of being refused as anonymous and saying nothing."""
-    peer = rig.peer
-    r = next(r for r in rig.node.resolved if r.ep.name == "enable_motors")
+def late_client(peer: RosPeer, name: str, eid: int) -> str:
+    """A client entity of `peer` for service `name` whose token is not declared yet: its calls
+    carry its GID from now on; returns the token, for the test to declare when it wants."""
+    r = next(r for r in peer.node.resolved if r.ep.name == name)
     tok = W.entity_token(
         0,
         str(peer.session.info.zid()),
         0,
-        99,
+        eid,
         "SC",
         "",
         "teleop",
@@ -431,11 +429,70 @@ async def test_a_call_that_overtakes_its_client_token_waits_for_it(rig: Rig) -> 
         r.type_hash,
         W.DEFAULT_QOS,
     )
-    gid = W.gid_of(tok)
-    peer.client_gids["enable_motors"] = gid  # the call carries this GID; its token is not declared yet
+    peer.client_gids[name] = W.gid_of(tok)
+    return tok
+
+
+async def test_a_call_that_overtakes_its_client_token_waits_for_it(rig: Rig) -> None:
+    """Through a router the client's token can arrive after the call itself (the call may come
+    straight from the peer). The node holds such a call until the token comes, so the operator's
+    first `enable_motors` arms, instead of being refused as anonymous and saying nothing."""
+    peer = rig.peer
+    tok = late_client(peer, "enable_motors", 99)
     call = asyncio.create_task(peer.call("enable_motors"))
     await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] == 1, timeout=3)
     assert rig.svc.state is S.IDLE and not call.done()
     peer.tokens.append(peer.session.liveliness().declare_token(tok))
     await asyncio.wait_for(call, timeout=3)
     assert rig.svc.state is S.READY and rig.node.counters["service_calls_refused"] == 0
+
+
+async def test_an_estop_from_a_tokenless_client_is_not_held(rig: Rig) -> None:
+    """Only an arm or a reset waits for its sender's token: a stop is never delayed."""
+    await rig.peer.call("enable_motors")
+    late_client(rig.peer, "estop", 98)  # its token never comes
+    t0 = rig.robot.clock()
+    resp, _ = await rig.peer.call("estop")
+    assert resp.success and rig.svc.state is S.ESTOP
+    assert rig.node.counters["service_calls_awaiting_token"] == 0
+    estops = [t for t, c in list(rig.robot.received_commands) if t >= t0 and c.cmd == Cmd.E_STOP]
+    assert estops and estops[0] - t0 < 0.5  # not after the 1 s grace
+
+
+async def test_a_held_reset_does_not_undo_a_stop_that_came_while_it_waited(rig: Rig) -> None:
+    """reset_estop (token late, held), then estop (token known): the held reset, decided after the
+    e-stop, must not clear it, though the same node sent both."""
+    peer = rig.peer
+    await peer.call("estop")
+    await wait_for(rig.svc.safety.at_rest, timeout=2.0)
+    tok = late_client(peer, "reset_estop", 97)
+    held = asyncio.create_task(peer.call("reset_estop"))
+    await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] == 1, timeout=3)
+    resp, _ = await peer.call("estop")  # a newer stop, from a client whose token is known
+    assert resp.success
+    peer.tokens.append(peer.session.liveliness().declare_token(tok))
+    resp, _ = await asyncio.wait_for(held, timeout=3)
+    assert not resp.success and "a stop came" in resp.message
+    assert rig.svc.state is S.ESTOP
+
+
+async def test_a_flood_of_tokenless_calls_holds_a_bounded_few_and_stops_still_pass(rig: Rig) -> None:
+    peer = rig.peer
+    await peer.call("enable_motors")
+    late_client(peer, "enable_motors", 96)  # never declared
+    req = peer.codec.serialize(
+        peer.codec.msg("std_srvs/srv/Empty_Request", structure_needs_at_least_one_member=0),
+        "std_srvs/srv/Empty_Request",
+    )
+    key, gid = peer.key("enable_motors"), peer.client_gids["enable_motors"]
+    flood = [  # sent at once, replies read later
+        peer.session.get(key, payload=req, attachment=W.Attachment(i, time.time_ns(), gid).encode(), timeout=5.0)
+        for i in range(12)
+    ]
+    await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] >= 8, timeout=3)
+    await wait_for(lambda: rig.node.counters["service_calls_refused"] >= 4, timeout=3)  # past the bound: at once
+    assert rig.node.counters["service_calls_awaiting_token"] == 8
+    resp, _ = await peer.call("estop")  # the held calls take no query slots
+    assert resp.success and rig.svc.state is S.ESTOP
+    replies = await asyncio.to_thread(lambda: [list(h) for h in flood])  # the grace ends: each is answered
+    assert all(len(r) == 1 and r[0].ok is not None for r in replies), replies

@@ -371,3 +371,16 @@ async def test_an_estop_interrupts_the_step_in_progress_and_nothing_is_written_a
         assert step.compute_timeouts == 0 and step.fallback_left == 0  # an e-stop is not an overrun
         assert rig.ctl.resets == 0  # nor a half-updated controller to reset
     release.set()
+
+
+def test_a_new_motion_does_not_inherit_the_quarantine_of_an_earlier_overrun() -> None:
+    """An overrun quarantines the next ticks; if that motion ends (a stop, an e-stop, the end of
+    the path) the next arm or start begins with a clean count, not with quarantined ticks."""
+    from p3dx_rt.config import load_config
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.runtime.sdnotify import SdNotifier
+
+    svc = RobotService(load_config(port="fake://quarantine"), notifier=SdNotifier({}))
+    svc.ticker.step.quarantine_left = 2
+    svc._reset_motion()  # what arm() and start_trajectory() run
+    assert svc.ticker.step.quarantine_left == 0

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -62,10 +63,26 @@ MAX_PENDING_QUERIES = 32
 #: a service call whose client token has not reached us yet waits this long for it: the token goes
 #: through the router, the call may come straight from the peer, so the call can overtake it
 TOKEN_GRACE_S = 1.0
+#: calls held for a token at once (their own bound, outside `MAX_PENDING_QUERIES`); more run at once
+MAX_HELD_CALLS = 8
+#: only the calls whose outcome depends on who sent them wait; a stop never waits for anything
+HELD_SERVICES = frozenset({"enable_motors", "reset_estop"})
+#: services that stop the robot: an arm or reset held from before one of them is refused
+STOP_SERVICES = frozenset({"estop", "disable_motors"})
 #: senders whose cmd_vel waits for the loop at once (newest sample each); more are dropped, counted
 MAX_PENDING_SENDERS = 8
 #: zenoh-bridge-ros2dds carries no sender identity: the bridge itself is the one principal
 ROS2DDS = Principal(Front.ROS2, "ros2dds-bridge", True, "zenoh-bridge-ros2dds: DDS senders are not visible")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _Held:
+    """A service call held for its client's token, and how many stops had been seen then."""
+
+    r: Resolved
+    query: zenoh.Query
+    att: bytes | None
+    stops_seen: int  # `Ros2Node._stop_mark()` when it arrived
 
 
 def decode_twist(codec: W.Codec, data: bytes, stamped: bool) -> tuple[float, float]:
@@ -125,8 +142,10 @@ class Ros2Node:
         self.peers: dict[bytes, tuple[str, str, str, str]] = {}
         self._wanted: dict[tuple[str, str], str] = {}  # (kind, mangled fq name) -> endpoint name
         self._queries = 0
-        #: service calls waiting for their sender's token: GID -> calls to run when it comes (or not)
-        self._awaiting: dict[bytes, list[Callable[[], None]]] = {}
+        #: service calls waiting for their sender's token: GID -> (grace timer, the held calls)
+        self._awaiting: dict[bytes, tuple[asyncio.TimerHandle, list[_Held]]] = {}
+        self._held = 0
+        self._stops_seen = 0  # estop / disable_motors calls handled (a held arm/reset older than one is refused)
         self._pubs: dict[str, tuple[Any, W.Sequencer]] = {}
         self._entities: list[Any] = []
         self._unlisten: list[Callable[[], None]] = []
@@ -217,6 +236,12 @@ class Ros2Node:
         self._closed = True
         if self._timer is not None:
             self._timer.cancel()
+        with self._lock:
+            held, self._awaiting, self._held = list(self._awaiting.values()), {}, 0
+        for timer, calls in held:
+            timer.cancel()
+            for h in calls:
+                h.query.drop()
         for unsub in self._unlisten:
             try:
                 unsub()
@@ -486,34 +511,51 @@ class Ros2Node:
 
         return cb
 
-    def _await_token(self, att: bytes | None, then: Callable[[], None]) -> bool:
-        """Loop: hold a call from a sender whose attachment names a GID we have no token for yet,
-        until the token comes or `TOKEN_GRACE_S` passes (then it runs as what it is: anonymous).
-        Held calls still count against `MAX_PENDING_QUERIES`, so a flood of them stays bounded."""
-        if not self.rmw or self._closed:
+    def _await_token(self, r: Resolved, query: zenoh.Query, att: bytes | None) -> bool:
+        """Loop: hold an arm or reset from a sender whose attachment names a GID we have no token
+        for yet, until the token comes or `TOKEN_GRACE_S` passes (then it is decided as what it is:
+        anonymous). Stops are never held. Held calls have their own bound (`MAX_HELD_CALLS`): past
+        it a call is decided at once, so a flood of tokenless calls cannot take the query slots."""
+        if not self.rmw or self._closed or r.ep.name not in HELD_SERVICES:
             return False
         a = W.Attachment.decode(att)
         if a is None:
             return False
         with self._lock:
-            if a.gid in self.peers:
+            if a.gid in self.peers or self._held >= MAX_HELD_CALLS:
                 return False
-            first = a.gid not in self._awaiting
-            self._awaiting.setdefault(a.gid, []).append(then)
-        if first:
-            self.loop.call_later(TOKEN_GRACE_S, self._release_awaiting, a.gid)
+            self._held += 1
+            self._queries -= 1  # a held call leaves the shared slots to others
+            entry = self._awaiting.get(a.gid)
+            if entry is None:
+                entry = self._awaiting[a.gid] = (self.loop.call_later(TOKEN_GRACE_S, self._release_awaiting, a.gid), [])
+            entry[1].append(_Held(r, query, att, self._stop_mark()))
         self._count("service_calls_awaiting_token")
         return True
 
-    def _release_awaiting(self, gid: bytes) -> None:
-        """Loop: the token came, or the grace is over: run the held calls (each decides afresh)."""
-        with self._lock:
-            calls = self._awaiting.pop(gid, [])
-        for call in calls:
-            call()
+    def _stop_mark(self) -> int:
+        """Grows with every stop from any front-end (e-stops, latched stops) and every ROS 2 stop
+        call: a held arm or reset is decided only if it has not grown while the call waited."""
+        c = self.service.safety.counters
+        return self._stops_seen + c.estops + c.latched_stops
 
-    def _handle_service(self, r: Resolved, query: zenoh.Query, att: bytes | None, held: bool = False) -> None:
-        if not held and self._await_token(att, lambda: self._handle_service(r, query, att, held=True)):
+    def _release_awaiting(self, gid: bytes) -> None:
+        """Loop: the token came, or the grace is over: decide the held calls, in their order."""
+        with self._lock:
+            entry = self._awaiting.pop(gid, None)
+            if entry is None:
+                return
+            timer, calls = entry
+            self._held -= len(calls)
+            self._queries += len(calls)  # `_handle_service` gives each slot back
+        timer.cancel()
+        for h in calls:
+            self._handle_service(h.r, h.query, h.att, held_since=h.stops_seen)
+
+    def _handle_service(
+        self, r: Resolved, query: zenoh.Query, att: bytes | None, held_since: int | None = None
+    ) -> None:
+        if held_since is None and self._await_token(r, query, att):
             return
         with self._lock:
             self._queries -= 1
@@ -523,6 +565,9 @@ class Ros2Node:
         name, svc = r.ep.name, self.service
         p = self._principal(att, "SC", name)
         req: api.Request | None = None
+        superseded = held_since is not None and held_since != self._stop_mark()
+        if name in STOP_SERVICES:
+            self._stops_seen += 1
         if name == "enable_motors":
             req = api.Arm(p)
         elif name == "disable_motors":
@@ -532,7 +577,12 @@ class Ros2Node:
         elif name == "reset_estop":
             req = api.Reset(p)
         ok, message = True, ""
-        if req is not None:
+        if superseded:  # a stop came while this arm/reset waited for its token: it must not undo it
+            ok, message = False, f"{name} refused: a stop came while it waited for its client's token"
+            self._count("service_calls_refused")
+            with self._lock:
+                self.last_refusal = message[:200]
+        elif req is not None:
             rep = svc.submit(req)
             ok = rep.ok
             if not rep.ok:

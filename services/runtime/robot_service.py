@@ -488,7 +488,7 @@ class RobotService(CommandAPI):
 
     def _reset_motion(self) -> None:
         self._traj = None
-        self._quarantine_left = 0
+        self.ticker.step.quarantine_left = 0  # a new motion does not inherit a hung-controller count
         if self._controller is not None:
             self._controller.reset()
         if self._mapper is not None:
