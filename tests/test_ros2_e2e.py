@@ -66,23 +66,27 @@ class RosPeer:
         self.client_gids: dict[str, bytes] = {}
         self.live_calls = True  # False: calls with a GID no live client token backs (anonymous)
 
+    def client_token(self, name: str, eid: int) -> str:
+        """The graph token of a service client entity of this peer for `name` (not declared)."""
+        r = next(r for r in self.node.resolved if r.ep.name == name)
+        return W.entity_token(
+            0,
+            str(self.session.info.zid()),
+            0,
+            eid,
+            "SC",
+            "",
+            "teleop",
+            r.fq_name,
+            r.ep.type_name,
+            r.type_hash,
+            W.DEFAULT_QOS,
+        )
+
     def client_gid(self, name: str) -> bytes:
         """A service client entity of this peer for `name`: its token is declared once, its GID returned."""
         if name not in self.client_gids:
-            r = next(r for r in self.node.resolved if r.ep.name == name)
-            tok = W.entity_token(
-                0,
-                str(self.session.info.zid()),
-                0,
-                10 + len(self.client_gids),
-                "SC",
-                "",
-                "teleop",
-                r.fq_name,
-                r.ep.type_name,
-                r.type_hash,
-                W.DEFAULT_QOS,
-            )
+            tok = self.client_token(name, 10 + len(self.client_gids))
             self.tokens.append(self.session.liveliness().declare_token(tok))
             self.client_gids[name] = W.gid_of(tok)
         return self.client_gids[name]
@@ -415,20 +419,7 @@ async def test_an_anonymous_enable_motors_is_refused(rig: Rig) -> None:
 def late_client(peer: RosPeer, name: str, eid: int) -> str:
     """A client entity of `peer` for service `name` whose token is not declared yet: its calls
     carry its GID from now on; returns the token, for the test to declare when it wants."""
-    r = next(r for r in peer.node.resolved if r.ep.name == name)
-    tok = W.entity_token(
-        0,
-        str(peer.session.info.zid()),
-        0,
-        eid,
-        "SC",
-        "",
-        "teleop",
-        r.fq_name,
-        r.ep.type_name,
-        r.type_hash,
-        W.DEFAULT_QOS,
-    )
+    tok = peer.client_token(name, eid)
     peer.client_gids[name] = W.gid_of(tok)
     return tok
 
