@@ -9,11 +9,13 @@ import asyncio
 import base64
 import contextlib
 import json
+import logging
 import math
 import struct
 import subprocess
 import sys
 import time
+from collections.abc import AsyncIterator
 
 import pytest
 import websockets
@@ -78,6 +80,31 @@ class FoxgloveClient:
                 ch = self.by_sub[sub_id]
                 self.messages.setdefault(ch["topic"], []).append((log_ns, ch["decode"](msg[13:])))
 
+    async def aclose(self) -> float:
+        """Close as RFC 6455 has a closing endpoint do: keep reading until the server's Close comes.
+        A client that stops reading while the view still sends holds its own close: websockets pauses
+        the socket once `max_queue` messages wait unread, the server's Close sits behind them, and
+        `close()` gives up after `close_timeout` (10 s), direct to the SDK as through the shim.
+        Returns the seconds the close took."""
+        t0 = time.perf_counter()
+        closing = asyncio.ensure_future(self.ws.close())
+        with contextlib.suppress(websockets.ConnectionClosed):
+            async for _ in self.ws:
+                pass
+        await closing
+        return time.perf_counter() - t0
+
+
+@contextlib.asynccontextmanager
+async def foxglove_client(port: int, *names: str) -> AsyncIterator[FoxgloveClient]:
+    """A connected `FoxgloveClient` that closes by draining (see `FoxgloveClient.aclose`)."""
+    ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=list(names or [SUBPROTOCOL]))
+    client = FoxgloveClient(ws)
+    try:
+        yield client
+    finally:
+        await client.aclose()
+
 
 async def test_a_foxglove_client_sees_every_channel_and_decodes_the_robot(zenoh_pair):
     robot, viewer = zenoh_pair
@@ -87,9 +114,8 @@ async def test_a_foxglove_client_sees_every_channel_and_decodes_the_robot(zenoh_
     server = fv.start_server(view, "127.0.0.1", 0)
     subs = fv.subscribe(viewer, "p3dx/r1", feed, time.time_ns)
     try:
-        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[SUBPROTOCOL]) as ws:
-            assert ws.subprotocol == SUBPROTOCOL
-            client = FoxgloveClient(ws)
+        async with foxglove_client(server.port) as client:
+            assert client.ws.subprotocol == SUBPROTOCOL
             await client.handshake(view.topics())
             assert client.server_info["name"] == "p3dx-rt r1"
             assert not {"clientPublish", "services", "parameters"} & set(client.server_info.get("capabilities", []))
@@ -260,12 +286,8 @@ async def test_a_client_offering_either_name_gets_that_name_and_the_data(name):
     view = fv.View("r2")
     server = fv.start_server(view, "127.0.0.1", 0)
     try:
-        # close_timeout: through the shim the client's close handshake is sometimes held until the
-        # client gives up (2 runs in 3, 10 s by default; direct to the SDK it never is): a known
-        # defect of the shim's close path that this test, about names and data, does not check
-        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[name], close_timeout=1.0) as ws:
-            assert ws.subprotocol == name
-            client = FoxgloveClient(ws)
+        async with foxglove_client(server.port, name) as client:
+            assert client.ws.subprotocol == name
             await client.handshake(view.topics())
             assert client.server_info["name"] == "p3dx-rt r2"
             await client.subscribe_all()
@@ -275,6 +297,36 @@ async def test_a_client_offering_either_name_gets_that_name_and_the_data(name):
             await client.collect(lambda m: len(m.get("/p3dx/r2/tf", [])) == 3)
         assert client.messages["/p3dx/r2/tf"][-1][1].translation.x == pytest.approx(0.2)
         assert server.renamed == (1 if name == CLASSIC else 0)
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("name", [SUBPROTOCOL, CLASSIC, "direct"])
+async def test_a_client_that_stopped_reading_still_closes_promptly(name):
+    """A client that let a burst pile up unread until its socket paused still closes at once when it
+    reads on while closing (through the shim under either name, and direct to the SDK: the hold was
+    the client's, the same both ways). A plain `close()` there waits its whole `close_timeout`: the
+    server hangs up after the client's Close (foxglove-sdk sends no Close of its own, so the code
+    is 1006), and a paused socket never sees the hang-up."""
+    view = fv.View("r6")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    try:
+        port, offer = (server.upstream_port, SUBPROTOCOL) if name == "direct" else (server.port, name)
+        ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[offer], close_timeout=10)
+        client = FoxgloveClient(ws)
+        await client.handshake(view.topics())
+        await client.subscribe_all()
+        await client.collect(lambda m: True, timeout=1)  # the subscription is in before the burst
+        k = 0
+        end = time.monotonic() + 20
+        while ws.transport.is_reading():  # a burst nobody reads, until websockets pauses the socket
+            assert time.monotonic() < end, "the client never saturated"
+            view.on_payload("telemetry", _telemetry("r6", k), 10**18 + k)
+            k += 1
+            await asyncio.sleep(0.01)  # hand the loop to the client's reader (not a wait for time)
+        took = await client.aclose()
+        assert ws.state is websockets.protocol.State.CLOSED
+        assert took < 3.0, f"close took {took:.1f} s (a held close takes close_timeout, 10 s)"
     finally:
         server.stop()
 
@@ -409,3 +461,23 @@ def test_view_help_is_complete():
     assert "foxglove.sdk.v1" in flat and "foxglove.websocket.v1" in flat, out
     for opt in ("--robot ID", "--listen HOST:PORT", "--rate", "--duration S"):
         assert opt in out, opt
+
+
+async def test_stopping_with_clients_connected_logs_no_traceback(caplog):
+    """`stop()` cancels the relays of connected clients; each ends quietly (no asyncio callback
+    traceback per client) and the clients see the connection end."""
+    view = fv.View("r8")
+    server = fv.start_server(view, "127.0.0.1", 0)
+    clients = []
+    try:
+        for name in (SUBPROTOCOL, CLASSIC):
+            ws = await websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[name], close_timeout=2)
+            await FoxgloveClient(ws).handshake(view.topics())
+            clients.append(ws)
+    finally:
+        with caplog.at_level(logging.ERROR, logger="asyncio"):
+            await asyncio.to_thread(server.stop)
+    for ws in clients:
+        with pytest.raises(websockets.ConnectionClosed):
+            await asyncio.wait_for(ws.recv(), 5)
+    assert not [r for r in caplog.records if r.name == "asyncio"], [r.getMessage() for r in caplog.records]

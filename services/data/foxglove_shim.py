@@ -20,7 +20,7 @@ import asyncio
 import contextlib
 import logging
 import threading
-from typing import Any
+from typing import Protocol
 
 log = logging.getLogger("p3dx_rt.view")
 
@@ -31,6 +31,15 @@ _HEAD_MAX = 16 * 1024  # an HTTP upgrade request is a few hundred bytes
 _HEAD_TIMEOUT_S = 10.0
 _CHUNK = 64 * 1024
 _PROTO = b"sec-websocket-protocol"
+
+
+class Upstream(Protocol):
+    """What the shim needs of the SDK's server: its loopback port, and stopping it."""
+
+    @property
+    def port(self) -> int: ...
+
+    def stop(self) -> None: ...
 
 
 def _split_head(head: bytes) -> tuple[bytes, list[tuple[bytes, bytes]]]:
@@ -109,7 +118,7 @@ class SubprotocolShim:
     port it listens on; `.stop()` also stops the SDK server given as `upstream`.
     """
 
-    def __init__(self, upstream: Any, host: str, port: int) -> None:
+    def __init__(self, upstream: Upstream, host: str, port: int) -> None:
         self.upstream = upstream
         self.upstream_port = int(upstream.port)
         self.host = host
@@ -153,6 +162,10 @@ class SubprotocolShim:
         try:
             await self._relay(creader, cwriter)
         except (ConnectionError, OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, TimeoutError):
+            pass
+        except asyncio.CancelledError:
+            # only `stop()` cancels a relay; ending normally keeps asyncio's connection callback
+            # (which asks a cancelled task for its exception) from logging a traceback per client
             pass
         finally:
             with contextlib.suppress(Exception):
