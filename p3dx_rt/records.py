@@ -12,8 +12,9 @@ field with `payloads.telemetry_payload` / `payloads.odom_payload` of the dicts
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, Protocol, overload
 
 from p3dx_rt.payloads import _ERRORS, _ESTIMATES, _ODOM_FIELDS, _SLIDING, _ms, _num, _state_name
 
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
     from p3dx_rt.reference import RefSample
     from p3dx_rt.state import RobotState
 
-__all__ = ["TelemetryRecord", "odom_fields"]
+__all__ = ["RecordSource", "TelemetryRecord", "odom_fields"]
 
 JSON = dict[str, Any]
 
@@ -152,3 +153,17 @@ def odom_fields(robot_id: str, st: RobotState) -> JSON:
         if value is not None:
             out[k] = value
     return out
+
+
+class RecordSource(Protocol):
+    """What hands out the typed records (the service, or a test's stand-in): a consumer subscribes
+    to the kind it wants and reads fields; the returned callable unsubscribes."""
+
+    @overload
+    def add_record_listener(
+        self, kind: Literal["telemetry"], callback: Callable[[TelemetryRecord], None]
+    ) -> Callable[[], None]: ...
+    @overload
+    def add_record_listener(
+        self, kind: Literal["odom"], callback: Callable[[RobotState], None]
+    ) -> Callable[[], None]: ...

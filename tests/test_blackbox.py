@@ -13,23 +13,36 @@ import pytest
 from mcap.reader import make_reader
 from support import wait_until_sync
 
+from p3dx_rt.loopstats import TickStats
 from p3dx_rt.recording import BlackboxConfig
+from p3dx_rt.records import TelemetryRecord
+from p3dx_rt.reference import RefSample
 from p3dx_rt.services.data.blackbox import BlackBox
 from p3dx_rt.services.data.record_mcap import read_recording
+from p3dx_rt.state import RobotState
 
 pytestmark = pytest.mark.timeout(60)
 NS = 1_000_000_000
 
 
 class FakeService:
+    """The service's two listener tables: typed records for telemetry / odom, dicts for the rest."""
+
     def __init__(self) -> None:
         self.listeners: dict[str, list[Any]] = {k: [] for k in ("telemetry", "odom", "state", "event")}
+        self.typed: set[str] = set()
 
     def add_listener(self, kind: str, cb: Any) -> Any:
+        assert kind in ("state", "event"), f"{kind} is a typed record: add_record_listener"
         self.listeners[kind].append(cb)
         return lambda: self.listeners[kind].remove(cb)
 
-    def emit(self, kind: str, d: dict[str, Any]) -> None:
+    def add_record_listener(self, kind: str, cb: Any) -> Any:
+        self.typed.add(kind)
+        self.listeners[kind].append(cb)
+        return lambda: self.listeners[kind].remove(cb)
+
+    def emit(self, kind: str, d: Any) -> None:
         for cb in list(self.listeners[kind]):
             cb(d)
 
@@ -42,18 +55,15 @@ class Clock:
         return self.ns
 
 
-def tel(t: float, k: int) -> dict[str, Any]:
-    return {
-        "t": t,
-        "k": k,
-        "state": "RUNNING",
-        "pose": {"x": 0.01 * k, "y": 0.0, "theta": 0.0},
-        "reference": {"x": 0.01 * k, "y": 0.0, "theta": 0.0},
-        "position_error_m": 0.0,
-        "command": {"v_m_s": 0.1, "omega_rad_s": 0.0},
-        "tick": {"total": 0.001},
-        "misses": 0,
-    }
+def tel(t: float, k: int) -> TelemetryRecord:
+    """One tick's record as the service builds it (pose on the reference, 0.1 m/s)."""
+    tick = TickStats(k=k, t=t, trigger="timer", wake_lateness=0.0, sip_age=None, sip_seq=None,
+                     compute=0.0, write=0.0, total=0.001)  # fmt: skip
+    st = RobotState(t=t, seq=k, x=0.01 * k)
+    ref = RefSample(0.01 * k, 0.0, 0.0, 0.1, 0.0, 0.0)
+    return TelemetryRecord.build(
+        tick, state="RUNNING", st=st, ref=ref, out=None, command=(0.1, 0.0, 100, 0), misses=0, guard={}
+    )
 
 
 def make(tmp_path: Path, **kw: Any) -> tuple[BlackBox, FakeService, Clock]:
@@ -138,12 +148,57 @@ def test_an_unwritable_directory_costs_a_counter_not_the_service(tmp_path):
     svc = FakeService()
     bb = BlackBox(cfg, "r1").attach(svc)
     try:
-        svc.emit("telemetry", {"t": math.nan, "state": "nonsense"})  # odd data: counted, not raised
+        svc.emit("telemetry", {"t": math.nan, "state": "nonsense"})  # not a record: counted, not raised
         svc.emit("event", {"kind": "fault", "t": 1.0, "reason": "link lost"})
         wait_until_sync(lambda: bb.counters["write_errors"] == 1)
     finally:
         bb.close()
-    assert bb.counters["files"] == 0
+    assert bb.counters["files"] == 0 and bb.counters["bad"] == 1
+
+
+def test_typed_samples_are_written_as_the_bytes_the_dict_path_gave(tmp_path):
+    """Telemetry and odometry arrive as the typed record and `RobotState` (never as dicts, which
+    the box no longer asks for); what lands in the file is byte for byte the payload the old
+    dict path (`payloads.telemetry_payload` / `odom_payload` of the listener dicts) made."""
+    from p3dx_rt import schemas as S
+    from p3dx_rt.payloads import odom_payload, telemetry_payload
+    from p3dx_rt.services.runtime.telemetry import state_dict
+
+    bb, svc, clk = make(tmp_path, post_s=0.0)
+    st = RobotState(t=5.0, seq=9, x=0.4, y=-0.2, theta=3.0, v=0.2, omega=0.1, battery_v=12.4,
+                    motors_enabled=True, bumpers_front=0b10, sonar=((2, 0.7), (5, 4.9)))  # fmt: skip
+    tick = TickStats(k=9, t=5.01, trigger="sip", wake_lateness=0.001, sip_age=0.01, sip_seq=9,
+                     compute=2e-4, write=3e-5, total=5e-4)  # fmt: skip
+    rec = TelemetryRecord.build(
+        tick,
+        state="RUNNING",
+        st=st,
+        ref=RefSample(0.45, -0.1, -3.0, 0.2, 0.0, 0.1),
+        out=None,
+        command=(0.2, 0.1, 200, 6),
+        misses=2,
+        guard={"enabled": True, "limited": False, "v_max_fwd": 0.7},
+    )
+    try:
+        assert svc.typed == {"telemetry", "odom"}
+        svc.emit("telemetry", rec)
+        svc.emit("odom", st)
+        wait_until_sync(lambda: bb.counters["samples"] == 2)  # both in before the trigger
+        svc.emit("event", {"kind": "estop", "t": 5.0, "source": "test"})
+        clk.ns += NS
+        wait_until_sync(lambda: bb.counters["files"] == 1)
+    finally:
+        bb.close()
+    got: dict[str, bytes] = {}
+    with bb.files[0].open("rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            got[channel.topic.rsplit("/", 1)[-1]] = message.data
+    as_before = {
+        "telemetry": S.Telemetry.model_validate(S.sanitize(telemetry_payload("r1", rec.as_dict()))).to_json(),
+        "odom": S.Odom.model_validate(S.sanitize(odom_payload("r1", state_dict(st)))).to_json(),
+    }
+    assert {k: got[k] for k in as_before} == as_before
+    assert b'"heading_error_rad"' in got["telemetry"] and bb.counters["bad"] == 0
 
 
 def test_config_refuses_nonsense():

@@ -2,7 +2,8 @@
 when something goes wrong (a fault, an e-stop, a deadline escalation), so that after an incident
 the operator has the seconds before it (and `post_s` after it).
 
-Never blocks the loop: the listener callbacks only `put_nowait` the service's dict into a bounded
+Never blocks the loop: the listener callbacks only `put_nowait` what the service hands them (the
+typed `TelemetryRecord` per tick and `RobotState` per SIP, the state and event dicts) into a bounded
 queue (a full queue drops the sample and counts it); converting, buffering and writing happen on
 the black box's own thread. Triggers are noted outside the queue, so a flood that drops samples
 cannot drop the incident. Bounded everywhere: memory (`keep_s`, `max_buffer_bytes`), disk
@@ -21,13 +22,18 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Protocol
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import TRIGGER_EVENTS, TRIGGER_STATES, BlackboxConfig, RollingBuffer, Sample
+from p3dx_rt.records import RecordSource, TelemetryRecord, odom_fields
+from p3dx_rt.state import RobotState
 
 if TYPE_CHECKING:
     from p3dx_rt.services.runtime.api import JSON
+
+    #: one queued sample: its kind, what the service handed over, and when it arrived (ns)
+    Item = tuple[str, TelemetryRecord | RobotState | JSON, int]
 
 
 __all__ = ["BlackBox", "BlackboxConfig"]
@@ -35,6 +41,13 @@ __all__ = ["BlackBox", "BlackboxConfig"]
 log = logging.getLogger("p3dx_rt.blackbox")
 _KIND_TOPIC = {"telemetry": "telemetry", "odom": "odom", "state": "state", "event": "events"}
 PREFIX = "blackbox-"
+
+
+class BlackBoxHost(RecordSource, Protocol):
+    """What the box listens to: typed telemetry and odometry, plain state changes and events (the
+    two dicts the service already has; their MCAP payloads are built from those keys)."""
+
+    def add_listener(self, kind: str, callback: Callable[[JSON], None]) -> Callable[[], None]: ...
 
 
 class BlackBox:
@@ -46,7 +59,7 @@ class BlackBox:
         self.prefix = f"p3dx/{robot_id}"
         self.clock_ns = clock_ns
         self.buffer = RollingBuffer(config.keep_s, config.max_buffer_bytes)
-        self._q: queue.Queue[tuple[str, JSON, int] | None] = queue.Queue(maxsize=config.queue_max)
+        self._q: queue.Queue[Item | None] = queue.Queue(maxsize=config.queue_max)
         self._triggers: list[tuple[int, str]] = []
         self._tlock = threading.Lock()
         self._unsub: list[Callable[[], None]] = []
@@ -66,27 +79,39 @@ class BlackBox:
         }
 
     # ------------------------------------------------------------------ loop side
-    def attach(self, service: Any) -> BlackBox:
-        for kind in _KIND_TOPIC:
-            unsub = service.add_listener(kind, self._listener(kind))
-            if callable(unsub):
-                self._unsub.append(unsub)
+    def attach(self, service: BlackBoxHost) -> BlackBox:
+        self._unsub += [
+            service.add_record_listener("telemetry", self._sampler("telemetry")),
+            service.add_record_listener("odom", self._sampler("odom")),
+            service.add_listener("state", self._on_state),
+            service.add_listener("event", self._on_event),
+        ]
         self._thread.start()
         return self
 
-    def _listener(self, kind: str) -> Callable[[JSON], None]:
-        def cb(d: JSON) -> None:
-            now = self.clock_ns()
-            if kind == "event" and d.get("kind") in TRIGGER_EVENTS:
-                self.trigger(str(d.get("kind")), now)
-            elif kind == "state" and str(d.get("to")) in TRIGGER_STATES:
-                self.trigger(f"state {d.get('to')}", now)
-            try:
-                self._q.put_nowait((kind, d, now))
-            except queue.Full:
-                self.counters["dropped"] += 1
+    def _sampler(self, kind: str) -> Callable[[TelemetryRecord | RobotState | JSON], None]:
+        def cb(item: TelemetryRecord | RobotState | JSON) -> None:
+            self._put(kind, item, self.clock_ns())
 
         return cb
+
+    def _on_state(self, d: JSON) -> None:
+        now = self.clock_ns()
+        if str(d.get("to")) in TRIGGER_STATES:
+            self.trigger(f"state {d.get('to')}", now)
+        self._put("state", d, now)
+
+    def _on_event(self, d: JSON) -> None:
+        now = self.clock_ns()
+        if d.get("kind") in TRIGGER_EVENTS:
+            self.trigger(str(d.get("kind")), now)
+        self._put("event", d, now)
+
+    def _put(self, kind: str, item: TelemetryRecord | RobotState | JSON, now_ns: int) -> None:
+        try:
+            self._q.put_nowait((kind, item, now_ns))
+        except queue.Full:
+            self.counters["dropped"] += 1
 
     def trigger(self, reason: str, now_ns: int | None = None) -> None:
         """Ask for an incident file (any thread; never blocks)."""
@@ -132,9 +157,9 @@ class BlackBox:
                     self.counters["write_errors"] += 1
                     log.exception("black box write failed")
 
-    def _add(self, kind: str, d: JSON, now_ns: int) -> None:
+    def _add(self, kind: str, item: TelemetryRecord | RobotState | JSON, now_ns: int) -> None:
         try:
-            model, payload = _convert(kind, self.robot_id, d)
+            model, payload = _convert(kind, self.robot_id, item)
             data = model.model_validate(S.sanitize(payload)).to_json()
         except Exception:  # noqa: BLE001 - one odd sample must not stop the box
             self.counters["bad"] += 1
@@ -238,14 +263,14 @@ def _size(p: Path) -> int:
         return 0
 
 
-def _convert(kind: str, robot_id: str, d: JSON) -> tuple[type[Any], JSON]:
-    """The service's listener dict -> (payload model, fields): the same payloads Zenoh carries."""
-    from p3dx_rt.payloads import odom_payload, telemetry_payload
-
-    if kind == "telemetry":
-        return S.Telemetry, telemetry_payload(robot_id, d)
-    if kind == "odom":
-        return S.Odom, odom_payload(robot_id, d)
+def _convert(kind: str, robot_id: str, item: TelemetryRecord | RobotState | JSON) -> tuple[type[S._Outbound], JSON]:
+    """What the service handed over -> (payload model, fields): the same payloads Zenoh carries
+    (the record's own renderings, as the bridge uses them)."""
+    if isinstance(item, TelemetryRecord):
+        return S.Telemetry, item.payload(robot_id)
+    if isinstance(item, RobotState):
+        return S.Odom, odom_fields(robot_id, item)
+    d = item
     if kind == "state":
         return S.StateChange, {
             "robot_id": robot_id,
@@ -254,6 +279,8 @@ def _convert(kind: str, robot_id: str, d: JSON) -> tuple[type[Any], JSON]:
             "previous": d.get("from") if d.get("from") in S.STATE_NAMES else None,
             "reason": str(d.get("reason") or "")[:500] or None,
         }
+    if kind != "event":
+        raise TypeError(f"a {kind} sample must be its typed record, not {type(item).__name__}")
     rest = {k: v for k, v in d.items() if k not in ("kind", "t")}
     message = str(rest.pop("reason", rest.pop("message", "")))[:2000]
     return S.Event, {
