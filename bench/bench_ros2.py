@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import subprocess
 import sys
 import tempfile
@@ -41,21 +42,22 @@ from p3dx_rt.services.ros2.messages import Builder  # noqa: E402
 from p3dx_rt.services.ros2.topics import resolve  # noqa: E402
 from p3dx_rt.services.zenoh import config as zc  # noqa: E402
 from p3dx_rt.services.zenoh.router import free_port  # noqa: E402
+from p3dx_rt.state import RobotState  # noqa: E402
 
-SIP = {
-    "t": 0.0,
-    "seq": 1,
-    "x": 1.2,
-    "y": -0.4,
-    "theta": 0.7,
-    "v": 0.3,
-    "omega": 0.1,
-    "v_left": 0.27,
-    "v_right": 0.33,
-    "battery_v": 12.4,
-    "motors_enabled": True,
-    "sonar": [[3, 1.2], [4, 2.5], [11, 4.0]],
-}
+SIP = RobotState(
+    t=0.0,
+    seq=1,
+    x=1.2,
+    y=-0.4,
+    theta=0.7,
+    v=0.3,
+    omega=0.1,
+    v_left=0.27,
+    v_right=0.33,
+    battery_v=12.4,
+    motors_enabled=True,
+    sonar=((3, 1.2), (4, 2.5), (11, 4.0)),
+)
 
 
 async def service(tmp: Path, ros2: bool) -> tuple[subprocess.Popen[bytes], fr.FakeRobotServer, str]:
@@ -161,7 +163,7 @@ def bench_work(n: int) -> dict[str, float]:
     ser = (time.thread_time() - t0) / n
     t0 = time.thread_time()
     for i in range(n):
-        d = dict(SIP, t=i * 0.1, x=SIP["x"] + i * 0.03)
+        d = dataclasses.replace(SIP, t=i * 0.1, x=SIP.x + i * 0.03)
         for name, payload in b.per_sip(d, t_ns).items():
             pub, seq = pubs[name]
             pub.put(payload, attachment=seq.attachment())

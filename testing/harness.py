@@ -19,7 +19,13 @@ import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
+    from p3dx_rt.records import TelemetryRecord
+    from p3dx_rt.services.runtime.robot_service import RobotService
+    from p3dx_rt.services.zenoh.bridge import ZenohBridge
 
 T = TypeVar("T")
 
@@ -81,10 +87,25 @@ class ServiceHandle:
         self._test_start = (time.monotonic(), 0, 0)
         #: the fake robot's truth log length when this test began (its clearance is this test's)
         self.truth_from = 0
-        self.svc: Any = None
-        self.server: Any = None
-        self.bridge: Any = None
-        self._task: asyncio.Future[Any] | None = None
+        self._svc: RobotService | None = None
+        self.server: FakeRobotServer | None = None
+        self._bridge: ZenohBridge | None = None
+        self._fake_config: FakeRobotConfig | None = None
+        self._task: asyncio.Future[None] | None = None
+
+    @property
+    def svc(self) -> RobotService:
+        """The running `RobotService` (from `start()` on)."""
+        if self._svc is None:
+            raise RuntimeError("the service handle is not started (call start() first)")
+        return self._svc
+
+    @property
+    def bridge(self) -> ZenohBridge:
+        """The service's Zenoh bridge (from `start()` on)."""
+        if self._bridge is None:
+            raise RuntimeError("the service handle has no Zenoh bridge yet (call start() first)")
+        return self._bridge
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout: float = 20.0) -> ServiceHandle:
@@ -121,8 +142,8 @@ class ServiceHandle:
             fr.register(self.robot_id, self.server)
             self.port = f"fake://{self.robot_id}"
         config = load_config(self.config_path, port=self.port, robot_id=self.robot_id)
-        self.svc = RobotService(config, notifier=SdNotifier({}))
-        self.svc.add_listener("telemetry", self._on_telemetry)
+        self._svc = RobotService(config, notifier=SdNotifier({}))
+        self.svc.add_record_listener("telemetry", self._on_telemetry)
         self._task = asyncio.ensure_future(self.svc.run())
         t_end = time.monotonic() + 15
         while self.svc.state is not ServiceState.IDLE:
@@ -132,13 +153,11 @@ class ServiceHandle:
             if time.monotonic() > t_end:
                 raise RuntimeError(f"the service on {self.port} is not IDLE after 15 s (state {self.svc.state.value})")
             await asyncio.sleep(0.02)
-        self.bridge = attach_zenoh(self.svc, zc.service_config([self.endpoint]), self.robot_id)
+        self._bridge = attach_zenoh(self.svc, zc.service_config([self.endpoint]), self.robot_id)
 
-    def _on_telemetry(self, d: dict[str, Any]) -> None:
+    def _on_telemetry(self, rec: TelemetryRecord) -> None:
         self._ticks += 1
-        lat = (d.get("tick") or {}).get("wake_lateness")
-        if isinstance(lat, (int, float)):
-            self._lat.append(float(lat))
+        self._lat.append(rec.tick.wake_lateness)
 
     def close(self) -> None:
         logging.getLogger("p3dx_rt").removeHandler(self._tap)
@@ -152,10 +171,10 @@ class ServiceHandle:
             self._thread.join(5)
 
     async def _stop(self) -> None:
-        if self.bridge is not None:
-            await self.bridge.aclose()
-        if self.svc is not None and self._task is not None:
-            self.svc.request_shutdown()
+        if self._bridge is not None:
+            await self._bridge.aclose()
+        if self._svc is not None and self._task is not None:
+            self._svc.request_shutdown()
             await asyncio.wait_for(self._task, 10)
         if self.server is not None:
             from p3dx_rt.drivers import fake as fr
@@ -186,8 +205,9 @@ class ServiceHandle:
     def begin_test(self) -> None:
         self._test_start = (time.monotonic(), self.svc.stats.misses, self._ticks)
         self._lat.clear()
-        if self.server is not None:
-            self.on_loop(lambda: setattr(self, "truth_from", len(self.server.robot.truth_history)))
+        server = self.server
+        if server is not None:
+            self.on_loop(lambda: setattr(self, "truth_from", len(server.robot.truth_history)))
 
     def end_test(self, nodeid: str) -> TestStats:
         _, misses0, ticks0 = self._test_start
@@ -225,11 +245,13 @@ class ServiceHandle:
         raise RuntimeError(f"the service did not come back to IDLE within {timeout:.0f} s (state {svc.state.value})")
 
     def _clear_faults(self) -> None:
-        r = self.server.robot
-        if r.config.battery_dv != self._fake_config.battery_dv:
-            r.set_battery(self._fake_config.battery_dv / 10)
-        if r.config.sonar_dropout != self._fake_config.sonar_dropout:
-            r.set_sonar_dropout(self._fake_config.sonar_dropout)
+        if self.server is None or self._fake_config is None:
+            return
+        r, cfg = self.server.robot, self._fake_config
+        if r.config.battery_dv != cfg.battery_dv:
+            r.set_battery(cfg.battery_dv / 10)
+        if r.config.sonar_dropout != cfg.sonar_dropout:
+            r.set_sonar_dropout(cfg.sonar_dropout)
         r.set_bumpers(0, 0)
         r.set_stall(False, False)
         r.faults.sips_paused = False
@@ -247,13 +269,14 @@ class FakeHandle:
         self._boxes = 0
 
     @property
-    def robot(self) -> Any:
+    def robot(self) -> FakeRobot:
         """The `FakeRobot` itself (use from the service's loop: `service.on_loop`)."""
         return self._robot
 
     def truth(self) -> tuple[float, float, float]:
         """True pose (x m, y m, theta rad) in the map frame (not the odometry the robot reports)."""
-        return self._s.on_loop(lambda: tuple(self._robot.true_pose))
+        x, y, th = self._s.on_loop(lambda: self._robot.true_pose)
+        return (float(x), float(y), float(th))
 
     def min_clearance(self) -> float:
         """Smallest distance (m) between the body and anything solid over this test so far (from the

@@ -13,11 +13,15 @@ and wake-lateness p99; a failing test's report carries the service's log. See do
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Generator, Iterator
-from typing import Any
+from typing import TYPE_CHECKING
 
 import pytest
 
 from p3dx_rt.testing.harness import FakeHandle, ServiceHandle, TestStats, map_path
+
+if TYPE_CHECKING:
+    from p3dx_rt.sdk.client import Robot
+    from p3dx_rt.sdk.sync import SyncRobot
 
 _KEY_SERVICE = pytest.StashKey[ServiceHandle | None]()
 _KEY_STATS = pytest.StashKey[list[TestStats]]()
@@ -106,7 +110,7 @@ try:
     import pytest_asyncio
 
     @pytest_asyncio.fixture
-    async def p3dx_robot(p3dx_service: ServiceHandle) -> AsyncIterator[Any]:
+    async def p3dx_robot(p3dx_service: ServiceHandle) -> AsyncIterator[Robot]:
         """An SDK `Robot` connected to `p3dx_service` (async; needs pytest-asyncio)."""
         from p3dx_rt.sdk import connect
 
@@ -121,7 +125,7 @@ except ImportError:  # pragma: no cover - without pytest-asyncio there is only t
 
 
 @pytest.fixture
-def p3dx_robot_sync(p3dx_service: ServiceHandle) -> Iterator[Any]:
+def p3dx_robot_sync(p3dx_service: ServiceHandle) -> Iterator[SyncRobot]:
     """A blocking SDK robot (`connect_sync`) connected to `p3dx_service`."""
     from p3dx_rt.sdk import connect_sync
 
@@ -139,7 +143,9 @@ def p3dx_fake(request: pytest.FixtureRequest) -> FakeHandle:
 
 
 @pytest.hookimpl(wrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None, Any, Any]:
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
     rep = yield
     svc = item.stash.get(_USED, None)
     if svc is not None and rep.failed:
@@ -148,7 +154,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     return rep
 
 
-def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, exitstatus: int, config: pytest.Config) -> None:
     stats = config.stash.get(_KEY_STATS, [])
     if not stats:
         return

@@ -4,6 +4,7 @@ same user test file against `fake://` and against `p3dx-rt fake-robot --listen` 
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -146,7 +147,9 @@ def test_user_file_on_the_fake(user_files: pytest.Pytester) -> None:
     assert "p3dx service loop per test" in out
     lines = [ln for ln in out.splitlines() if "deadline misses" in ln and "wake lateness p99" in ln]
     assert len(lines) == 8, lines
-    assert any("test_drive_a_line: ticks" in ln for ln in lines)
+    drive = next(ln for ln in lines if "test_drive_a_line: ticks" in ln)
+    m = re.search(r"ticks (\d+), deadline misses \d+, wake lateness p99 ([0-9.]+) ms", drive)
+    assert m is not None and int(m.group(1)) > 0, drive  # the per-tick records reached the handle
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ from p3dx_rt.services.cli import cmd_run, main
 from p3dx_rt.services.ros2 import diag
 from p3dx_rt.services.ros2.messages import P3DX_SONARS, Builder, charge_fraction
 from p3dx_rt.services.ros2.wire import Codec
+from p3dx_rt.state import RobotState
 
 
 @pytest.fixture(scope="module", params=["jazzy", "humble"])
@@ -22,22 +23,17 @@ def codec(request: pytest.FixtureRequest) -> Codec:
     return Codec(request.param)
 
 
-def sip(**kw: float) -> dict:
-    return {
+def sip(**kw: object) -> RobotState:
+    """One SIP's state as the service hands it to the node (`add_record_listener("odom")`)."""
+    fields: dict = {
         "t": 0.0,
         "seq": 1,
-        "x": 0.0,
-        "y": 0.0,
-        "theta": 0.0,
-        "v": 0.0,
-        "omega": 0.0,
-        "v_left": 0.0,
-        "v_right": 0.0,
         "battery_v": 12.5,
         "motors_enabled": True,
-        "sonar": [],
         **kw,
     }
+    fields["sonar"] = tuple(tuple(r) for r in fields.get("sonar", ()))
+    return RobotState(**fields)
 
 
 def test_every_published_type_round_trips(codec: Codec) -> None:
@@ -119,6 +115,10 @@ def test_diagnostics_levels() -> None:
     assert levels(_snap(latest={"battery_v": 10.5}))["battery"] == diag.ERROR
     assert levels(_snap(latest={"stall_left": True}))["motors"] == diag.ERROR
     assert levels(_snap(latest={"bumpers_front": 2}))["motors"] == diag.WARN
+    rear = _snap(latest={"bumpers_rear": 0b100})  # a rear segment reads in the high byte
+    assert levels(rear)["motors"] == diag.WARN and rear.bumpers == 0x0400
+    assert levels(_snap(latest={"estop_pressed": True}))["e-stop"] == diag.ERROR
+    assert levels(_snap(latest={"battery_v": math.nan}))["battery"] == diag.STALE
     assert levels(_snap(safety={"estop_latched": True, "estop_source": "x"}, state="ESTOP"))["e-stop"] == diag.ERROR
     assert levels(_snap(state="FAULT"))["service"] == diag.ERROR
     assert levels(_snap(loop={"misses": 2, "consecutive_misses": 0}))["control loop"] == diag.WARN

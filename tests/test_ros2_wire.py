@@ -199,9 +199,10 @@ def test_twist_cdr_vector(jazzy: W.Codec, humble: W.Codec) -> None:
 
 def test_odometry_cdr_vector(jazzy: W.Codec) -> None:
     from p3dx_rt.services.ros2.messages import Builder
+    from p3dx_rt.state import RobotState
 
     b = Builder(jazzy)
-    out = b.per_sip({"t": 0.0, "x": 1.0, "y": -2.0, "theta": math.pi / 2, "v": 0.25, "omega": 0.0}, 1_500_000_000)
+    out = b.per_sip(RobotState(t=0.0, seq=0, x=1.0, y=-2.0, theta=math.pi / 2, v=0.25, omega=0.0), 1_500_000_000)
     data = out["odom"]
     assert len(data) == 724
     head = bytes.fromhex("00010000010000000065cd1d05000000") + b"odom\x00"

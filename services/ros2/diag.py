@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.state import RobotState
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 NOMINAL_SIP_HZ = 10.0
@@ -39,7 +40,7 @@ class Snapshot:
     def take(
         cls,
         st: dict[str, Any],
-        latest: dict[str, Any] | None,
+        latest: RobotState | None,
         now: float,
         sips: list[float],
         counters: dict[str, int],
@@ -49,9 +50,8 @@ class Snapshot:
         recent = [t for t in sips if now - t <= 2.0]
         hz = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 3 and recent[-1] > recent[0] else None
         conn = st.get("connection") or {}
-        d = latest or {}
-        bv = d.get("battery_v")
         low = config.safety.battery_low_v if config is not None else 11.5
+        bv = None if latest is None else latest.battery_v
         return cls(
             state=str(st.get("state", "UNKNOWN")),
             linked=bool(conn.get("linked", (st.get("safety") or {}).get("linked", False))),
@@ -59,12 +59,12 @@ class Snapshot:
             sip_hz=hz,
             loop=st.get("loop") or {},
             safety=st.get("safety") or {},
-            battery_v=float(bv) if isinstance(bv, (int, float)) and math.isfinite(bv) else None,
+            battery_v=float(bv) if bv is not None and math.isfinite(bv) else None,
             battery_low_v=float(low),
-            motors_enabled=d.get("motors_enabled") if latest else None,
-            stall=bool(d.get("stall_left") or d.get("stall_right")),
-            bumpers=int(d.get("bumpers_front") or 0) | (int(d.get("bumpers_rear") or 0) << 8),
-            estop_pressed=bool(d.get("estop_pressed")),
+            motors_enabled=None if latest is None else latest.motors_enabled,
+            stall=latest is not None and latest.stalled,
+            bumpers=0 if latest is None else latest.bumpers_front | (latest.bumpers_rear << 8),
+            estop_pressed=latest is not None and latest.estop_pressed,
             counters=counters,
             last_refusal=last_refusal,
             owner=st.get("owner"),

@@ -18,7 +18,10 @@ from p3dx_rt.params import P3DX_SONARS_MM_DEG, RobotParams
 from p3dx_rt.services.ros2.wire import Codec
 
 if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.state import RobotState
 
 
 # P3-DX geometry. Sonar poses (x, y forward/left in mm, heading in deg) are the robot's published
@@ -148,13 +151,12 @@ class Builder:
         )
 
     # ------------------------------------------------------------------ per SIP
-    def per_sip(self, d: JSON, t_ns: int) -> dict[str, bytes]:
-        """odom, tf, joint_states and (when sonars fired) sonar, from one `RobotState.as_dict()`."""
+    def per_sip(self, st: RobotState, t_ns: int) -> dict[str, bytes]:
+        """odom, tf, joint_states and (when sonars fired) sonar, from one SIP's `RobotState`."""
         c = self.c
-        x, y, th = _f(d.get("x")), _f(d.get("y")), _f(d.get("theta"))
-        v, w = _f(d.get("v")), _f(d.get("omega"))
-        vl, vr = _f(d.get("v_left")), _f(d.get("v_right"))
-        self.odom.update(_f(d.get("t")), x, y, th, vl, vr)
+        x, y, th, v, w = st.x, st.y, st.theta, st.v, st.omega
+        vl, vr = st.v_left, st.v_right
+        self.odom.update(st.t, x, y, th, vl, vr)
         qx, qy, qz, qw = yaw_quaternion(th)
         pose = c.msg(
             "geometry_msgs/msg/Pose",
@@ -186,12 +188,12 @@ class Builder:
             effort=np.zeros(0, dtype=np.float64),
         )
         out["joint_states"] = c.serialize(js, "sensor_msgs/msg/JointState")
-        sonar = self.sonar_cloud(d.get("sonar") or (), t_ns)
+        sonar = self.sonar_cloud(st.sonar, t_ns)
         if sonar is not None:
             out["sonar"] = sonar
         return out
 
-    def sonar_points(self, readings: Any) -> np.ndarray:
+    def sonar_points(self, readings: Iterable[Sequence[float]]) -> np.ndarray:
         """(N, 3) float32 points in base_link for the readings that saw an echo (< max range)."""
         pts = []
         for item in readings:
@@ -206,7 +208,7 @@ class Builder:
             pts.append((sx / 1000.0 + r * math.cos(a), sy / 1000.0 + r * math.sin(a), SONAR_HEIGHT_M))
         return np.asarray(pts, dtype=np.float32).reshape(-1, 3)
 
-    def sonar_cloud(self, readings: Any, t_ns: int) -> bytes | None:
+    def sonar_cloud(self, readings: Iterable[Sequence[float]], t_ns: int) -> bytes | None:
         pts = self.sonar_points(readings)
         if len(pts) == 0:
             return None

@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from p3dx_rt.config import ServiceConfig
     from p3dx_rt.services.runtime.api import JSON, HostedService
     from p3dx_rt.services.zenoh.bridge import ZenohBridge
+    from p3dx_rt.state import RobotState
 
     class Ros2Host(HostedService, Protocol):
         """What the node reads beyond `HostedService`: the configuration (diagnostics) and the
@@ -152,7 +153,7 @@ class Ros2Node:
         self._out = BoundedLane("p3dx-ros2-out", _OUT_MAX + 1, logger=log)
         self._timer: asyncio.TimerHandle | None = None
         self._sips: collections.deque[float] = collections.deque(maxlen=64)
-        self._latest: JSON | None = None
+        self._latest: RobotState | None = None
         self._motors: bool | None = None
         self._closed = self._started = False
 
@@ -189,7 +190,10 @@ class Ros2Node:
                 )
             )
         self.service.status_parts["ros2"] = self._status_part  # refusals visible in `status` as well as /diagnostics
-        for unsub in (self.service.add_listener("odom", self._on_odom), self.service.subscribe_state(self._on_state)):
+        for unsub in (
+            self.service.add_record_listener("odom", self._on_odom),
+            self.service.subscribe_state(self._on_state),
+        ):
             if callable(unsub):
                 self._unlisten.append(unsub)
         t_ns = self.wall_ns()
@@ -278,20 +282,19 @@ class Ros2Node:
         self._count("published")
 
     # ------------------------------------------------------------------ loop: listeners
-    def _on_odom(self, d: JSON) -> None:
+    def _on_odom(self, st: RobotState) -> None:
         now = self.clock()
-        t = d.get("t")
-        age = now - t if isinstance(t, (int, float)) and math.isfinite(t) else 0.0
+        age = now - st.t if math.isfinite(st.t) else 0.0
         t_ns = self.wall_ns() - int(max(0.0, min(age, 10.0)) * 1e9)
         self._sips.append(now)
-        self._latest = d
-        motors = bool(d.get("motors_enabled"))
+        self._latest = st
+        motors = st.motors_enabled
         changed = motors != self._motors
         self._motors = motors
         b = self.builder
 
         def job() -> None:
-            for name, payload in b.per_sip(d, t_ns).items():
+            for name, payload in b.per_sip(st, t_ns).items():
                 self._put(name, payload)
             if changed:
                 self._put("motors_state", b.motors(motors))
