@@ -16,11 +16,16 @@ import json
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from p3dx_rt.geometry import Segment as Seg
 from p3dx_rt.geometry import rectangle_clearance
+
+if TYPE_CHECKING:
+    from p3dx_rt.records import TelemetryRecord
+    from p3dx_rt.state import RobotState
 
 #: The fake robot's example map (ARIA .map): a 6 x 5 m room, a 0.6 m box 2.5 m ahead of the start.
 MAP = "room_box"
@@ -42,12 +47,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period", type=float, default=0.1, help="control period T, s (default 0.1)")
 
 
+#: one truth sample: (t s, x m, y m, theta rad, speed m/s, the guard's verdict in the latest tick)
+Truth = tuple[float, float, float, float, float, str]
+
+
+@dataclass
+class RoomRun:
+    """What one drive through the room gave: the map, the true path, the service's typed records."""
+
+    segs: list[Seg]
+    truth: list[Truth]
+    telemetry: list[TelemetryRecord]
+    hits: list[tuple[float, float]]
+    steps: list[dict[str, Any]]
+    min_clearance_m: dict[str, float]
+    clearance_m: float
+    status: dict[str, Any]
+    bumped: bool
+    stops: list[tuple[float, float]] = field(default_factory=list)
+
+
+def _verdict(telemetry: list[TelemetryRecord], key: str) -> object:
+    """A field of the guard's view in the newest tick record (None before the first)."""
+    return telemetry[-1].guard.get(key) if telemetry else None
+
+
 def _clearance(pose: tuple[float, float, float], segs: list[Seg], front: float, rear: float, hw: float) -> float:
     """True distance body rectangle -> nearest segment (0 when touching or through)."""
     return rectangle_clearance(pose, segs, front, rear, hw)
 
 
-async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[str], None]) -> dict[str, Any]:
+async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[str], None]) -> RoomRun:
     from p3dx_rt.collision import P3DX_SONAR_RING
     from p3dx_rt.config import load_config
     from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
@@ -69,11 +99,11 @@ async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[
     )
     gc = config.safety.collision
     svc = RobotService(config, notifier=SdNotifier({}))
-    telemetry: list[dict[str, Any]] = []
-    odom: list[dict[str, Any]] = []
-    truth: list[tuple[float, float, float, float, float, str]] = []
-    svc.add_listener("telemetry", telemetry.append)
-    svc.add_listener("odom", odom.append)
+    telemetry: list[TelemetryRecord] = []
+    odom: list[RobotState] = []
+    truth: list[Truth] = []
+    svc.add_record_listener("telemetry", telemetry.append)
+    svc.add_record_listener("odom", odom.append)
     task = asyncio.create_task(svc.run())
 
     def state() -> ServiceState:
@@ -111,8 +141,8 @@ async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[
                     nxt = now + 0.1
                 pose = robot.true_pose
                 sv, sw = robot.speeds
-                g = (telemetry[-1].get("guard") if telemetry else None) or {}
-                why = (g.get("reason_fwd") if v >= 0 else g.get("reason_rev")) if g.get("limited") else "clear"
+                limited = _verdict(telemetry, "limited")
+                why = _verdict(telemetry, "reason_fwd" if v >= 0 else "reason_rev") if limited else "clear"
                 truth.append((now - t0, *pose, sv, str(why)))
                 kind = "turning" if v == 0.0 else "driving"
                 min_clear[kind] = min(
@@ -132,13 +162,12 @@ async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[
                     break
                 await asyncio.sleep(0.05)
             x1, y1, _ = robot.true_pose
-            g = (telemetry[-1].get("guard") if telemetry else None) or {}
             steps.append(
                 {
                     "step": label,
                     "moved_m": round(math.hypot(x1 - x0, y1 - y0), 3),
-                    "guard_fwd": g.get("reason_fwd"),
-                    "guard_rev": g.get("reason_rev"),
+                    "guard_fwd": _verdict(telemetry, "reason_fwd"),
+                    "guard_rev": _verdict(telemetry, "reason_rev"),
                     "clearance_now_m": round(
                         _clearance(robot.true_pose, segs, gc.front_extent_m, gc.rear_extent_m, gc.half_width_m), 3
                     ),
@@ -153,43 +182,42 @@ async def _drive(out: Path, clearance_m: float, period_s: float, say: Callable[[
         finally:
             await server.aclose()
     hits = []
-    for d in odom:
-        x, y, th = d["x"], d["y"], d["theta"]
+    for st in odom:
+        x, y, th = st.x, st.y, st.theta
         c, s = math.cos(th), math.sin(th)
-        for num, rng in d.get("sonar") or []:
+        for num, rng in st.sonar:
             if rng >= gc.max_range_m - 1e-3 or not 0 <= num < len(P3DX_SONAR_RING):
                 continue
             sx, sy, sh = P3DX_SONAR_RING[num]
             ox, oy = x + sx * c - sy * s, y + sx * s + sy * c
             hits.append((ox + rng * math.cos(th + sh), oy + rng * math.sin(th + sh)))
-    return {
-        "segs": segs,
-        "truth": truth,
-        "telemetry": telemetry,
-        "hits": hits,
-        "steps": steps,
-        "min_clearance_m": min_clear,
-        "clearance_m": clearance_m,
-        "status": status,
-        "bumped": any(bool(d.get("bumpers_front") or d.get("bumpers_rear")) for d in odom)
-        or any(s.contact for s in robot.truth_history),
-    }
+    return RoomRun(
+        segs=segs,
+        truth=truth,
+        telemetry=telemetry,
+        hits=hits,
+        steps=steps,
+        min_clearance_m=min_clear,
+        clearance_m=clearance_m,
+        status=status,
+        bumped=any(st.bumped for st in odom) or any(t.contact for t in robot.truth_history),
+    )
 
 
-def _plot(res: dict[str, Any], path: Path) -> None:
+def _plot(res: RoomRun, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 6.5))
-    for x1, y1, x2, y2 in res["segs"]:
+    for x1, y1, x2, y2 in res.segs:
         ax.plot([x1, x2], [y1, y2], color="black", lw=2.5)
-    if res["hits"]:
-        hx, hy = zip(*res["hits"], strict=True)
+    if res.hits:
+        hx, hy = zip(*res.hits, strict=True)
         ax.scatter(hx, hy, s=6, color="tab:blue", alpha=0.25, label="sonar echoes (beam centre)")
     # the path, coloured by the guard's verdict in the latest tick
-    truth = res["truth"]
+    truth = res.truth
     colours = {
         "clear": "tab:green",
         "slow_zone": "gold",
@@ -209,16 +237,16 @@ def _plot(res: dict[str, Any], path: Path) -> None:
             label=None if lbl in seen else f"path: {'not limited' if lbl == 'clear' else 'guard: ' + lbl}",
         )
         seen.add(lbl)
-    for st in res["stops"]:
-        ax.plot(st[0], st[1], marker="X", color="tab:red", ms=11, ls="none")
-    if res["stops"]:
+    for sx, sy in res.stops:
+        ax.plot(sx, sy, marker="X", color="tab:red", ms=11, ls="none")
+    if res.stops:
         ax.plot([], [], marker="X", color="tab:red", ms=11, ls="none", label="stopped by the guard")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    mc = res["min_clearance_m"]
+    mc = res.min_clearance_m
     ax.set_title(
-        f"collision guard: clearance {res['clearance_m']:.2f} m; smallest true clearance "
+        f"collision guard: clearance {res.clearance_m:.2f} m; smallest true clearance "
         f"{mc['driving']:.3f} m driving, {mc['turning']:.3f} m turning in place"
     )
     ax.legend(loc="upper left", fontsize=8)
@@ -237,25 +265,25 @@ def run(args: argparse.Namespace) -> int:
 
     res = asyncio.run(_drive(out, args.clearance, args.period, say))
     # where the guard stopped the robot: it came to rest while the guard was limiting
-    truth = res["truth"]
-    res["stops"] = [
+    truth = res.truth
+    res.stops = [
         (truth[k][1], truth[k][2])
         for k in range(1, len(truth))
         if abs(truth[k - 1][4]) > 0.005 >= abs(truth[k][4]) and truth[k][5] != "clear"
     ]
     png = out / "room.png"
     _plot(res, png)
-    limited = sum(1 for d in res["telemetry"] if (d.get("guard") or {}).get("limited"))
+    limited = sum(1 for rec in res.telemetry if rec.guard.get("limited"))
     summary = {
-        "clearance_m": res["clearance_m"],
-        "min_true_clearance_driving_m": round(res["min_clearance_m"]["driving"], 4),
-        "min_true_clearance_turning_m": round(res["min_clearance_m"]["turning"], 4),
-        "bumper_contact": res["bumped"],
-        "telemetry_samples": len(res["telemetry"]),
+        "clearance_m": res.clearance_m,
+        "min_true_clearance_driving_m": round(res.min_clearance_m["driving"], 4),
+        "min_true_clearance_turning_m": round(res.min_clearance_m["turning"], 4),
+        "bumper_contact": res.bumped,
+        "telemetry_samples": len(res.telemetry),
         "guard_limited_ticks": limited,
-        "sonar_echoes": len(res["hits"]),
-        "steps": res["steps"],
-        "final_state": res["status"]["state"],
+        "sonar_echoes": len(res.hits),
+        "steps": res.steps,
+        "final_state": res.status["state"],
     }
     (out / "room.json").write_text(json.dumps(summary, indent=2) + "\n")
     lines = [
@@ -271,7 +299,7 @@ def run(args: argparse.Namespace) -> int:
     lines += [
         f"- {s['step']}: moved {s['moved_m']:.2f} m, guard ahead/behind: {s['guard_fwd']}/{s['guard_rev']}, "
         f"true clearance {s['clearance_now_m']:.2f} m"
-        for s in res["steps"]
+        for s in res.steps
     ]
     lines.append("")
     md = out / "room.md"
