@@ -5,7 +5,9 @@ Parts: this module (the connection, commands, liveness), `motion` (`Run`, `Teleo
 
 Built on `p3dx_rt.services.remote.client` (keys, queries, the lease, the owner token): the SDK adds the
 asyncio side, typed messages and exceptions. Zenoh callbacks run on Zenoh threads; each sample is
-decoded there and handed to the loop with `call_soon_threadsafe`, at most 64 per key in flight
+parsed there, once, into its schema model (`p3dx_rt.schemas`: `Telemetry`, `Odom`, `StateChange`,
+`Event`; a sample that is not one is counted in `Robot.invalid` and used for nothing), and the
+model is handed to the loop with `call_soon_threadsafe`, at most 64 per key in flight
 (a blocked loop: newer samples are dropped on the Zenoh thread, `Robot.dropped_on_handoff`). Every
 subscriber queue is bounded (`queue_size`, default 256): when a consumer falls behind, the *oldest*
 sample is dropped and `Subscription.dropped` counts it. Blocking Zenoh queries run in the loop's default executor.
@@ -36,7 +38,7 @@ from p3dx_rt.sdk.errors import RobotLost, RobotRefused
 from p3dx_rt.sdk.models import Outcome, classify_stop
 from p3dx_rt.sdk.motion import Run, Teleop, _Motion
 from p3dx_rt.sdk.streams import Subscription
-from p3dx_rt.services.remote.client import RemoteRobot, Reply, loads, open_session
+from p3dx_rt.services.remote.client import RemoteRobot, Reply, open_session
 
 __all__ = ["connect", "Robot", "Run", "Teleop", "Subscription", "default_owner", "STALE_S"]
 
@@ -65,8 +67,9 @@ class Robot:
         self.stale_s = stale_s
         self.lost: str | None = None
         self.state: str | None = None
-        self.latest_telemetry: dict[str, Any] | None = None
-        self.last_events: collections.deque[dict[str, Any]] = collections.deque(maxlen=20)
+        #: the newest telemetry sample, as parsed (None before the first)
+        self.latest_telemetry: S.Telemetry | None = None
+        self.last_events: collections.deque[S.Event] = collections.deque(maxlen=20)
         self._alive: bool | None = None
         self._found = False  # anything heard from the service yet (staleness counts only after)
         self._seen = time.monotonic()
@@ -119,15 +122,24 @@ class Robot:
         return f"no answer from robot {self.robot_id!r} on {self.remote.prefix}/ (is the service up, same robot id?)"
 
     def _from_zenoh(self, kind: str) -> Callable[[zenoh.Sample], None]:
-        def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: decode here, hand over, never block
+        model = self._MODELS[kind]
+
+        def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: parse here, hand over, never block
             with self._pending_lock:
                 if self._pending[kind] >= _HANDOFF:
                     self.dropped_on_handoff += 1
                     return
                 self._pending[kind] += 1
-            d = loads(sample.payload.to_bytes())
-            with contextlib.suppress(RuntimeError):  # the loop closed under a late sample
-                self._loop.call_soon_threadsafe(self._dispatch, kind, d)
+            msg: BaseModel | None
+            try:
+                msg = S.parse_payload(model, sample.payload.to_bytes())
+            except S.PayloadError:
+                msg = None
+            try:
+                self._loop.call_soon_threadsafe(self._dispatch, kind, msg)
+            except RuntimeError:  # the loop closed under a late sample
+                with self._pending_lock:
+                    self._pending[kind] -= 1
 
         return cb
 
@@ -161,32 +173,29 @@ class Robot:
         "events": S.Event,
     }
 
-    def _dispatch(self, kind: str, d: dict[str, Any]) -> None:
+    def _dispatch(self, kind: str, msg: BaseModel | None) -> None:
+        """Loop: one parsed sample (None: it was not a valid one; counted, nothing else)."""
         with self._pending_lock:
             self._pending[kind] -= 1
+        if msg is None:
+            self.invalid += 1
+            return
         self._seen, self._found = time.monotonic(), True
         m = self._motion
-        if kind == "telemetry":
-            self.latest_telemetry = d
-            self.state = d.get("state", self.state)
+        if isinstance(msg, S.Telemetry):
+            self.latest_telemetry = msg
+            self.state = msg.state
             if m is not None:
-                m._on_telemetry(d)
-        elif kind == "state":
-            self.state = d.get("state", self.state)
-            if m is not None and d.get("previous") == "RUNNING" and d.get("state") != "RUNNING":
-                reason = str(d.get("reason") or "")
-                m._finish(classify_stop(reason, d.get("state"), we_stopped=m.we_stopped), reason)
-        elif kind == "events":
-            self.last_events.append(d)
-        subs = self._subs.get(kind)
-        if subs:
-            try:
-                msg = self._MODELS[kind].model_validate(d)
-            except ValidationError:
-                self.invalid += 1
-                return
-            for s in tuple(subs):
-                s._push(msg)
+                m._on_telemetry(msg)
+        elif isinstance(msg, S.StateChange):
+            self.state = msg.state
+            if m is not None and msg.previous == "RUNNING" and msg.state != "RUNNING":
+                reason = msg.reason or ""
+                m._finish(classify_stop(reason, msg.state, we_stopped=m.we_stopped), reason)
+        elif isinstance(msg, S.Event):
+            self.last_events.append(msg)
+        for s in tuple(self._subs.get(kind, ())):
+            s._push(msg)
 
     async def _watchdog(self) -> None:
         """Liveness: the token, and telemetry/answers no older than `stale_s`; and a motion whose end
@@ -201,8 +210,8 @@ class Robot:
                 )
             m = self._motion
             if m is not None and self.state not in (None, "RUNNING") and now - m.started_at > 0.5:
-                last = self.last_events[-1] if self.last_events else {}
-                reason = str(last.get("message") or f"robot now {self.state}")
+                last = self.last_events[-1] if self.last_events else None
+                reason = (last.message if last is not None else "") or f"robot now {self.state}"
                 m._finish(classify_stop(reason, self.state, we_stopped=m.we_stopped), reason)
 
     async def _open(self, require_service: bool = True, streams: bool = True) -> None:

@@ -13,6 +13,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import ValidationError
+
+from p3dx_rt import schemas as S
+
 __all__ = [
     "Outcome",
     "RunResult",
@@ -104,25 +108,31 @@ def _num(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
 
-def guard_hold(guard: Mapping[str, Any] | None, v_cmd: float) -> str | None:
-    """Why the collision guard holds a command of speed `v_cmd` back (telemetry's `guard`): "holds"
-    when it stands the robot, "slows" when it caps it below half the command; None otherwise."""
-    if not guard or not guard.get("enabled", True) or not guard.get("limited"):
+def guard_hold(guard: S.GuardSample | Mapping[str, Any] | None, v_cmd: float) -> str | None:
+    """Why the collision guard holds a command of speed `v_cmd` back (telemetry's `guard`, as parsed;
+    a plain mapping is read as one): "holds" when it stands the robot, "slows" when it caps it below
+    half the command; None otherwise (and for a mapping that is not a guard sample)."""
+    if isinstance(guard, Mapping):
+        try:
+            guard = S.GuardSample.model_validate({"enabled": True, **guard})
+        except ValidationError:
+            return None
+    if guard is None or not guard.enabled or not guard.limited:
         return None
     fwd = v_cmd >= 0
-    cap = _num(guard.get("v_max_fwd" if fwd else "v_max_rev"))
+    cap = guard.v_max_fwd if fwd else guard.v_max_rev
     if cap is None or (abs(v_cmd) > 0 and cap >= 0.5 * abs(v_cmd)):
         return None
     side = "ahead" if fwd else "behind"
-    why = guard.get("reason_fwd" if fwd else "reason_rev") or "obstacle"
-    free = _num(guard.get("free_fwd_m" if fwd else "free_rev_m"))
-    near, sonar = _num(guard.get("nearest_m")), guard.get("nearest_sonar")
+    why = (guard.reason_fwd if fwd else guard.reason_rev) or "obstacle"
+    free = guard.free_fwd_m if fwd else guard.free_rev_m
+    near, sonar = guard.nearest_m, guard.nearest_sonar
     verb = "holds the robot" if cap <= HOLD_M_S else "slows the robot"
-    parts = [f"collision guard {verb}: {str(why).replace('_', ' ')} {side}"]
+    parts = [f"collision guard {verb}: {why.replace('_', ' ')} {side}"]
     if free is not None:
         parts.append(f"free {free:.2f} m")
     if near is not None:
-        parts.append(f"nearest echo {near:.2f} m" + (f" (sonar {sonar})" if isinstance(sonar, int) else ""))
+        parts.append(f"nearest echo {near:.2f} m" + (f" (sonar {sonar})" if sonar is not None else ""))
     parts.append(f"speed capped at {cap:.2f} m/s")
     return ", ".join(parts)
 

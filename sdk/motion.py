@@ -11,8 +11,7 @@ import asyncio
 import contextlib
 import math
 import time
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from p3dx_rt import schemas as S
 from p3dx_rt.sdk.errors import MotionStopped, RobotLost, RobotRefused
@@ -77,17 +76,17 @@ class _Motion:
         if self.robot._motion is self:
             self.robot._motion = None
 
-    def _on_telemetry(self, d: Mapping[str, Any]) -> None:
-        g = d.get("guard")
-        if isinstance(g, Mapping) and g.get("limited"):
+    def _on_telemetry(self, msg: S.Telemetry) -> None:
+        g = msg.guard
+        if g is not None and g.limited:
             held = guard_hold(g, 1e-9) or guard_hold(g, -1e-9)
             if held and "holds" in held:
                 self.guard_note = held
-        err = d.get("position_error_m")
-        if isinstance(err, (int, float)) and math.isfinite(err):
+        err = msg.position_error_m  # finite and >= 0 (the schema checked it)
+        if err is not None:
             self._n += 1
-            self._sum_sq += float(err) ** 2
-            self._max = max(self._max, float(err))
+            self._sum_sq += err**2
+            self._max = max(self._max, err)
 
     def result(self) -> RunResult:
         n = self._n
@@ -200,7 +199,8 @@ class Teleop(_Motion):
     @property
     def hold(self) -> str | None:
         """The collision guard's hold on the last setpoint, as a sentence (None when not held)."""
-        return guard_hold((self.robot.latest_telemetry or {}).get("guard"), self.v)
+        tel = self.robot.latest_telemetry
+        return guard_hold(None if tel is None else tel.guard, self.v)
 
     async def __aenter__(self) -> Teleop:
         return self

@@ -164,7 +164,7 @@ class SyncRobot:
         return self.robot.remote
 
     @property
-    def latest_telemetry(self) -> dict[str, Any] | None:
+    def latest_telemetry(self) -> S.Telemetry | None:
         return self.robot.latest_telemetry
 
     def status(self) -> S.Status:

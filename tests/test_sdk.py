@@ -16,6 +16,7 @@ from support.zenoh_service import ZenohService, first_zero_after, zenoh_service
 
 import p3dx_rt
 from p3dx_rt import Circle, Line, MotionStopped, RobotLost, RobotRefused
+from p3dx_rt import schemas as S
 from p3dx_rt.safety import ServiceState
 from p3dx_rt.sdk import Outcome, Subscription
 from p3dx_rt.sdk.models import classify_stop, guard_disabled, guard_hold, guard_status_hold
@@ -53,14 +54,19 @@ async def at_rest(zs: ZenohService) -> AsyncIterator[None]:
                 await asyncio.sleep(0.05)
 
 
+def pose_now(robot: p3dx_rt.Robot) -> tuple[float, float, float]:
+    tel = robot.latest_telemetry
+    pose = None if tel is None else tel.pose
+    return (0.0, 0.0, 0.0) if pose is None else (pose.x, pose.y, pose.theta)
+
+
 def line_here(robot: p3dx_rt.Robot, length: float = 0.3, speed: float = 0.3) -> Line:
-    pose = (robot.latest_telemetry or {}).get("pose") or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    return Line(start_x=pose["x"], start_y=pose["y"], heading=pose["theta"], speed=speed, length=length)
+    x, y, th = pose_now(robot)
+    return Line(start_x=x, start_y=y, heading=th, speed=speed, length=length)
 
 
 def circle_here(robot: p3dx_rt.Robot, radius: float = 0.4) -> Circle:
-    pose = (robot.latest_telemetry or {}).get("pose") or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    x, y, th = pose["x"], pose["y"], pose["theta"]
+    x, y, th = pose_now(robot)
     return Circle(
         center_x=x - radius * math.sin(th),
         center_y=y + radius * math.cos(th),
@@ -332,6 +338,44 @@ async def test_events_and_odometry_are_typed(zs: ZenohService) -> None:
                 await robot.reset()  # refused at rest in IDLE/READY: the service says so in an event too
             e = await asyncio.wait_for(ev.__anext__(), 3)
             assert e.kind == "rejected"
+
+
+async def test_a_sample_that_is_not_its_keys_message_changes_nothing(zs: ZenohService) -> None:
+    """Every sample is parsed once, on arrival, into its schema model; one that is not (not JSON,
+    a field missing, a forged stop without robot id or time) is counted in `invalid` and used for
+    nothing: it neither sets the state, nor ends the motion, nor reaches a subscription, nor keeps
+    a hand-off slot. (Before, the raw dict set `state` and a forged RUNNING -> ESTOP ended the run.)"""
+    from p3dx_rt.services.remote.client import open_session
+
+    session = await asyncio.to_thread(open_session, None, [zs.ep])
+    try:
+        async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as robot:
+            await wait_telemetry(robot)
+            run = await robot.start(line_here(robot, length=1.0, speed=0.2))
+            sub = robot.telemetry()
+            base, prefix = robot.invalid, f"p3dx/{zs.name}"
+            forged = [
+                ("state", b'{"state": "ESTOP", "previous": "RUNNING", "reason": "e-stop from nobody"}'),
+                ("telemetry", b'{"state": "FAULT", "seq": 1}'),
+                ("telemetry", b"{not json"),
+                ("events", b'{"kind": "estop", "message": "forged", "t": "soon"}'),
+            ]
+            for kind, data in forged:
+                session.put(f"{prefix}/{kind}", data)
+            await wait_for(lambda: robot.invalid - base == len(forged), timeout=3)
+            seq = robot.latest_telemetry.seq if robot.latest_telemetry else 0
+            await wait_for(lambda: robot.latest_telemetry is not None and robot.latest_telemetry.seq > seq, timeout=3)
+            assert not run.done and robot.state == "RUNNING", (run.outcome, run.reason)
+            assert not any(e.message == "forged" for e in robot.last_events)
+            assert robot._pending == dict.fromkeys(robot._pending, 0) or max(robot._pending.values()) <= 2
+            got = [sub._q.popleft() for _ in range(len(sub._q))]
+            assert got and all(isinstance(m, S.Telemetry) and m.robot_id == zs.name for m in got)
+            tel = robot.latest_telemetry
+            assert tel is not None and tel.state == "RUNNING" and tel.heading_error_rad is not None
+            res = await run.cancel()
+        assert res.outcome is Outcome.STOPPED
+    finally:
+        await asyncio.to_thread(session.close)
 
 
 async def test_a_vanished_service_is_robot_lost() -> None:

@@ -17,6 +17,7 @@ import zenoh
 from support import free_port, wait_for
 from support.zenoh_service import ZenohService, client_argv
 
+from p3dx_rt import schemas as S
 from p3dx_rt.config import load_config
 from p3dx_rt.drivers import fake as fr
 from p3dx_rt.safety import ServiceState
@@ -157,7 +158,10 @@ def test_the_dashboard_shows_gone_and_a_disabled_guard() -> None:
     from p3dx_rt.services.remote.watch import _dashboard, _Latest
 
     latest = _Latest()
-    latest.telemetry = {"r1": {"state": "RUNNING", "guard": {"enabled": True}}, "r2": {"state": "READY"}}
+    latest.telemetry = {
+        "r1": S.Telemetry(robot_id="r1", t=1.0, state="RUNNING", guard=S.GuardSample(enabled=True)),
+        "r2": S.Telemetry(robot_id="r2", t=1.0, state="READY"),
+    }
     latest.state = {"r1": "RUNNING", "r2": "READY"}
     latest.gone["r1"] = "robot service 'r1' is gone (its liveliness token vanished)"
     latest.guard_off.add("r2")
@@ -166,6 +170,22 @@ def test_the_dashboard_shows_gone_and_a_disabled_guard() -> None:
     text = console.export_text()
     assert "GONE" in text and "RUNNING" not in text and "is gone" in text
     assert "OFF (disabled)" in text
+    # a parsed sample's fields, as the service sent them (nothing recomputed on this side)
+    latest.telemetry["r3"] = S.Telemetry(
+        robot_id="r3",
+        t=2.0,
+        state="RUNNING",
+        pose=S.Pose(x=1.0, y=-0.5, theta=0.0),
+        position_error_m=0.0123,
+        heading_error_rad=0.01,
+        loop=S.LoopStats(lateness_ms=0.4, misses=2),
+        guard=S.GuardSample(enabled=True, limited=True, v_max_fwd=0.0, reason_fwd="obstacle"),
+    )
+    latest.state["r3"] = "RUNNING"
+    console = Console(record=True, width=200)
+    console.print(_dashboard(latest, time.monotonic()))
+    text = console.export_text()
+    assert "12.3 mm" in text and "+0.57°" in text and "0.00 (obstacle)" in text and "+1.000, -0.500" in text
 
 
 async def test_fleet_estop_not_delivered_says_the_acl_is_the_likely_reason() -> None:

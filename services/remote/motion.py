@@ -14,20 +14,21 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import ValidationError
 
+from p3dx_rt import schemas as S
 from p3dx_rt.sdk import MotionStopped, RobotError, RobotLost, RobotRefused, SyncRobot
 from p3dx_rt.sdk.models import Outcome, describe_stop
 
 if TYPE_CHECKING:
     from p3dx_rt.sdk.sync import SyncRun, SyncTeleop
 
-#: renders a pose dict from telemetry or status (`watch.fmt_pose`)
-PoseFormat = Callable[[dict[str, Any] | None], str]
+#: renders a pose from telemetry (parsed) or a status dict (`watch.fmt_pose`)
+PoseFormat = Callable[[S.Pose | Mapping[str, Any] | None], str]
 #: a key and the setpoint before it -> the setpoint after it
 KeyMap = Callable[[str | None, float, float], tuple[float, float]]
 
@@ -160,12 +161,13 @@ def heartbeat_period(wanted: float, status: dict[str, Any] | None) -> float:
     return max(0.02, min(wanted, lease / 4.0))
 
 
-def progress_line(d: dict[str, Any], t0: float, fmt_pose: PoseFormat) -> str:
-    err = d.get("position_error_m")
+def progress_line(tel: S.Telemetry, t0: float, fmt_pose: PoseFormat, state: str | None = None) -> str:
+    """One progress line from a telemetry sample (`state`: a newer state than the sample's)."""
+    err = tel.position_error_m
     err_s = "-" if err is None else f"{err * 1000:6.1f} mm"
     return (
-        f"t={time.monotonic() - t0:6.1f} s  {d.get('state', '?'):<8} pose={fmt_pose(d.get('pose'))}  "
-        f"ref={fmt_pose(d.get('reference'))}  err={err_s}"
+        f"t={time.monotonic() - t0:6.1f} s  {state or tel.state:<8} pose={fmt_pose(tel.pose)}  "
+        f"ref={fmt_pose(tel.reference)}  err={err_s}"
     )
 
 
@@ -297,10 +299,11 @@ def _vel_line(
     fmt_pose: PoseFormat,
 ) -> str:
     total = "" if args.duration is None else f"/{args.duration:.1f}"
-    tel = robot.latest_telemetry or {}
+    tel = robot.latest_telemetry
     hold = t.hold if t is not None else None
     label = "HELD" if hold and "holds" in hold else "LIMITED"
-    what = f"{label}: {hold}" if hold else f"{robot.state or '?':<8} pose={fmt_pose(tel.get('pose'))}"
+    pose = None if tel is None else tel.pose
+    what = f"{label}: {hold}" if hold else f"{robot.state or '?':<8} pose={fmt_pose(pose)}"
     return f"t={now - t0:5.1f}{total} s  v={v:+.2f} m/s  w={w:+.2f} rad/s  {what}"
 
 

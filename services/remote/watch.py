@@ -12,10 +12,11 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
+from p3dx_rt import schemas as S
 from p3dx_rt.sdk.models import guard_disabled
-from p3dx_rt.services.remote.client import loads
 from p3dx_rt.services.remote.motion import NO_ROBOT, OK, STALE_S, Interrupted, progress_line
 
 if TYPE_CHECKING:
@@ -24,7 +25,10 @@ if TYPE_CHECKING:
     from p3dx_rt.sdk import SyncRobot
 
 
-def fmt_pose(p: dict[str, Any] | None) -> str:
+def fmt_pose(p: S.Pose | Mapping[str, Any] | None) -> str:
+    """A pose from telemetry (parsed) or from a status dict (looked up by key)."""
+    if isinstance(p, S.Pose):
+        return f"({p.x:+.3f}, {p.y:+.3f}, {math.degrees(p.theta):+6.1f}°)"
     if not p:
         return "(-, -, -)"
     try:
@@ -33,15 +37,24 @@ def fmt_pose(p: dict[str, Any] | None) -> str:
         return "(?, ?, ?)"
 
 
+#: what each key carries, parsed once on the Zenoh thread
+_MODELS: dict[str, type[S.Telemetry] | type[S.StateChange] | type[S.Event]] = {
+    "telemetry": S.Telemetry,
+    "state": S.StateChange,
+    "events": S.Event,
+}
+
+
 class _Latest:
     """Latest telemetry/state from subscriptions (Zenoh threads write, the main thread reads)."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.telemetry: dict[str, dict[str, Any]] = {}
+        self.telemetry: dict[str, S.Telemetry] = {}
         self.state: dict[str, str] = {}
-        self.events: dict[str, list[dict[str, Any]]] = {}
+        self.events: dict[str, list[S.Event]] = {}
         self.counts: dict[str, int] = {}
+        self.invalid = 0  # samples that were not their key's message (shown nowhere else)
         self.seen: dict[str, float] = {}
         self.gone: dict[str, str] = {}
         self.guard_off: set[str] = set()
@@ -65,21 +78,28 @@ class _Latest:
                         f"no telemetry from robot {rid!r} for {now - t:.1f} s (service, its host or the router is gone)"
                     )
 
-    def on(self, kind: str):
+    def on(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        model = _MODELS[kind]
+
         def cb(sample: zenoh.Sample) -> None:
-            d = loads(sample.payload.to_bytes())
-            rid = str(d.get("robot_id") or str(sample.key_expr).split("/")[1])
+            try:
+                msg = S.parse_payload(model, sample.payload.to_bytes())
+            except S.PayloadError:
+                with self.lock:
+                    self.invalid += 1
+                return
+            rid = msg.robot_id
             with self.lock:
                 self.counts[kind] = self.counts.get(kind, 0) + 1
                 self.seen[rid] = time.monotonic()
                 self.gone.pop(rid, None)
-                if kind == "telemetry":
-                    self.telemetry[rid] = d
-                    self.state[rid] = d.get("state", self.state.get(rid, "?"))
-                elif kind == "state":
-                    self.state[rid] = d.get("state", "?")
-                elif kind == "events":
-                    self.events.setdefault(rid, []).append(d)
+                if isinstance(msg, S.Telemetry):
+                    self.telemetry[rid] = msg
+                    self.state[rid] = msg.state
+                elif isinstance(msg, S.StateChange):
+                    self.state[rid] = msg.state
+                else:
+                    self.events.setdefault(rid, []).append(msg)
                     del self.events[rid][:-20]
             self.changed.set()
 
@@ -116,11 +136,12 @@ def _dashboard(latest: _Latest, started: float) -> Any:
             )
         }
         for rid in robots:
-            d = latest.telemetry.get(rid, {})
-            loop = d.get("loop", {})
-            est, sl, cmd = d.get("estimates", {}), d.get("sliding", {}), d.get("command", {})
-            ev = (latest.events.get(rid) or [{}])[-1]
-            err, he = d.get("position_error_m"), d.get("heading_error_rad")
+            d = latest.telemetry.get(rid)
+            loop = S.LoopStats() if d is None else d.loop
+            est, sl, cmd = ({}, {}, {}) if d is None else (d.estimates, d.sliding, d.command)
+            evs = latest.events.get(rid)
+            ev = evs[-1] if evs else None
+            err, he = (None, None) if d is None else (d.position_error_m, d.heading_error_rad)
             state = latest.state.get(rid, "?")
             if rid in latest.gone:
                 state = "GONE"
@@ -128,8 +149,8 @@ def _dashboard(latest: _Latest, started: float) -> Any:
                 state, "white"
             )
             rows["state"].append(f"[{colour}]{state}[/]")
-            rows["pose x, y, θ"].append(fmt_pose(d.get("pose")))
-            rows["reference"].append(fmt_pose(d.get("reference")))
+            rows["pose x, y, θ"].append(fmt_pose(None if d is None else d.pose))
+            rows["reference"].append(fmt_pose(None if d is None else d.reference))
             rows["position error"].append("-" if err is None else f"{err * 1000:.1f} mm")
             rows["heading error"].append("-" if he is None else f"{math.degrees(he):+.2f}°")
             rows["estimates α̂ / π̂"].append(
@@ -143,43 +164,45 @@ def _dashboard(latest: _Latest, started: float) -> Any:
                 if not cmd
                 else f"{cmd.get('v_m_s', math.nan):+.3f} m/s / {cmd.get('omega_rad_s', math.nan):+.3f} rad/s"
             )
-            rows["wake lateness"].append(f"{_f(loop.get('lateness_ms'))} ms")
-            rows["tick total"].append(f"{_f(loop.get('total_ms'))} ms")
-            rows["deadline misses"].append(str(loop.get("misses", "-")))
-            rows["battery"].append("-" if d.get("battery_v") is None else f"{d['battery_v']:.1f} V")
+            rows["wake lateness"].append(f"{_f(loop.lateness_ms)} ms")
+            rows["tick total"].append(f"{_f(loop.total_ms)} ms")
+            rows["deadline misses"].append("-" if loop.misses is None else str(loop.misses))
+            bv = None if d is None else d.battery_v
+            rows["battery"].append("-" if bv is None else f"{bv:.1f} V")
             rows["guard fwd / rev"].append(
-                "[bold yellow]OFF (disabled)[/]" if rid in latest.guard_off else _guard_cell(d.get("guard"))
+                "[bold yellow]OFF (disabled)[/]"
+                if rid in latest.guard_off
+                else _guard_cell(None if d is None else d.guard)
             )
-            last = latest.gone.get(rid) or f"{ev.get('kind', '')} {ev.get('message', '')}"
+            last = latest.gone.get(rid) or ("" if ev is None else f"{ev.kind} {ev.message}")
             rows["last event"].append(last[:64])
         for name, cells in rows.items():
             table.add_row(name, *(cells or ["-"]))
     return table
 
 
-def _guard_cell(g: dict[str, Any] | None) -> str:
+def _guard_cell(g: S.GuardSample | None) -> str:
     """The collision guard's caps and reasons, red when it lowered the command."""
-    if not g:
+    if g is None:
         return "-"
-    if not g.get("enabled", True):
+    if not g.enabled:
         return "off"
 
-    def one(cap: object, why: object) -> str:
+    def one(cap: float | None, why: str | None) -> str:
         return f"{_f(cap)} ({why})" if why not in (None, "clear") else "clear"
 
-    text = f"{one(g.get('v_max_fwd'), g.get('reason_fwd'))} / {one(g.get('v_max_rev'), g.get('reason_rev'))}"
-    if g.get("rotate_ok") is False:
+    text = f"{one(g.v_max_fwd, g.reason_fwd)} / {one(g.v_max_rev, g.reason_rev)}"
+    if g.rotate_ok is False:
         text += " no-turn"
-    return f"[red]{text}[/]" if g.get("limited") else text
+    return f"[red]{text}[/]" if g.limited else text
 
 
-def _f(v: object) -> str:
+def _f(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def _guard_flag(latest: _Latest, rid: str, d: dict[str, Any]) -> str:
-    g = d.get("guard")
-    off = rid in latest.guard_off or (isinstance(g, dict) and g.get("enabled") is False)
+def _guard_flag(latest: _Latest, rid: str, tel: S.Telemetry) -> str:
+    off = rid in latest.guard_off or (tel.guard is not None and not tel.guard.enabled)
     return "  guard=OFF" if off else ""
 
 
@@ -249,10 +272,11 @@ def watch(args: argparse.Namespace, robot: SyncRobot) -> int:
                             reported.add(rid)
                         continue
                     reported.discard(rid)
-                    loop = d.get("loop", {})
+                    loop = d.loop
+                    misses = "-" if loop.misses is None else loop.misses
                     print(
-                        f"{rid}: {progress_line({**d, 'state': states.get(rid, d.get('state'))}, t0, fmt_pose)}  "
-                        f"late={_f(loop.get('lateness_ms'))} ms  misses={loop.get('misses', '-')}"
+                        f"{rid}: {progress_line(d, t0, fmt_pose, states.get(rid))}  "
+                        f"late={_f(loop.lateness_ms)} ms  misses={misses}"
                         f"{_guard_flag(latest, rid, d)}",
                         flush=True,
                     )
