@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
+from p3dx_rt import schemas as S
 from p3dx_rt.schemas import SCHEMA_VERSION
 from p3dx_rt.services.zenoh import config as zc
 
@@ -115,8 +116,9 @@ class Liveness:
     last_telemetry: float | None = None
     last_answer: float | None = None
     state: str | None = None
-    telemetry: dict[str, Any] = field(default_factory=dict)
-    events: list[dict[str, Any]] = field(default_factory=list)
+    telemetry: S.Telemetry | None = None  # the newest sample, parsed
+    events: list[S.Event] = field(default_factory=list)
+    invalid: int = 0  # samples that were not their key's message (used for nothing)
 
 
 class RemoteRobot:
@@ -276,10 +278,11 @@ class RemoteRobot:
     # ------------------------------------------------------------------ watching
     def watch(
         self,
-        on_sample: Callable[[str, dict[str, Any]], None] | None = None,
+        on_sample: Callable[[str, S.Telemetry | S.Odom | S.StateChange | S.Event], None] | None = None,
         kinds: Sequence[str] = ("telemetry", "state", "events"),
     ) -> Liveness:
-        """Track the service's token, telemetry freshness and state in `self.live` (Zenoh threads)."""
+        """Track the service's token, telemetry freshness and state in `self.live` (Zenoh threads).
+        Each sample is parsed once into its schema model; one that is not is counted, nothing else."""
         live = self.live
 
         def on_alive(sample: zenoh.Sample) -> None:
@@ -288,21 +291,35 @@ class RemoteRobot:
             else:
                 live.alive, live.alive_lost_at = False, time.monotonic()
 
+        models: dict[str, type[S.Telemetry] | type[S.Odom] | type[S.StateChange] | type[S.Event]] = {
+            "telemetry": S.Telemetry,
+            "odom": S.Odom,
+            "state": S.StateChange,
+            "events": S.Event,
+        }
+
         def on(kind: str) -> Callable[[zenoh.Sample], None]:
+            model = models[kind]
+
             def cb(sample: zenoh.Sample) -> None:
-                d = loads(sample.payload.to_bytes())
+                try:
+                    msg = S.parse_payload(model, sample.payload.to_bytes())
+                except S.PayloadError:
+                    with self._lock:
+                        live.invalid += 1
+                    return
                 now = time.monotonic()
                 with self._lock:
-                    if kind == "telemetry":
-                        live.last_telemetry, live.telemetry = now, d
-                        live.state = d.get("state", live.state)
-                    elif kind == "state":
-                        live.state = d.get("state", live.state)
-                    elif kind == "events":
-                        live.events.append(d)
+                    if isinstance(msg, S.Telemetry):
+                        live.last_telemetry, live.telemetry = now, msg
+                        live.state = msg.state
+                    elif isinstance(msg, S.StateChange):
+                        live.state = msg.state
+                    elif isinstance(msg, S.Event):
+                        live.events.append(msg)
                         del live.events[:-20]
                 if on_sample is not None:
-                    on_sample(kind, d)
+                    on_sample(kind, msg)
 
             return cb
 
