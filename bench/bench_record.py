@@ -144,6 +144,27 @@ def bench_recorder(period_s: float, seconds: float, tmp: Path) -> dict[str, floa
     }
 
 
+def _tick_record():
+    """One tick's `TelemetryRecord` as the service hands it to the black box (a controller step in it)."""
+    from p3dx_rt.config import load_config
+    from p3dx_rt.control_step import control_step
+    from p3dx_rt.loopstats import TickStats
+    from p3dx_rt.records import TelemetryRecord
+    from p3dx_rt.reference import RefSample
+    from p3dx_rt.services.runtime.service_core import _default_controller
+    from p3dx_rt.state import RobotState
+
+    st = RobotState(t=1.0, seq=1, x=0.5, y=0.2, theta=0.1, v=0.2, omega=0.05, battery_v=12.6, motors_enabled=True)
+    ref = RefSample(0.51, 0.2, 0.1, 0.2, 0.0, 0.05)
+    ctl, mapper = _default_controller(load_config(loop={"period_s": 0.1}))
+    out = control_step(ctl, mapper, (st.x, st.y, st.theta, st.v, 0.0, st.omega), ref, ref, ref).out
+    tick = TickStats(k=1, t=1.0, trigger="sip", wake_lateness=0.0003, sip_age=0.012, sip_seq=1,
+                     compute=0.0004, write=0.0001, total=0.0007)  # fmt: skip
+    return TelemetryRecord.build(
+        tick, state="RUNNING", st=st, ref=ref, out=out, command=(0.2, 0.05, 200, 3), misses=0, guard={}
+    )
+
+
 def bench_blackbox(n: int) -> dict[str, float]:
     from p3dx_rt.recording import BlackboxConfig
     from p3dx_rt.services.data.blackbox import BlackBox
@@ -156,21 +177,9 @@ def bench_blackbox(n: int) -> dict[str, float]:
             self.cbs.setdefault(kind, []).append(cb)
             return lambda: None
 
-    tel = json.loads(telemetry(0))
-    raw = {
-        "t": 1.0,
-        "k": 1,
-        "state": "RUNNING",
-        "pose": tel["pose"],
-        "reference": tel["reference"],
-        "velocity": tel["velocity"],
-        "position_error_m": 0.01,
-        "command": tel["command"],
-        "tick": {"total": 0.0007, "wake_lateness": 0.0003, "sip_age": 0.012, "compute": 0.0004, "write": 0.0001},
-        "battery_v": 12.6,
-        "misses": 0,
-        "controller": {**tel["estimates"], **tel["sliding"], "e1": 0.01},
-    }
+        add_record_listener = add_listener
+
+    rec = _tick_record()
     with tempfile.TemporaryDirectory() as d:
         bb = BlackBox(BlackboxConfig(enabled=True, directory=Path(d), queue_max=n + 10), "bench")
         svc = Svc()
@@ -178,7 +187,7 @@ def bench_blackbox(n: int) -> dict[str, float]:
         cb = svc.cbs["telemetry"][0]
         p0 = time.perf_counter()
         for _ in range(n):
-            cb(dict(raw))
+            cb(rec)
         listener_us = (time.perf_counter() - p0) / n * 1e6
         c0 = time.process_time()
         w0 = time.perf_counter()
