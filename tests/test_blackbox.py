@@ -232,7 +232,9 @@ async def test_real_service_estop_is_written_out(tmp_path, service):
         try:
             seen = {"telemetry": 0, "odom": 0}
             for kind in seen:
-                r.svc.add_listener(kind, lambda _d, kind=kind: seen.__setitem__(kind, seen[kind] + 1))
+                r.svc.add_record_listener(kind, lambda _r, kind=kind: seen.__setitem__(kind, seen[kind] + 1))
+            # every consumer here is typed: the service renders no per-tick or per-SIP dict at all
+            assert not r.svc.telemetry._plain["telemetry"] and not r.svc.telemetry._plain["odom"]
             r.svc.arm()
             await wait_for(lambda: min(seen.values()) >= 6, timeout=5)  # history before the trigger
             r.svc.estop("test")

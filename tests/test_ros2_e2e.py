@@ -220,6 +220,8 @@ async def test_cmd_vel_drives_odom_follows_and_silence_stops(rig: Rig) -> None:
     assert rig.svc.state is S.RUNNING
     assert rig.svc.status()["owner"]["source"] == "ros2"
     assert any(arg and arg > 0 for _, arg in rig.vel())
+    # the node (like the bridge) takes each SIP's RobotState: no per-SIP dict is rendered for it
+    assert rig.svc.telemetry.wants("odom") and not rig.svc.telemetry._plain["odom"]
     odom = p.got("odom")
     window = [t for t, _, _ in odom if t >= odom[0][0] + 0.5]
     rate = (len(window) - 1) / (window[-1] - window[0])
