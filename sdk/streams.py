@@ -11,7 +11,7 @@ import asyncio
 import collections
 import contextlib
 from collections.abc import AsyncIterator
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
 from pydantic import BaseModel
 
@@ -41,7 +41,7 @@ class Subscription(Generic[M], AsyncIterator[M]):
         self.dropped = 0
         robot._subs[kind].append(self)
 
-    def _push(self, msg: Any) -> None:
+    def _push(self, msg: M) -> None:
         if len(self._q) == self._q.maxlen:
             self.dropped += 1
         self._q.append(msg)

@@ -9,12 +9,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-from collections.abc import Coroutine, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from typing import Any, Generic, TypeVar
 
 from p3dx_rt import schemas as S
 from p3dx_rt.sdk import client as C
 from p3dx_rt.sdk.models import RunResult
+from p3dx_rt.services.remote.client import RemoteRobot
 
 __all__ = ["connect_sync", "SyncRobot", "SyncRun", "SyncTeleop"]
 
@@ -121,7 +122,8 @@ class SyncTeleop:
         return describe_stop(self.t.outcome, self.t.reason) if self.t.outcome is not None else None
 
 
-async def _make(fn: Any) -> Any:
+async def _make(fn: Callable[[], T]) -> T:
+    """`fn()` on the portal's loop (a Subscription must be made on the loop it belongs to)."""
     return fn()
 
 
@@ -159,7 +161,7 @@ class SyncRobot:
         return self.robot.lost
 
     @property
-    def remote(self) -> Any:
+    def remote(self) -> RemoteRobot:
         """The underlying `RemoteRobot` (its Zenoh session: recording, fleet queries)."""
         return self.robot.remote
 
