@@ -223,3 +223,17 @@ def test_markers_are_registered(pytester: pytest.Pytester) -> None:
     res = pytester.runpytest_subprocess("--markers")
     out = res.stdout.str()
     assert "p3dx_hil" in out and "p3dx_fake_only" in out and "p3dx_fresh" in out
+
+
+def test_a_handle_used_before_start_says_so() -> None:
+    from p3dx_rt.testing.harness import ServiceHandle
+
+    h = ServiceHandle("fake://")
+    try:
+        with pytest.raises(RuntimeError, match=r"not started \(call start\(\) first\)"):
+            _ = h.svc
+        with pytest.raises(RuntimeError, match=r"no Zenoh bridge yet \(call start\(\) first\)"):
+            _ = h.bridge
+        assert h.server is None
+    finally:
+        h._loop.close()
