@@ -139,6 +139,21 @@ class TickScheduler:
         self._skipped_pending = 0
         return timing
 
+    def begin_on_sip(self, sip_t: float, started: float, deadline: float) -> TickTiming:
+        """`begin(wake_at(), started, sip_t=sip_t, woke_for=wake_at())` for a SIP already known to lie
+        inside the current window, with `deadline` the caller's one reading of `deadline`.
+
+        The phase-locked hot path: one call instead of five property and helper calls; the same
+        floats (tests/test_fastpath_schedule.py checks it against `begin` over random grids).
+        """
+        w = self.window
+        half = w / 2
+        self.offset += max(-half, min(half, self.lock_gain * (sip_t - deadline)))  # `_nudge`
+        wake_at = deadline - w
+        timing = TickTiming(self.k, deadline, wake_at, wake_at, started, "sip", self._skipped_pending)
+        self._skipped_pending = 0
+        return timing
+
     def _nudge(self, err: float, gain: float | None = None) -> None:
         """Move the grid toward SIP arrivals; bounded so one odd SIP can't yank it."""
         g = self.lock_gain if gain is None else gain

@@ -14,6 +14,7 @@ import contextlib
 import logging
 import math
 from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING, Protocol
 
 from p3dx_rt.control_step import Controller, ControlStep, control_step, sample_refs
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
     from p3dx_rt.services.runtime.api import JSON
     from p3dx_rt.state import RobotState
 
-__all__ = ["FALLBACK_TICKS", "STEP_FLOOR_S", "CallLater", "Handle", "Stepper", "TickCtx", "make_job"]
+__all__ = ["FALLBACK_TICKS", "STEP_FLOOR_S", "CallLater", "Handle", "Stepper", "TickCtx", "make_job", "run_job"]
 
 log = logging.getLogger("p3dx_rt.service")
 
@@ -251,16 +252,20 @@ class TickCtx:
 def make_job(
     ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
 ) -> Callable[[], ControlStep]:
+    """The tick's step as a call without arguments (for the guard or the worker): `run_job` bound."""
+    return partial(run_job, ctl, mapper, traj, j, st, T)
+
+
+def run_job(
+    ctl: Controller, mapper: VelocityMapper | None, traj: _Trajectory, j: int, st: RobotState, T: float
+) -> ControlStep:
+    """One step on `st` at tick `j` of `traj`: the cached reference samples, else sampled (and kept)."""
     c, s = math.cos(st.theta), math.sin(st.theta)
     x = (st.x, st.y, st.theta, st.v * c, st.v * s, st.omega)
     refs = traj.cached(j)
-    sampler = traj.built
-
-    def job() -> ControlStep:
-        r0, r1, r2 = refs if refs is not None else sample_refs(sampler, j * T, T)
-        res = control_step(ctl, mapper, x, r0, r1, r2)
-        if refs is None:
-            traj.remember(j, (r0, r1, r2))
-        return res
-
-    return job
+    if refs is not None:
+        return control_step(ctl, mapper, x, *refs)
+    r0, r1, r2 = sample_refs(traj.built, j * T, T)
+    res = control_step(ctl, mapper, x, r0, r1, r2)
+    traj.remember(j, (r0, r1, r2))
+    return res

@@ -17,6 +17,7 @@ import asyncio
 import logging
 import math
 from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING, Protocol
 
 from p3dx_rt.control_step import Controller, ControlOutput, ControlStep
@@ -24,7 +25,7 @@ from p3dx_rt.loopstats import LoopStats, TickStats
 from p3dx_rt.safety import SafetySupervisor, ServiceState, StopReason
 from p3dx_rt.schedule import TickScheduler, TickTiming
 from p3dx_rt.services.runtime.loop_tools import PreciseTimer, resolve_with
-from p3dx_rt.services.runtime.stepping import CallLater, Handle, Stepper, TickCtx, make_job
+from p3dx_rt.services.runtime.stepping import CallLater, Handle, Stepper, TickCtx, run_job
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory
 
 if TYPE_CHECKING:
@@ -165,13 +166,17 @@ class Ticker:
         """
         waiter = self._sip_waiter
         sched = self.scheduler
-        # a SIP before the window opens is only the latest state; the wait goes on
-        if waiter is None or waiter.done() or sched is None or st.t < sched.wake_at():
+        if waiter is None or waiter.done() or sched is None:
             return False
-        if self._fresh(st) and self.step.inline_ok():
+        # the window [d - W, d + W] as `wake_at`, `sip_in_window` and `_fresh` compute it, read once
+        d = sched.origin + sched.k * sched.period + sched.offset
+        t = st.t
+        if t < d - sched.window:
+            return False  # a SIP before the window opens is only the latest state; the wait goes on
+        if st.seq != self._last_used_seq and t <= d + sched.window and self.step.inline_ok():
             # the hot path: the tick runs here, the command is written before we return; the
             # tick task sleeps on, now until the end of the next window
-            self._tick_on_sip(st)
+            self._tick_on_sip(st, d)
             self._rearm_window_end()
             return False
         waiter.set_result(st)
@@ -208,7 +213,9 @@ class Ticker:
     def _check(self, now: float) -> bool:
         """`safety.check(now)`, with the stale-state verdict held for one I/O turn; False while held."""
         sup = self._safety
-        if not self._stale_waiting(now):
+        last = sup.last_sip_t
+        # not stale (every tick on a live link): `_stale_waiting`'s first test, without the call
+        if not sup.linked or last is None or now - last <= sup.timeouts.stale_state_s or not self._stale_waiting(now):
             sup.check(now)
             return True
         # every other timeout, as of the last instant the state was not yet stale
@@ -317,14 +324,18 @@ class Ticker:
             self._host.write_zero()
         sched.finish(self._clock())
 
-    def _tick_on_sip(self, st: RobotState) -> None:
-        """The phase-locked tick, run synchronously inside the SIP callback (the hot path)."""
+    def _tick_on_sip(self, st: RobotState, deadline: float) -> None:
+        """The phase-locked tick, run synchronously inside the SIP callback (the hot path).
+
+        `deadline`: the current one, as `offer` read it. What `_begin` does for a SIP inside the
+        window (nothing woke: the SIP came inside the window the wait was for), in one call.
+        """
         sched = self.scheduler
         assert sched is not None
-        wake_at = sched.wake_at()  # nothing woke: the SIP came inside the window the wait was for
-        timing, ref_t = self._begin(wake_at, st.t, wake_at)
+        timing = sched.begin_on_sip(st.t, self._clock(), deadline)
+        self.step.missed = False
         try:
-            ctx = self._tick_prepare(timing, ref_t)
+            ctx = self._tick_prepare(timing, st.t)
             res = self.step.run_inline(ctx) if ctx.job is not None else None
             self._tick_complete(ctx, res)
         except Exception:  # noqa: BLE001 - a bug in one tick must not end the loop
@@ -385,12 +396,12 @@ class Ticker:
                 if traj.duration is not None and tt > traj.duration:
                     sup.latch_stop(StopReason.TRAJECTORY_DONE)
                     self._host.end_trajectory()
-                elif not step.quarantined():
+                elif not (step.quarantine_left > 0 and step.quarantined()):
                     ctl, mapper = self._host.current_controller()
                     if ctl is not None:
                         j = timing.k - traj.k0
                         ctx.traj, ctx.j = traj, j
-                        ctx.job = make_job(ctl, mapper, traj, j, st, self.T)
+                        ctx.job = partial(run_job, ctl, mapper, traj, j, st, self.T)  # `make_job`, without its call
             elif sup.motion.kind == "teleop":
                 ctx.v_cmd, ctx.w_cmd = sup.motion.v, sup.motion.omega
         return ctx
