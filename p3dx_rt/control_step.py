@@ -64,7 +64,7 @@ def control_step(
     out = controller.step(x, r0, r1, r2)
     if mapper is None or not (math.isfinite(out.tau_r) and math.isfinite(out.tau_l)):
         return ControlStep(out, r0, math.nan, math.nan)
-    v, w = mapper.on_grid(*mapper.limit(*mapper.setpoint(out.v, x[5], out)))
+    v, w = mapper.command(out.v, x[5], out)  # on_grid(limit(setpoint(...))), one call
     if quantise:
         q = quantise_velocity(v, w)
         v, w = q.v_m_s, q.omega_rad_s

@@ -21,6 +21,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from p3dx_rt.model import wrap_angle
 from p3dx_rt.rls import ScalarRLS
 
+_fmod = math.fmod
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
 __all__ = [
     "ControllerConfig",
     "ControlOutput",
@@ -189,6 +193,9 @@ def _desired(vx: float, vy: float, ref: Any, vh: float) -> tuple[float, float]:
         # a virtual robot facing the other way drives vd forwards; the real one faces away from it
         thd, spd = _forward(vx, vy, th + math.pi, vh)
         return thd + math.pi, -spd
+    n = math.hypot(vx, vy)
+    if n >= vh:  # `_forward`'s first case (the common one), without the call
+        return math.atan2(vy, vx), n
     return _forward(vx, vy, th, vh)
 
 
@@ -402,9 +409,11 @@ class SlidingModeController:
             thd0, vd0n = math.atan2(vdy0, vdx0), math.hypot(vdx0, vdy0)
             thd1, vd1n = math.atan2(vdy1, vdx1), math.hypot(vdx1, vdy1)
             thd2 = math.atan2(vdy2, vdx2)
-        # 4. angular surface
-        A0 = wrap_angle(x3 - thd0)
-        A1 = wrap_angle(x3p - thd1)
+        # 4. angular surface; `wrap_angle` written out here and below (the same operations)
+        w = _fmod(x3 - thd0 + _PI, _TWO_PI)
+        A0 = (w + _TWO_PI if w <= 0.0 else w) - _PI
+        w = _fmod(x3p - thd1 + _PI, _TWO_PI)
+        A1 = (w + _TWO_PI if w <= 0.0 else w) - _PI
         S_A = A1 - mu * A0
         # 5. linear surfaces
         c = math.cos(T * x6)
@@ -414,17 +423,21 @@ class SlidingModeController:
         # 6. RLS with the corrected innovations (9) and (43); skipped at k = 0
         rls_A = self.rls_A
         rls_P = self.rls_P
+        # (an estimator with p = 0, switched off, leaves its estimate alone: `update` not called)
         if k > 0:
-            phi = self._uA_prev
-            dA_old = rls_A.delta
-            rls_A.update(phi, alpha_n * self._usm_prev - S_A / kT2 - phi * dA_old)
-            phi = T * self._uP_prev / self._c_prev
-            dP_old = rls_P.delta
-            rls_P.update(phi, self._StP_prev + (pi_n - dP_old) * phi - S_P)
+            if rls_A.p != 0.0:
+                phi = self._uA_prev
+                dA_old = rls_A.delta
+                rls_A.update(phi, alpha_n * self._usm_prev - S_A / kT2 - phi * dA_old)
+            if rls_P.p != 0.0:
+                phi = T * self._uP_prev / self._c_prev
+                dP_old = rls_P.delta
+                rls_P.update(phi, self._StP_prev + (pi_n - dP_old) * phi - S_P)
         dA_hat = rls_A.delta
         dP_hat = rls_P.delta
         # 7. compensation input (18), corrected
-        u_comp = wrap_angle(thd2 + mu * A1 - x3p - T * x6) / (kT2 * alpha_n)
+        w = _fmod(thd2 + mu * A1 - x3p - T * x6 + _PI, _TWO_PI)
+        u_comp = ((w + _TWO_PI if w <= 0.0 else w) - _PI) / (kT2 * alpha_n)
         # 8. angular sliding component
         band = abs(S_A) / kT2 - self._dA_max * abs(u_comp)
         if band > 0.0 and self._robust_ok:
@@ -455,6 +468,7 @@ class SlidingModeController:
         self._c_prev = c
         self.k = k + 1
         theta_ref = getattr(ref_k, "theta", thd0)
+        w = _fmod(x3 - theta_ref + _PI, _TWO_PI)
         return ControlOutput(
             k,
             u_A,
@@ -476,7 +490,7 @@ class SlidingModeController:
             dP_hat,
             e1,
             e2,
-            wrap_angle(x3 - theta_ref),
+            (w + _TWO_PI if w <= 0.0 else w) - _PI,  # wrap_angle(x3 - theta_ref)
             v,
             vdx0,
             vdy0,

@@ -159,6 +159,43 @@ class VelocityMapper:
         self._prev = (v, w)
         return v, w
 
+    def command(self, v: float, omega: float, out: ControlOutput) -> tuple[float, float]:
+        """`on_grid(*limit(*setpoint(v, omega, out)))` in one call: the control step's mapping.
+
+        The same operations in the same order (tests/test_fastpath_agree.py checks the results and
+        the state left behind against the three calls, to the bit).
+        """
+        cfg = self.config
+        # setpoint
+        if cfg.mode == "estimated":
+            alpha, pi = out.alpha_hat, out.pi_hat
+        else:
+            alpha, pi = self.alpha_n, self.pi_n
+        v_cmd = v + self.T * pi * out.u_P
+        omega_cmd = omega + self.T * alpha * out.u_A
+        # limit
+        if not (math.isfinite(v_cmd) and math.isfinite(omega_cmd)):
+            raise ValueError(f"non-finite velocity command ({v_cmd!r}, {omega_cmd!r})")
+        vm, wm = cfg.v_max_m_s, self._w_max
+        v = vm if v_cmd > vm else (-vm if v_cmd < -vm else v_cmd)
+        w = wm if omega_cmd > wm else (-wm if omega_cmd < -wm else omega_cmd)
+        if self._prev is not None:
+            pv, pw = self._prev
+            if cfg.accel_m_s2 is not None:
+                v = pv + _clamp(v - pv, cfg.accel_m_s2 * self.T)
+            if cfg.rot_accel_deg_s2 is not None:
+                w = pw + _clamp(w - pw, math.radians(cfg.rot_accel_deg_s2) * self.T)
+        self._prev = (v, w)
+        # on_grid
+        if not cfg.quantise:
+            return v, w
+        rv, rw = self._residual
+        want_v, want_w = v * 1000.0 + rv, w * _RAD2DEG + rw
+        qv = int(math.floor(abs(want_v) + 0.5)) * (1 if want_v >= 0 else -1)  # `_round_half_away`
+        qw = int(math.floor(abs(want_w) + 0.5)) * (1 if want_w >= 0 else -1)
+        self._residual = (want_v - qv if qv * v > 0 else 0.0, want_w - qw if qw * w > 0 else 0.0)
+        return qv / 1000.0, math.radians(qw)
+
     def velocity(self, v: float, omega: float, out: ControlOutput) -> VelocityCommand:
         """VEL/RVEL command (always integer: that is the wire format) for the state's ``v``, ``omega``."""
         return quantise_velocity(*self.limit(*self.setpoint(v, omega, out)))

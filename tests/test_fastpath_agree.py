@@ -66,3 +66,101 @@ def test_begin_on_sip_is_begin_for_a_sip_inside_the_window(
     assert bits(tuple(getattr(a, f) for f in a.__slots__)) == bits(tuple(getattr(b, f) for f in b.__slots__))
     assert bits((slow.offset, slow.k, slow._skipped_pending)) == bits((fast.offset, fast.k, fast._skipped_pending))
     assert math.isfinite(fast.offset)
+
+
+# ------------------------------------------------------------------------ mapper
+def _mapper_pair(mode: str, accel: float | None, rot_accel: float | None, quantise: bool) -> tuple[object, object]:
+    from p3dx_rt.mapping import MappingConfig, VelocityMapper
+    from p3dx_rt.params import RobotParams
+
+    p = RobotParams()
+    cfg = MappingConfig(mode=mode, accel_m_s2=accel, rot_accel_deg_s2=rot_accel, quantise=quantise)  # type: ignore[arg-type]
+    return (VelocityMapper(cfg, T=0.1, alpha_n=p.alpha, pi_n=p.pi), VelocityMapper(cfg, T=0.1, alpha_n=p.alpha, pi_n=p.pi))
+
+
+def _output(u_A: float, u_P: float, alpha_hat: float, pi_hat: float) -> object:
+    from p3dx_rt.controller import ControlOutput
+
+    z = 0.0
+    return ControlOutput(
+        0, u_A, u_P, z, z, z, z, z, z, z, z, z, "robust", "robust", alpha_hat, pi_hat, z, z, z, z, z, z, z, z, z, z, 1.0
+    )
+
+
+SPEED = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+STEPS = st.lists(st.tuples(SPEED, SPEED, FIN, FIN, st.floats(0.01, 100.0), st.floats(0.01, 100.0)), min_size=1, max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    mode=st.sampled_from(["nominal", "estimated"]),
+    accel=st.none() | st.floats(min_value=0.01, max_value=5.0),
+    rot_accel=st.none() | st.floats(min_value=1.0, max_value=500.0),
+    quantise=st.booleans(),
+    steps=STEPS,
+)
+def test_mapper_command_is_setpoint_limit_on_grid(
+    mode: str, accel: float | None, rot_accel: float | None, quantise: bool, steps: list[tuple[float, ...]]
+) -> None:
+    """Over a run of steps (the acceleration limit and the rounding residual carry state), with
+    non-finite commands refused the same way."""
+    slow, fast = _mapper_pair(mode, accel, rot_accel, quantise)
+    for v, w, u_A, u_P, a_hat, p_hat in steps:
+        out = _output(u_A * 1e-3, u_P * 1e-3, a_hat, p_hat)
+        try:
+            a: object = slow.on_grid(*slow.limit(*slow.setpoint(v, w, out)))  # type: ignore[attr-defined]
+        except ValueError as exc:
+            a = ("refused", str(exc))
+        try:
+            b: object = fast.command(v, w, out)  # type: ignore[attr-defined]
+        except ValueError as exc:
+            b = ("refused", str(exc))
+        assert bits(a) == bits(b)
+        assert bits((slow._prev, slow._residual)) == bits((fast._prev, fast._residual))  # type: ignore[attr-defined]
+
+
+def test_mapper_command_refuses_a_non_finite_command_and_keeps_its_state() -> None:
+    slow, fast = _mapper_pair("nominal", None, None, True)
+    out = _output(math.inf, 0.0, 1.0, 1.0)
+    fast.command(0.2, 0.0, _output(0.0, 0.0, 1.0, 1.0))  # type: ignore[attr-defined]
+    before = (fast._prev, fast._residual)  # type: ignore[attr-defined]
+    try:
+        fast.command(0.2, 0.0, out)  # type: ignore[attr-defined]
+    except ValueError as exc:
+        assert "non-finite velocity command" in str(exc)
+    else:
+        raise AssertionError("a non-finite command was mapped")
+    assert (fast._prev, fast._residual) == before  # type: ignore[attr-defined]
+
+
+# ------------------------------------------------------------------------ controller
+@settings(max_examples=500, deadline=None)
+@given(a=st.floats(min_value=-1e9, max_value=1e9) | st.floats(min_value=-20.0, max_value=20.0))
+def test_the_controllers_written_out_wrap_is_wrap_angle(a: float) -> None:
+    from p3dx_rt import controller as c
+    from p3dx_rt.model import wrap_angle
+
+    w = c._fmod(a + c._PI, c._TWO_PI)
+    assert bits((w + c._TWO_PI if w <= 0.0 else w) - c._PI) == bits(wrap_angle(a))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    x=st.tuples(*[st.floats(min_value=-5.0, max_value=5.0)] * 6),
+    refs=st.lists(st.tuples(*[st.floats(min_value=-5.0, max_value=5.0)] * 5), min_size=3, max_size=3),
+    preset=st.sampled_from(["paper", "tuned", "arcos"]),
+)
+def test_controller_heading_error_is_wrap_angle_of_the_reference_heading(
+    x: tuple[float, ...], refs: list[tuple[float, ...]], preset: str
+) -> None:
+    from p3dx_rt.controller import ControllerConfig, SlidingModeController
+    from p3dx_rt.model import wrap_angle
+    from p3dx_rt.params import RobotParams
+    from p3dx_rt.reference import RefSample
+
+    ctl = SlidingModeController(ControllerConfig.preset(preset), RobotParams())
+    r = [RefSample(rx, ry, rth, rvx, rvy, 0.0) for rx, ry, rth, rvx, rvy in refs]
+    for _ in range(2):
+        out = ctl.step(x, r[0], r[1], r[2])
+        assert bits(out.heading_error) == bits(wrap_angle(x[2] - r[0].theta))
+        assert bits(out.A_k) == bits(wrap_angle(out.A_k))  # already wrapped: in (-pi, pi]
