@@ -61,7 +61,6 @@ from p3dx_rt.collision_geometry import (
     _free_distance,
     _Geometry,
     _rotate_gap,
-    _stop_speed,
     _wrap,
 )
 
@@ -481,7 +480,12 @@ class CollisionGuard:
         reason = Reason.CLEAR
         if free < _INF:
             s = free - cfg.clearance_m
-            v_stop = _stop_speed(s, cfg.decel_m_s2, self.t_react)
+            if s <= 0.0:  # `_stop_speed(s, decel, t_react)`, written out: once per tick
+                v_stop = 0.0
+            else:
+                decel = cfg.decel_m_s2
+                at = decel * self.t_react
+                v_stop = math.sqrt(at * at + 2.0 * decel * s) - at
             if v_stop < lim:
                 lim, reason = v_stop, Reason.OBSTACLE
             if s < cfg.slow_zone_m and cfg.slow_speed_m_s < lim:

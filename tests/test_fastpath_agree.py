@@ -164,3 +164,90 @@ def test_controller_heading_error_is_wrap_angle_of_the_reference_heading(
         out = ctl.step(x, r[0], r[1], r[2])
         assert bits(out.heading_error) == bits(wrap_angle(x[2] - r[0].theta))
         assert bits(out.A_k) == bits(wrap_angle(out.A_k))  # already wrapped: in (-pi, pi]
+
+
+# ------------------------------------------------------------------------ safety limiter
+def _apply_with_step(lim: object, v_m_s: float, omega_rad_s: float, dt: float) -> tuple[float, float]:
+    """`VelocityLimiter.apply` spelled with its public `_step`, one call per axis."""
+    from p3dx_rt.safety.limits import VelocityLimiter
+
+    assert isinstance(lim, VelocityLimiter)
+    if not (math.isfinite(v_m_s) and math.isfinite(omega_rad_s)):
+        v_m_s, omega_rad_s = 0.0, 0.0
+    L = lim.limits
+    v = VelocityLimiter._step(lim.v, v_m_s, L.max_speed_m_s, L.max_accel_m_s2, dt)
+    w = VelocityLimiter._step(lim.omega, omega_rad_s, L.max_turn_rate_rad_s, L.max_turn_accel_rad_s2, dt)
+    if abs(v - v_m_s) > 1e-9 or abs(w - omega_rad_s) > 1e-9:
+        lim.clamped += 1
+    lim.v, lim.omega = v, w
+    return v, w
+
+
+ANY = st.floats(allow_nan=True, allow_infinity=True)
+CMD = st.floats(min_value=-3.0, max_value=3.0) | st.sampled_from([0.0, -0.0]) | ANY
+
+
+@settings(max_examples=500, deadline=None)
+@given(steps=st.lists(st.tuples(CMD, CMD, st.floats(min_value=-0.2, max_value=0.5) | ANY), min_size=1, max_size=15))
+def test_limiter_apply_is_step_per_axis(steps: list[tuple[float, float, float]]) -> None:
+    from p3dx_rt.safety.limits import SafetyLimits, VelocityLimiter
+
+    slow, fast = VelocityLimiter(SafetyLimits()), VelocityLimiter(SafetyLimits())
+    for v, w, dt in steps:
+        assert bits(_apply_with_step(slow, v, w, dt)) == bits(fast.apply(v, w, dt))
+        assert bits((slow.v, slow.omega, slow.clamped)) == bits((fast.v, fast.omega, fast.clamped))
+
+
+# ------------------------------------------------------------------------ the driver's write
+async def test_set_velocity_writes_what_clamp16_says_for_every_kind_of_value() -> None:
+    """Integers in range skip `_clamp16`'s call; everything else (floats, bools, out of range,
+    NaN) takes it as before: the same bytes and the same remembered motion, a refusal changing nothing."""
+    import asyncio
+
+    from p3dx_rt.arcos import commands as C
+    from p3dx_rt.drivers.client import ArcosClient
+    from p3dx_rt.drivers.client.commands import _clamp16
+    from p3dx_rt.drivers.errors import ArcosConnectionError
+    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotServer, register, unregister
+
+    server = FakeRobotServer(FakeRobot())
+    register("fastpath", server)
+    client = ArcosClient("fake://fastpath")
+    try:
+        async with asyncio.timeout(5):
+            await client.connect()
+        tr = client.transport
+        assert tr is not None
+        sent: list[bytes] = []
+        real = tr.write
+        tr.write = lambda data: (sent.append(bytes(data)), real(data))[1]  # type: ignore[method-assign]
+        values: list[float] = [0, 1, -1, 300, -300, 32767, -32767, 32768, -32768, 10**6, -(10**6), True, False]
+        values += [0.0, -0.0, 0.4999, 0.5, -0.5, 1.5, 2.5, 32767.4, 32767.6, -40000.0, 1e300]
+        for v in values:
+            for w in (0, -7, 7.5, 40000):
+                sent.clear()
+                client.set_velocity(v, w)
+                want = (_clamp16(v), _clamp16(w))
+                assert client._motion == ("vel", *want)
+                assert sent == [C.vel(want[0]) + C.rvel(want[1])]
+                assert all(type(x) is int for x in client._motion[1:])
+        before = client._motion
+        for bad in (math.nan, math.inf, -math.inf):
+            sent.clear()
+            try:
+                client.set_velocity(bad, 0)
+            except ValueError as exc:
+                assert "must be finite" in str(exc)
+            else:
+                raise AssertionError(f"set_velocity({bad}) was written")
+            assert sent == [] and client._motion == before
+        await client.disconnect()
+        try:
+            client.set_velocity(100, 0)
+        except ArcosConnectionError as exc:
+            assert "not connected" in str(exc)
+        else:
+            raise AssertionError("a velocity was accepted on a closed client")
+    finally:
+        unregister("fastpath")
+        await server.aclose()

@@ -93,10 +93,17 @@ class _Commander(_Receiver):
         self._last_motion_tx = self._last_tx
 
     def set_velocity(self, v_mm_s: float, omega_deg_s: float) -> None:
-        """VEL + RVEL now; re-sent by the keep-alive until changed (mm/s, deg/s, + = forward / CCW)."""
-        self._require_open()
-        self._motion = ("vel", _clamp16(v_mm_s), _clamp16(omega_deg_s))
-        self._send_motion()
+        """VEL + RVEL now; re-sent by the keep-alive until changed (mm/s, deg/s, + = forward / CCW).
+
+        Once per tick: the integers the service quantised pass without `_clamp16`'s call, and
+        `_require_open` and `_send_motion` are written out (their effect unchanged)."""
+        if self.state is not ClientState.CONNECTED:
+            self._require_open()
+        v = v_mm_s if v_mm_s.__class__ is int and -INT16_MAX <= v_mm_s <= INT16_MAX else _clamp16(v_mm_s)
+        w = omega_deg_s if omega_deg_s.__class__ is int and -INT16_MAX <= omega_deg_s <= INT16_MAX else _clamp16(omega_deg_s)
+        self._motion = ("vel", v, w)
+        self._write(_vel_rvel(v, w))
+        self._last_motion_tx = self._last_tx
 
     def set_wheels(self, left_mm_s: float, right_mm_s: float) -> None:
         """VEL2 (20 mm/s steps, clamped to +-127 counts); re-sent by the keep-alive until changed."""

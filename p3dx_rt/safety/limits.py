@@ -72,8 +72,26 @@ class VelocityLimiter:
         if not (math.isfinite(v_m_s) and math.isfinite(omega_rad_s)):
             v_m_s, omega_rad_s = 0.0, 0.0
         lim = self.limits
-        v = self._step(self.v, v_m_s, lim.max_speed_m_s, lim.max_accel_m_s2, dt)
-        w = self._step(self.omega, omega_rad_s, lim.max_turn_rate_rad_s, lim.max_turn_accel_rad_s2, dt)
+        # `_step` for v, then for omega, written out (once per tick; the same operations)
+        dt = max(dt, 0.0)
+        prev, vmax = self.v, lim.max_speed_m_s
+        want = max(-vmax, min(vmax, v_m_s))
+        dmax = lim.max_accel_m_s2 * dt
+        if want == 0.0 or (want > 0) != (prev > 0) and prev != 0.0:
+            v = max(-dmax, min(dmax, want))
+        elif abs(want) <= abs(prev):
+            v = want
+        else:
+            v = max(prev - dmax, min(prev + dmax, want))
+        prev, vmax = self.omega, lim.max_turn_rate_rad_s
+        want = max(-vmax, min(vmax, omega_rad_s))
+        dmax = lim.max_turn_accel_rad_s2 * dt
+        if want == 0.0 or (want > 0) != (prev > 0) and prev != 0.0:
+            w = max(-dmax, min(dmax, want))
+        elif abs(want) <= abs(prev):
+            w = want
+        else:
+            w = max(prev - dmax, min(prev + dmax, want))
         if abs(v - v_m_s) > 1e-9 or abs(w - omega_rad_s) > 1e-9:
             self.clamped += 1
         self.v, self.omega = v, w

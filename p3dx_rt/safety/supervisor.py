@@ -232,7 +232,7 @@ class SafetySupervisor(_SupervisorRules):
 
     def gate(self, v_m_s: float, omega_rad_s: float, dt: float) -> tuple[float, float]:
         """Every velocity that leaves the service passes here: zero unless RUNNING, then limited."""
-        if not self.motion_allowed:
+        if not (self.state is S.RUNNING and not self.estop_latched and self.stop_latch is None):  # motion_allowed
             self.limiter.reset()
             return 0.0, 0.0
         if self.collision is not None:
