@@ -251,3 +251,101 @@ async def test_set_velocity_writes_what_clamp16_says_for_every_kind_of_value() -
     finally:
         unregister("fastpath")
         await server.aclose()
+
+
+# ------------------------------------------------------------------------ SIP intake
+I16 = st.integers(min_value=-32768, max_value=32767)
+SIPS = st.lists(
+    st.tuples(I16, I16, st.integers(-2048, 2047), I16, I16, st.none() | I16, st.floats(0.0, 0.3)),
+    min_size=1,
+    max_size=15,
+)
+
+
+def _sip(x: int, y: int, th: int, lv: int, rv: int, rot: int | None) -> object:
+    from p3dx_rt.arcos.packets import Sip
+
+    return Sip(xpos=x, ypos=y, thpos=th, l_vel=lv, r_vel=rv, rotvel=rot)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sips=SIPS)
+def test_odometry_update_is_unwrap_delta15_and_wrap_angle(sips: list[tuple]) -> None:  # type: ignore[type-arg]
+    from p3dx_rt.arcos.units import Odometry, _sext15, units_for_subclass, unwrap_delta15
+    from p3dx_rt.model import wrap_angle
+
+    u = units_for_subclass("p3dx")
+    odo = Odometry(u)
+    xu = yu = 0
+    last: tuple[int, int] | None = None
+    for x, y, th, lv, rv, rot, _ in sips:
+        got = odo.update(_sip(x, y, th, lv, rv, rot))  # type: ignore[arg-type]
+        x15, y15 = x & 0x7FFF, y & 0x7FFF
+        if last is None:
+            xu, yu = _sext15(x15), _sext15(y15)
+        else:
+            xu += unwrap_delta15(x15, last[0])
+            yu += unwrap_delta15(y15, last[1])
+        last = (x15, y15)
+        want = (xu * u.dist_conv * 1e-3, yu * u.dist_conv * 1e-3, wrap_angle(th * u.angle_conv))
+        assert bits(got) == bits(want)
+        assert (odo.x_units, odo.y_units) == (xu, yu)
+
+
+def _consistent_slow(p: object, r: tuple, ref: tuple) -> bool:  # type: ignore[type-arg]
+    """`SipPlausibility._consistent` spelled with `unwrap_delta15` and `wrap_angle`."""
+    from p3dx_rt.arcos.units import unwrap_delta15
+    from p3dx_rt.model import wrap_angle
+
+    u, b = p.units, p.bounds  # type: ignore[attr-defined]
+    dt = max(r[3] - ref[3], p.cycle_s)  # type: ignore[attr-defined]
+    dist_mm = math.hypot(unwrap_delta15(r[0], ref[0]), unwrap_delta15(r[1], ref[1])) * u.dist_conv
+    dth = abs(wrap_angle((r[2] - ref[2]) * u.angle_conv)) * (180.0 / math.pi)
+    v_max = min(b.v, ref[4] + b.a * dt + 20.0)
+    w_max = min(b.w, ref[5] + b.aw * dt + 5.0)
+    return dist_mm <= v_max * dt + 30.0 and dth <= w_max * dt + 5.0 and r[4] <= v_max
+
+
+@settings(max_examples=300, deadline=None)
+@given(sips=SIPS, small=st.booleans())
+def test_plausibility_check_reduces_and_compares_as_its_helpers_do(sips: list[tuple], small: bool) -> None:  # type: ignore[type-arg]
+    """The reduced SIP it keeps is `_reduce`'s, the verdict `_absurd`'s and `_consistent`'s: run
+    against a reference built from the helpers (small steps: mostly consistent; any: mostly not)."""
+    from p3dx_rt.arcos.plausibility import SipPlausibility, Verdict
+    from p3dx_rt.arcos.units import units_for_subclass
+
+    p = SipPlausibility(units_for_subclass("p3dx"), cycle_s=0.1, refuse_limit=100)
+    t = 0.0
+    prev: tuple[int, int] | None = None
+    for x, y, th, lv, rv, rot, dt in sips:
+        if small and prev is not None:
+            x, y = prev[0] + x % 50, prev[1] - y % 50
+            lv, rv, rot = lv % 300, rv % 300, None
+        prev = (x, y)
+        t += dt
+        sip = _sip(x, y, th, lv, rv, rot)
+        r = p._reduce(sip, t)  # type: ignore[arg-type]
+        ref = p._ref
+        want_accept = p._absurd(r, sip) is None and (ref is None or _consistent_slow(p, r, ref))  # type: ignore[arg-type]
+        if ref is not None:
+            assert p._consistent(r, ref) == _consistent_slow(p, r, ref)
+        verdict = p.check(sip, t)  # type: ignore[arg-type]
+        assert (verdict is Verdict.ACCEPT) == want_accept
+        if want_accept:
+            assert bits(p._ref) == bits(r)
+
+
+# ------------------------------------------------------------------------ the command's bytes
+@settings(max_examples=500, deadline=None)
+@given(v=st.integers(-40000, 40000), w=st.integers(-40000, 40000))
+def test_vel_rvel_is_vel_then_rvel(v: int, w: int) -> None:
+    from p3dx_rt.arcos import commands as C
+
+    def both(f: object, *a: int) -> object:
+        try:
+            return f(*a)  # type: ignore[operator]
+        except ValueError as exc:
+            return ("refused", str(exc))
+
+    slow = both(lambda a, b: C.vel(a) + C.rvel(b), v, w)
+    assert both(C.vel_rvel, v, w) == slow

@@ -23,7 +23,7 @@ INT16_MAX = 32767
 @functools.lru_cache(maxsize=1024)
 def _vel_rvel(v: int, w: int) -> bytes:
     """VEL + RVEL in one write (set points change slowly: most ticks repeat a recent pair)."""
-    return C.vel(v) + C.rvel(w)
+    return C.vel_rvel(v, w)
 
 
 def _clamp16(v: float) -> int:

@@ -34,8 +34,14 @@ class _Receiver(_ClientBase):
 
     def _on_bytes(self, data: bytes) -> None:
         now = self.clock()
-        if self.max_rx_bytes_s is not None and self._rx_flooded(len(data), now):
-            return
+        limit = self.max_rx_bytes_s
+        if limit is not None:
+            start, count = self._rx_window
+            n = len(data)
+            if now - start < 1.0 and count + n <= limit:
+                self._rx_window = (start, count + n)  # within the bound: `_rx_flooded`'s first case
+            elif self._rx_flooded(n, now):
+                return
         for fr in self._parser.feed(data, now):
             self._any_frame.set()
             if self._phase == "handshake":

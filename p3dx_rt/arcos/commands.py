@@ -329,6 +329,23 @@ def int_packet(cmd: Cmd, value: int) -> bytes:
     return bytes((0xFA, 0xFB, 6, cmd, arg, lo, hi, c >> 8, c & 0xFF))
 
 
+_VEL, _RVEL = int(Cmd.VEL), int(Cmd.RVEL)
+
+
+def vel_rvel(mm_s: int, deg_s: int) -> bytes:
+    """`vel(mm_s) + rvel(deg_s)` in one call (the command written every tick): the same bytes and
+    the same refusal as `int_packet` for each (tests/test_fastpath_agree.py)."""
+    out = bytearray()
+    for cmd, value in ((_VEL, int(mm_s)), (_RVEL, int(deg_s))):
+        if not INT_MIN <= value <= INT_MAX:
+            raise ValueError(f"integer argument {value} of command {cmd} outside {INT_MIN}..{INT_MAX}")
+        arg, m = (ARG_POS, value) if value >= 0 else (ARG_NEG, -value)
+        lo, hi = m & 0xFF, m >> 8
+        c = ((cmd << 8 | arg) + (lo << 8 | hi)) & 0xFFFF
+        out += bytes((0xFA, 0xFB, 6, cmd, arg, lo, hi, c >> 8, c & 0xFF))
+    return bytes(out)
+
+
 def vel(mm_s: int) -> bytes:
     """VEL: translational velocity, mm/s, + forward."""
     return int_packet(Cmd.VEL, int(mm_s))

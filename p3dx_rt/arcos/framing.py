@@ -193,7 +193,7 @@ class StreamParser:
             while self._buf:
                 del self._buf[:1]
                 self.stats.junk_bytes += 1
-                out += self._feed(b"", None)
+                out += self.feed(b"", None)
         except Exception:  # pragma: no cover - defensive, as in feed
             self._buf.clear()
         return out
@@ -202,84 +202,88 @@ class StreamParser:
         """Add received bytes and return every frame completed by them, in stream order.
 
         Any byte content is fine; only a non-bytes argument (a programming error) raises TypeError.
+        Once per SIP: the scan and the checksum are written out here rather than called.
         """
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise TypeError(f"StreamParser.feed needs bytes, got {type(data).__name__}")
         try:
-            return self._feed(data, now)
-        except Exception:  # pragma: no cover - defensive: the hot path must never take the link down
-            self._buf.clear()
-            return []
-
-    def _feed(self, data: bytes | bytearray | memoryview, now: float | None) -> list[Frame]:
-        stats = self.stats
-        out: list[Frame] = []
-        if now is not None:
-            if self._buf:
-                out = self.expire(now)
-            if data:
-                self._last_rx = now
-        held = self._buf
-        if held:
-            held += data
-            buf: bytes | bytearray = held
-        else:
-            # Common case (nothing pending): scan the caller's bytes without copying them first.
-            buf = data if isinstance(data, (bytes, bytearray)) else bytes(data)
-        stats.bytes_in += len(data)
-        end_buf = len(buf)
-        pos = 0
-        known = self.known_types
-        max_count = self.max_count
-        junk = 0
-        find = buf.find
-        while True:
-            i = find(0xFA, pos)
-            if i < 0:
-                junk += end_buf - pos
-                pos = end_buf
-                break
-            junk += i - pos
-            if i + 3 > end_buf:
-                # A lone FA (or FA FB) at the very end: keep it unless the next byte already rules it out.
-                if i + 1 < end_buf and buf[i + 1] != 0xFB:
+            stats = self.stats
+            out: list[Frame] = []
+            if now is not None:
+                if self._buf:
+                    out = self.expire(now)
+                if data:
+                    self._last_rx = now
+            held = self._buf
+            if held:
+                held += data
+                buf: bytes | bytearray = held
+            else:
+                # Common case (nothing pending): scan the caller's bytes without copying them first.
+                buf = data if isinstance(data, (bytes, bytearray)) else bytes(data)
+            stats.bytes_in += len(data)
+            end_buf = len(buf)
+            pos = 0
+            known = self.known_types
+            max_count = self.max_count
+            junk = 0
+            find = buf.find
+            while True:
+                i = find(0xFA, pos)
+                if i < 0:
+                    junk += end_buf - pos
+                    pos = end_buf
+                    break
+                junk += i - pos
+                if i + 3 > end_buf:
+                    # A lone FA (or FA FB) at the very end: keep it unless the next byte already rules it out.
+                    if i + 1 < end_buf and buf[i + 1] != 0xFB:
+                        junk += 1
+                        pos = i + 1
+                        continue
+                    pos = i
+                    break
+                if buf[i + 1] != 0xFB:
                     junk += 1
                     pos = i + 1
                     continue
-                pos = i
-                break
-            if buf[i + 1] != 0xFB:
-                junk += 1
-                pos = i + 1
-                continue
-            n = buf[i + 2]
-            if n < MIN_COUNT or n > max_count:
-                stats.oversize += 1
-                junk += 1
-                pos = i + 1
-                continue
-            end = i + 3 + n
-            if end > end_buf:
-                pos = i
-                break
-            body_end = end - 2
-            if _checksum_range(buf, i + 3, body_end) != (buf[body_end] << 8 | buf[body_end + 1]):
-                stats.bad_checksums += 1
-                junk += 1
-                pos = i + 1
-                continue
-            ptype = buf[i + 3]
-            pos = end
-            stats.frames += 1
-            if known is not None and ptype not in known:
-                stats.unknown_types += 1
-                if self.drop_unknown:
+                n = buf[i + 2]
+                if n < MIN_COUNT or n > max_count:
+                    stats.oversize += 1
+                    junk += 1
+                    pos = i + 1
                     continue
-            out.append(Frame(ptype, bytes(buf[i + 4 : body_end])))
-        stats.junk_bytes += junk
-        if buf is held:
-            if pos:
-                del held[:pos]
-        elif pos < end_buf:
-            held += buf[pos:]
-        return out
+                end = i + 3 + n
+                if end > end_buf:
+                    pos = i
+                    break
+                body_end = end - 2
+                # `_checksum_range(buf, i + 3, body_end)`, written out
+                pairs = (n - 2) >> 1
+                words = _WORDS.get(pairs) or _words(pairs)
+                total = sum(words.unpack_from(buf, i + 3)) & 0xFFFF if pairs else 0
+                if n & 1:
+                    total ^= buf[body_end - 1]
+                if total != (buf[body_end] << 8 | buf[body_end + 1]):
+                    stats.bad_checksums += 1
+                    junk += 1
+                    pos = i + 1
+                    continue
+                ptype = buf[i + 3]
+                pos = end
+                stats.frames += 1
+                if known is not None and ptype not in known:
+                    stats.unknown_types += 1
+                    if self.drop_unknown:
+                        continue
+                out.append(Frame(ptype, bytes(buf[i + 4 : body_end])))
+            stats.junk_bytes += junk
+            if buf is held:
+                if pos:
+                    del held[:pos]
+            elif pos < end_buf:
+                held += buf[pos:]
+            return out
+        except Exception:  # pragma: no cover - defensive: the hot path must never take the link down
+            self._buf.clear()
+            return []

@@ -17,12 +17,12 @@ import math
 from dataclasses import dataclass
 
 from p3dx_rt.arcos.packets import ConfigPacket, Sip
-from p3dx_rt.arcos.units import RobotUnits, unwrap_delta15
-from p3dx_rt.model import wrap_angle
+from p3dx_rt.arcos.units import POS_MODULUS, WRAP_THRESHOLD, RobotUnits
 
 __all__ = ["MotionBounds", "SipPlausibility", "Verdict"]
 
 _DEG = 180.0 / math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 class Verdict(enum.Enum):
@@ -123,19 +123,31 @@ class SipPlausibility:
         dt = r[3] - ref[3]
         if dt < self.cycle_s:
             dt = self.cycle_s
-        dx = unwrap_delta15(r[0], ref[0])
-        dy = unwrap_delta15(r[1], ref[1])
+        # `unwrap_delta15` twice and `wrap_angle`, written out (the same operations; both are 15-bit)
+        dx = r[0] - ref[0]
+        dx = dx - POS_MODULUS if dx > WRAP_THRESHOLD else (dx + POS_MODULUS if dx < -WRAP_THRESHOLD else dx)
+        dy = r[1] - ref[1]
+        dy = dy - POS_MODULUS if dy > WRAP_THRESHOLD else (dy + POS_MODULUS if dy < -WRAP_THRESHOLD else dy)
         dist_mm = math.hypot(dx, dy) * u.dist_conv
-        dth = abs(wrap_angle((r[2] - ref[2]) * u.angle_conv)) * _DEG
+        a = math.fmod((r[2] - ref[2]) * u.angle_conv + math.pi, _TWO_PI)
+        dth = abs((a + _TWO_PI if a <= 0.0 else a) - math.pi) * _DEG
         v_max = min(b.v, ref[4] + b.a * dt + 20.0)
         w_max = min(b.w, ref[5] + b.aw * dt + 5.0)
         return dist_mm <= v_max * dt + 30.0 and dth <= w_max * dt + 5.0 and r[4] <= v_max
 
     def check(self, sip: Sip, now: float) -> Verdict:
         """Judge ``sip`` (arrived at ``now``) against the last accepted one."""
-        r = self._reduce(sip, now)
+        # `_reduce`, written out (once per SIP)
+        u = self.units
+        lv, rv = sip.l_vel, sip.r_vel
+        if sip.rotvel is not None:
+            w = abs(sip.rotvel * u.rotvel_conv)
+        else:
+            w = abs((rv - lv) * u.vel_conv / 2.0 * u.diff_conv * _DEG)
+        r = (sip.xpos & 0x7FFF, sip.ypos & 0x7FFF, sip.thpos, now, max(abs(lv), abs(rv)) * u.vel_conv, w)
         ref = self._ref
-        absurd = self._absurd(r, sip)
+        b = self.bounds
+        absurd = self._absurd(r, sip) if r[4] > b.v or r[5] > b.w else None
         if absurd is None and (ref is None or self._consistent(r, ref)):
             self._ref = r
             if self._run:

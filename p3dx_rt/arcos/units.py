@@ -19,6 +19,7 @@ ANGLE_CONV = 2 * math.pi / 4096
 #: ARIA's threshold for a wrapped 15-bit position difference.
 WRAP_THRESHOLD = 0x1000
 POS_MODULUS = 0x8000
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,12 +148,16 @@ class Odometry:
             self.x_units = _sext15(x15)
             self.y_units = _sext15(y15)
         else:
-            self.x_units += unwrap_delta15(x15, self._last_x)
-            self.y_units += unwrap_delta15(y15, self._last_y)
+            # `unwrap_delta15` for x and y, written out: once per SIP (both values are 15-bit already)
+            d = x15 - self._last_x
+            self.x_units += d - POS_MODULUS if d > WRAP_THRESHOLD else (d + POS_MODULUS if d < -WRAP_THRESHOLD else d)
+            d = y15 - self._last_y
+            self.y_units += d - POS_MODULUS if d > WRAP_THRESHOLD else (d + POS_MODULUS if d < -WRAP_THRESHOLD else d)
         self._last_x = x15
         self._last_y = y15
         u = self.units
-        self.theta = wrap_angle(sip.thpos * u.angle_conv)  # `heading_to_rad`, inline: once per SIP
+        a = math.fmod(sip.thpos * u.angle_conv + math.pi, _TWO_PI)  # `heading_to_rad` (wrap_angle), inline
+        self.theta = (a + _TWO_PI if a <= 0.0 else a) - math.pi
         self.count += 1
         return self.x_units * u.dist_conv * 1e-3, self.y_units * u.dist_conv * 1e-3, self.theta  # `pose`
 

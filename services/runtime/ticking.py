@@ -378,7 +378,10 @@ class Ticker:
     def _tick_prepare(self, timing: TickTiming, ref_t: float) -> TickCtx:
         sup, step = self._safety, self.step
         now = timing.started
-        if not self._check(now):  # stale unless the queued SIPs say otherwise: a miss, zero
+        last = sup.last_sip_t
+        if not sup.linked or last is None or now - last <= sup.timeouts.stale_state_s:
+            sup.check(now)  # `_check(now)` when nothing is stale (every tick on a live link)
+        elif not self._check(now):  # stale unless the queued SIPs say otherwise: a miss, zero
             step.missed = True
             return TickCtx(timing, ref_t, None)
         st = self._host.latest if sup.linked else None
