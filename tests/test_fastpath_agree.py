@@ -349,3 +349,16 @@ def test_vel_rvel_is_vel_then_rvel(v: int, w: int) -> None:
 
     slow = both(lambda a, b: C.vel(a) + C.rvel(b), v, w)
     assert both(C.vel_rvel, v, w) == slow
+
+
+@settings(max_examples=200, deadline=None)
+@given(readings=st.lists(st.tuples(st.integers(0, 15), st.integers(0, 0xFFFF)), max_size=16))
+def test_sip_to_state_sonar_is_each_reading_times_the_range_factor(readings: list[tuple[int, int]]) -> None:
+    from p3dx_rt.arcos.packets import Sip
+    from p3dx_rt.arcos.units import Odometry, sip_to_state, units_for_subclass
+
+    for sub in ("p3dx", "p3dx-sh"):
+        u = units_for_subclass(sub)
+        st_ = sip_to_state(Sip(sonar=tuple(readings)), u, Odometry(u), 0.0, 1)
+        assert bits(st_.sonar) == bits(tuple((n, r * (u.range_conv * 1e-3)) for n, r in readings))
+        assert all(type(p) is tuple for p in st_.sonar)

@@ -36,10 +36,13 @@ class _Receiver(_ClientBase):
         now = self.clock()
         limit = self.max_rx_bytes_s
         if limit is not None:
+            # `_rx_flooded`'s counting, written out; it is called only when the bound is passed
             start, count = self._rx_window
             n = len(data)
-            if now - start < 1.0 and count + n <= limit:
-                self._rx_window = (start, count + n)  # within the bound: `_rx_flooded`'s first case
+            if now - start >= 1.0:
+                start, count = now, 0
+            if count + n <= limit:
+                self._rx_window = (start, count + n)
             elif self._rx_flooded(n, now):
                 return
         for fr in self._parser.feed(data, now):
