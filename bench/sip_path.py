@@ -1,13 +1,14 @@
 """Count the calls on the SIP path: `LinkProtocol.data_received` -> the command's transport write.
 
-    .venv/bin/python -m bench.sip_path [--seconds S] [--json]
+    .venv/bin/python -m bench.sip_path [--seconds S] [--json] [--out NAME]
 
 The robot service RUNNING a circle at T = 0.1 s against the fake robot (its own process, TCP on
 127.0.0.1), phase-locked, the step inline. For each `data_received` that ends in a command write,
 `sys.setprofile` records every call from its entry to the entry of `AsyncioTransport._write` (the
 write itself not counted): Python calls and C calls (builtins such as `math.cos`, `len`,
 `isinstance`) separately, and the Python functions of the project in the order they were entered.
-Prints the median counts and the path of the median SIP (the one docs/architecture.md draws).
+Prints the median counts and the path of the median SIP (the one docs/architecture.md draws);
+`--out NAME` also writes them to bench/results/NAME.json.
 """
 
 from __future__ import annotations
@@ -113,8 +114,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    ap.add_argument("--out", help="also write bench/results/OUT.json")
     args = ap.parse_args()
     out = measure(args.seconds)
+    if args.out:
+        path = ROOT / "bench" / "results" / f"{args.out}.json"
+        path.write_text(json.dumps({"bench": "sip_path", "seconds": args.seconds, **out}, indent=1) + "\n")
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
