@@ -60,7 +60,8 @@ def test_begin_on_sip_is_begin_for_a_sip_inside_the_window(
     if not slow.sip_in_window(sip_t):
         return  # rounding put it just outside: the fast path is never asked
     started = sip_t + late
-    a = slow.begin(slow.wake_at(), started, sip_t=sip_t, last_sip_t=sip_t - 0.1, sip_period=0.1, woke_for=slow.wake_at())
+    wake = slow.wake_at()
+    a = slow.begin(wake, started, sip_t=sip_t, last_sip_t=sip_t - 0.1, sip_period=0.1, woke_for=wake)
     b = fast.begin_on_sip(sip_t, started, d)
     assert a.trigger == "sip"
     assert bits(tuple(getattr(a, f) for f in a.__slots__)) == bits(tuple(getattr(b, f) for f in b.__slots__))
@@ -75,7 +76,7 @@ def _mapper_pair(mode: str, accel: float | None, rot_accel: float | None, quanti
 
     p = RobotParams()
     cfg = MappingConfig(mode=mode, accel_m_s2=accel, rot_accel_deg_s2=rot_accel, quantise=quantise)  # type: ignore[arg-type]
-    return (VelocityMapper(cfg, T=0.1, alpha_n=p.alpha, pi_n=p.pi), VelocityMapper(cfg, T=0.1, alpha_n=p.alpha, pi_n=p.pi))
+    return tuple(VelocityMapper(cfg, T=0.1, alpha_n=p.alpha, pi_n=p.pi) for _ in range(2))  # type: ignore[return-value]
 
 
 def _output(u_A: float, u_P: float, alpha_hat: float, pi_hat: float) -> object:
@@ -88,7 +89,8 @@ def _output(u_A: float, u_P: float, alpha_hat: float, pi_hat: float) -> object:
 
 
 SPEED = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
-STEPS = st.lists(st.tuples(SPEED, SPEED, FIN, FIN, st.floats(0.01, 100.0), st.floats(0.01, 100.0)), min_size=1, max_size=12)
+GAIN = st.floats(0.01, 100.0)
+STEPS = st.lists(st.tuples(SPEED, SPEED, FIN, FIN, GAIN, GAIN), min_size=1, max_size=12)
 
 
 @settings(max_examples=300, deadline=None)

@@ -99,8 +99,12 @@ class _Commander(_Receiver):
         `_require_open` and `_send_motion` are written out (their effect unchanged)."""
         if self.state is not ClientState.CONNECTED:
             self._require_open()
-        v = v_mm_s if v_mm_s.__class__ is int and -INT16_MAX <= v_mm_s <= INT16_MAX else _clamp16(v_mm_s)
-        w = omega_deg_s if omega_deg_s.__class__ is int and -INT16_MAX <= omega_deg_s <= INT16_MAX else _clamp16(omega_deg_s)
+        v: int | float = v_mm_s  # an int for the service's quantised command
+        w: int | float = omega_deg_s
+        if not (v.__class__ is int and -INT16_MAX <= v <= INT16_MAX):
+            v = _clamp16(v)
+        if not (w.__class__ is int and -INT16_MAX <= w <= INT16_MAX):
+            w = _clamp16(w)
         self._motion = ("vel", v, w)
         self._write(_vel_rvel(v, w))
         self._last_motion_tx = self._last_tx

@@ -191,7 +191,7 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         omega = units.omega_from_wheels(sip.l_vel, sip.r_vel)
     k_range = units.range_conv * 1e-3  # as `range_to_m`, once per SIP rather than per reading
     flags, sb = sip.flags, sip.stall_bumpers
-    numbers, ranges = zip(*sip.sonar) if sip.sonar else ((), ())
+    numbers, ranges = zip(*sip.sonar, strict=True) if sip.sonar else ((), ())
     return RobotState(
         t=t,
         seq=seq,
@@ -213,6 +213,6 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         estop_pressed=bool(flags & FLAG_ESTOP),
         flags=flags,
         # (number, rng * k_range) per reading, without a comprehension's frame
-        sonar=tuple(zip(numbers, map(k_range.__mul__, ranges))) if sip.sonar else (),
+        sonar=tuple(zip(numbers, map(k_range.__mul__, ranges), strict=True)) if sip.sonar else (),
         fault_flags=sip.fault_flags,
     )
