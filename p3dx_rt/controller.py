@@ -402,9 +402,25 @@ class SlidingModeController:
             vdx2, vdy2 = self._sat(vdx2, vdy2)
         vh = self._vh
         if vh > 0.0:
-            thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
-            thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
-            thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
+            # `_desired`'s common case (a forward reference, |vd| >= vh) without its call, each sample
+            n = math.hypot(vdx0, vdy0)
+            th = getattr(ref_k, "theta", None)
+            if n >= vh and th is not None and ref_k.vx * math.cos(th) + ref_k.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd0, vd0n = math.atan2(vdy0, vdx0), n
+            else:
+                thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
+            n = math.hypot(vdx1, vdy1)
+            th = getattr(ref_k1, "theta", None)
+            if n >= vh and th is not None and ref_k1.vx * math.cos(th) + ref_k1.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd1, vd1n = math.atan2(vdy1, vdx1), n
+            else:
+                thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
+            n = math.hypot(vdx2, vdy2)
+            th = getattr(ref_k2, "theta", None)
+            if n >= vh and th is not None and ref_k2.vx * math.cos(th) + ref_k2.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd2 = math.atan2(vdy2, vdx2)
+            else:
+                thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
         else:
             thd0, vd0n = math.atan2(vdy0, vdx0), math.hypot(vdx0, vdy0)
             thd1, vd1n = math.atan2(vdy1, vdx1), math.hypot(vdx1, vdy1)

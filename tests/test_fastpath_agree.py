@@ -364,3 +364,27 @@ def test_sip_to_state_sonar_is_each_reading_times_the_range_factor(readings: lis
         st_ = sip_to_state(Sip(sonar=tuple(readings)), u, Odometry(u), 0.0, 1)
         assert bits(st_.sonar) == bits(tuple((n, r * (u.range_conv * 1e-3)) for n, r in readings))
         assert all(type(p) is tuple for p in st_.sonar)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    vx=st.floats(-2.0, 2.0),
+    vy=st.floats(-2.0, 2.0),
+    ref=st.tuples(*[st.floats(-4.0, 4.0)] * 5),
+    vh=st.floats(0.001, 1.0),
+    tiny=st.booleans(),
+)
+def test_the_steps_written_out_desired_is_desired(
+    vx: float, vy: float, ref: tuple[float, ...], vh: float, tiny: bool
+) -> None:
+    """The common case `step` writes out gives what `_desired` gives, and it is taken only there."""
+    from p3dx_rt import controller as c
+    from p3dx_rt.reference import RefSample
+
+    if tiny:
+        vx, vy = vx * 1e-3, vy * 1e-3  # below vh: the blend
+    r = RefSample(*ref, 0.0)
+    n = math.hypot(vx, vy)
+    common = n >= vh and r.vx * math.cos(r.theta) + r.vy * math.sin(r.theta) >= -c._REVERSING_M_S
+    if common:
+        assert bits((math.atan2(vy, vx), n)) == bits(c._desired(vx, vy, r, vh))
