@@ -7,6 +7,9 @@ surface S_A, the linear surfaces S_P and St_P, both RLS updates, the compensatio
 angular and linear inputs (robust or estimate branch), and the wheel torques.
 
 The step uses plain floats and the ``math`` module only: it is the real-time hot path.
+
+Size: over 500 lines because the configuration with its presets, the desired-heading law and the
+step (its one-line helpers written out, once per tick) are read together against docs/controller.md.
 """
 
 from __future__ import annotations
