@@ -7,6 +7,9 @@ surface S_A, the linear surfaces S_P and St_P, both RLS updates, the compensatio
 angular and linear inputs (robust or estimate branch), and the wheel torques.
 
 The step uses plain floats and the ``math`` module only: it is the real-time hot path.
+
+Size: over 500 lines because the configuration with its presets, the desired-heading law and the
+step (its one-line helpers written out, once per tick) are read together against docs/controller.md.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from p3dx_rt.model import wrap_angle
 from p3dx_rt.rls import ScalarRLS
+
+_fmod = math.fmod
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 
 __all__ = [
     "ControllerConfig",
@@ -189,6 +196,9 @@ def _desired(vx: float, vy: float, ref: Any, vh: float) -> tuple[float, float]:
         # a virtual robot facing the other way drives vd forwards; the real one faces away from it
         thd, spd = _forward(vx, vy, th + math.pi, vh)
         return thd + math.pi, -spd
+    n = math.hypot(vx, vy)
+    if n >= vh:  # `_forward`'s first case (the common one), without the call
+        return math.atan2(vy, vx), n
     return _forward(vx, vy, th, vh)
 
 
@@ -395,16 +405,34 @@ class SlidingModeController:
             vdx2, vdy2 = self._sat(vdx2, vdy2)
         vh = self._vh
         if vh > 0.0:
-            thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
-            thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
-            thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
+            # `_desired`'s common case (a forward reference, |vd| >= vh) without its call, each sample
+            n = math.hypot(vdx0, vdy0)
+            th = getattr(ref_k, "theta", None)
+            if n >= vh and th is not None and ref_k.vx * math.cos(th) + ref_k.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd0, vd0n = math.atan2(vdy0, vdx0), n
+            else:
+                thd0, vd0n = _desired(vdx0, vdy0, ref_k, vh)
+            n = math.hypot(vdx1, vdy1)
+            th = getattr(ref_k1, "theta", None)
+            if n >= vh and th is not None and ref_k1.vx * math.cos(th) + ref_k1.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd1, vd1n = math.atan2(vdy1, vdx1), n
+            else:
+                thd1, vd1n = _desired(vdx1, vdy1, ref_k1, vh)
+            n = math.hypot(vdx2, vdy2)
+            th = getattr(ref_k2, "theta", None)
+            if n >= vh and th is not None and ref_k2.vx * math.cos(th) + ref_k2.vy * math.sin(th) >= -_REVERSING_M_S:
+                thd2 = math.atan2(vdy2, vdx2)
+            else:
+                thd2, _ = _desired(vdx2, vdy2, ref_k2, vh)
         else:
             thd0, vd0n = math.atan2(vdy0, vdx0), math.hypot(vdx0, vdy0)
             thd1, vd1n = math.atan2(vdy1, vdx1), math.hypot(vdx1, vdy1)
             thd2 = math.atan2(vdy2, vdx2)
-        # 4. angular surface
-        A0 = wrap_angle(x3 - thd0)
-        A1 = wrap_angle(x3p - thd1)
+        # 4. angular surface; `wrap_angle` written out here and below (the same operations)
+        w = _fmod(x3 - thd0 + _PI, _TWO_PI)
+        A0 = (w + _TWO_PI if w <= 0.0 else w) - _PI
+        w = _fmod(x3p - thd1 + _PI, _TWO_PI)
+        A1 = (w + _TWO_PI if w <= 0.0 else w) - _PI
         S_A = A1 - mu * A0
         # 5. linear surfaces
         c = math.cos(T * x6)
@@ -414,17 +442,21 @@ class SlidingModeController:
         # 6. RLS with the corrected innovations (9) and (43); skipped at k = 0
         rls_A = self.rls_A
         rls_P = self.rls_P
+        # (an estimator with p = 0, switched off, leaves its estimate alone: `update` not called)
         if k > 0:
-            phi = self._uA_prev
-            dA_old = rls_A.delta
-            rls_A.update(phi, alpha_n * self._usm_prev - S_A / kT2 - phi * dA_old)
-            phi = T * self._uP_prev / self._c_prev
-            dP_old = rls_P.delta
-            rls_P.update(phi, self._StP_prev + (pi_n - dP_old) * phi - S_P)
+            if rls_A.p != 0.0:
+                phi = self._uA_prev
+                dA_old = rls_A.delta
+                rls_A.update(phi, alpha_n * self._usm_prev - S_A / kT2 - phi * dA_old)
+            if rls_P.p != 0.0:
+                phi = T * self._uP_prev / self._c_prev
+                dP_old = rls_P.delta
+                rls_P.update(phi, self._StP_prev + (pi_n - dP_old) * phi - S_P)
         dA_hat = rls_A.delta
         dP_hat = rls_P.delta
         # 7. compensation input (18), corrected
-        u_comp = wrap_angle(thd2 + mu * A1 - x3p - T * x6) / (kT2 * alpha_n)
+        w = _fmod(thd2 + mu * A1 - x3p - T * x6 + _PI, _TWO_PI)
+        u_comp = ((w + _TWO_PI if w <= 0.0 else w) - _PI) / (kT2 * alpha_n)
         # 8. angular sliding component
         band = abs(S_A) / kT2 - self._dA_max * abs(u_comp)
         if band > 0.0 and self._robust_ok:
@@ -455,6 +487,7 @@ class SlidingModeController:
         self._c_prev = c
         self.k = k + 1
         theta_ref = getattr(ref_k, "theta", thd0)
+        w = _fmod(x3 - theta_ref + _PI, _TWO_PI)
         return ControlOutput(
             k,
             u_A,
@@ -476,7 +509,7 @@ class SlidingModeController:
             dP_hat,
             e1,
             e2,
-            wrap_angle(x3 - theta_ref),
+            (w + _TWO_PI if w <= 0.0 else w) - _PI,  # wrap_angle(x3 - theta_ref)
             v,
             vdx0,
             vdy0,

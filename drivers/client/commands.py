@@ -23,7 +23,7 @@ INT16_MAX = 32767
 @functools.lru_cache(maxsize=1024)
 def _vel_rvel(v: int, w: int) -> bytes:
     """VEL + RVEL in one write (set points change slowly: most ticks repeat a recent pair)."""
-    return C.vel(v) + C.rvel(w)
+    return C.vel_rvel(v, w)
 
 
 def _clamp16(v: float) -> int:
@@ -93,10 +93,21 @@ class _Commander(_Receiver):
         self._last_motion_tx = self._last_tx
 
     def set_velocity(self, v_mm_s: float, omega_deg_s: float) -> None:
-        """VEL + RVEL now; re-sent by the keep-alive until changed (mm/s, deg/s, + = forward / CCW)."""
-        self._require_open()
-        self._motion = ("vel", _clamp16(v_mm_s), _clamp16(omega_deg_s))
-        self._send_motion()
+        """VEL + RVEL now; re-sent by the keep-alive until changed (mm/s, deg/s, + = forward / CCW).
+
+        Once per tick: the integers the service quantised pass without `_clamp16`'s call, and
+        `_require_open` and `_send_motion` are written out (their effect unchanged)."""
+        if self.state is not ClientState.CONNECTED:
+            self._require_open()
+        v: int | float = v_mm_s  # an int for the service's quantised command
+        w: int | float = omega_deg_s
+        if not (v.__class__ is int and -INT16_MAX <= v <= INT16_MAX):
+            v = _clamp16(v)
+        if not (w.__class__ is int and -INT16_MAX <= w <= INT16_MAX):
+            w = _clamp16(w)
+        self._motion = ("vel", v, w)
+        self._write(_vel_rvel(v, w))
+        self._last_motion_tx = self._last_tx
 
     def set_wheels(self, left_mm_s: float, right_mm_s: float) -> None:
         """VEL2 (20 mm/s steps, clamped to +-127 counts); re-sent by the keep-alive until changed."""

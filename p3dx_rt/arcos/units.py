@@ -19,6 +19,7 @@ ANGLE_CONV = 2 * math.pi / 4096
 #: ARIA's threshold for a wrapped 15-bit position difference.
 WRAP_THRESHOLD = 0x1000
 POS_MODULUS = 0x8000
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,12 +148,16 @@ class Odometry:
             self.x_units = _sext15(x15)
             self.y_units = _sext15(y15)
         else:
-            self.x_units += unwrap_delta15(x15, self._last_x)
-            self.y_units += unwrap_delta15(y15, self._last_y)
+            # `unwrap_delta15` for x and y, written out: once per SIP (both values are 15-bit already)
+            d = x15 - self._last_x
+            self.x_units += d - POS_MODULUS if d > WRAP_THRESHOLD else (d + POS_MODULUS if d < -WRAP_THRESHOLD else d)
+            d = y15 - self._last_y
+            self.y_units += d - POS_MODULUS if d > WRAP_THRESHOLD else (d + POS_MODULUS if d < -WRAP_THRESHOLD else d)
         self._last_x = x15
         self._last_y = y15
         u = self.units
-        self.theta = wrap_angle(sip.thpos * u.angle_conv)  # `heading_to_rad`, inline: once per SIP
+        a = math.fmod(sip.thpos * u.angle_conv + math.pi, _TWO_PI)  # `heading_to_rad` (wrap_angle), inline
+        self.theta = (a + _TWO_PI if a <= 0.0 else a) - math.pi
         self.count += 1
         return self.x_units * u.dist_conv * 1e-3, self.y_units * u.dist_conv * 1e-3, self.theta  # `pose`
 
@@ -186,6 +191,7 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         omega = units.omega_from_wheels(sip.l_vel, sip.r_vel)
     k_range = units.range_conv * 1e-3  # as `range_to_m`, once per SIP rather than per reading
     flags, sb = sip.flags, sip.stall_bumpers
+    numbers, ranges = zip(*sip.sonar, strict=True) if sip.sonar else ((), ())
     return RobotState(
         t=t,
         seq=seq,
@@ -206,6 +212,7 @@ def sip_to_state(sip: Sip, units: RobotUnits, odometry: Odometry, t: float, seq:
         bumpers_rear=(sb >> 1) & 0x7F,
         estop_pressed=bool(flags & FLAG_ESTOP),
         flags=flags,
-        sonar=tuple([(number, rng * k_range) for number, rng in sip.sonar]),
+        # (number, rng * k_range) per reading, without a comprehension's frame
+        sonar=tuple(zip(numbers, map(k_range.__mul__, ranges), strict=True)) if sip.sonar else (),
         fault_flags=sip.fault_flags,
     )
