@@ -112,33 +112,25 @@ def test_without_the_hold_the_same_approach_hits_the_box() -> None:
     assert hits >= 4
 
 
-@pytest.mark.slow
-async def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> None:
-    """The same approach with the service in the loop: fake robot over TCP, teleop at 0.75 m/s."""
+def test_the_service_stops_short_of_the_box_at_70_percent_dropout() -> None:
+    """The same approach with the service in the loop, teleop at 0.75 m/s: the in-process fake and
+    the service on simulated time (the real-time path is test_collision_service's 0.75 m/s case)."""
     import asyncio
 
-    from support import wait_for
-    from test_collision_service import Rig, cfg
+    from support.virtual import run_virtual, virtual_service
+    from test_collision_service import CLEARANCE, Rig
 
-    from p3dx_rt.drivers.fake import FakeRobot, FakeRobotServer
-    from p3dx_rt.safety import ServiceState
-    from p3dx_rt.services.runtime.robot_service import RobotService
-    from p3dx_rt.services.runtime.sdnotify import SdNotifier
+    async def main() -> None:
+        rc = FakeRobotConfig(seed=5, map_path="room_box", sonar_model="p3dx", sonar_dropout=0.7)
+        safety = {"collision": {"clearance_m": CLEARANCE, "hold_s": HOLD}}
+        async with virtual_service(rc, safety=safety) as (svc, robot, server):
+            segs = [(x1 / 1000, y1 / 1000, x2 / 1000, y2 / 1000) for x1, y1, x2, y2 in robot.world.segments]
+            svc.arm()
+            await asyncio.sleep(0.5)  # simulated: motors on, a full sonar ring read
+            r = Rig(robot, server, svc, None, segs)
+            await r.drive(0.75, until_s=12)
+            assert not r.bumped and r.min_clearance > 0.15, r.min_clearance
+            assert r.max_speed > 0.3  # it did drive at the box
+            assert svc.collision.held_readings > 0
 
-    robot = FakeRobot(FakeRobotConfig(seed=5, map_path="room_box", sonar_model="p3dx", sonar_dropout=0.7))
-    segs = [(x1 / 1000, y1 / 1000, x2 / 1000, y2 / 1000) for x1, y1, x2, y2 in robot.world.segments]
-    server = FakeRobotServer(robot)
-    host, port = await server.serve_tcp("127.0.0.1", 0)
-    svc = RobotService(cfg(f"tcp://{host}:{port}", hold_s=HOLD), notifier=SdNotifier({}))
-    task = asyncio.create_task(svc.run())
-    await wait_for(lambda: svc.state is ServiceState.IDLE or task.done(), timeout=8)
-    svc.arm()
-    await asyncio.sleep(0.5)
-    r = Rig(robot, server, svc, task, segs)
-    try:
-        await r.drive(0.75, until_s=12)
-        assert not r.bumped and r.min_clearance > 0.15, r.min_clearance
-        assert r.max_speed > 0.3  # it did drive at the box
-        assert svc.collision.held_readings > 0
-    finally:
-        await r.close()
+    run_virtual(main)
