@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from support import wait_until_sync
 
 from p3dx_rt import schemas as S
 from p3dx_rt.recording import Sample
@@ -217,10 +218,14 @@ def _start_recorder(publisher: Publisher, path: Path, *extra: str) -> subprocess
 def test_sigkilled_recorder_leaves_a_file_readable_up_to_its_last_chunk(publisher, tmp_path):
     path = tmp_path / "killed.mcap"
     proc = _start_recorder(publisher, path)
-    deadline = time.monotonic() + 10
-    while (not path.exists() or path.stat().st_size < 4000) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    time.sleep(0.5)
+    def chunked() -> int:
+        """Messages in the file's complete chunks so far (0 while there is no readable chunk)."""
+        try:
+            return len(read_recording(path).records) if path.exists() and path.stat().st_size >= 4000 else 0
+        except Exception:  # noqa: BLE001 - a file caught mid-write: try again
+            return 0
+
+    wait_until_sync(lambda: chunked() > 20, timeout=10)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(5)
     with path.open("rb") as fh:  # the footer and summary are missing

@@ -48,9 +48,11 @@ async def test_killed_or_frozen_client_stops_the_robot(service, sig, limit):
     try:
         await wait_for(lambda: svc.state is S.RUNNING or proc.poll() is not None, timeout=15)
         assert svc.state is S.RUNNING, proc.communicate(timeout=5)
-        await asyncio.sleep(0.8)
-        v_before = [c.int_arg for _, c in list(robot.received_commands) if c.cmd == Cmd.VEL][-1]
-        assert v_before and v_before > 0  # it is really driving
+        def vels() -> list[int | None]:
+            return [c.int_arg for _, c in list(robot.received_commands) if c.cmd == Cmd.VEL]
+
+        # it is really driving: several forward set points in a row on the wire
+        await wait_for(lambda: len(v := vels()) >= 3 and all(x and x > 0 for x in v[-3:]), timeout=5)
         t_sig = time.monotonic()
         os.kill(proc.pid, sig)
         await wait_for(lambda: first_zero_after(robot, t_sig) is not None, timeout=limit + 1.0)
