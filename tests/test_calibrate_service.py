@@ -20,7 +20,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
 async def test_a_real_time_run_through_an_in_process_service_measures_the_wheelbase_error() -> None:
     name = "calsvc-wheelbase"
-    server = fr.FakeRobotServer(fr.FakeRobot(fr.FakeRobotConfig(seed=3, wheelbase_error=0.06, trans_accel=1000, rot_accel=300)))
+    server = fr.FakeRobotServer(
+        fr.FakeRobot(fr.FakeRobotConfig(seed=3, wheelbase_error=0.06, trans_accel=1000, rot_accel=300))
+    )
     fr.register(name, server)
     lines: list[str] = []
     try:

@@ -6,6 +6,7 @@ import asyncio
 from collections.abc import Callable
 
 import pytest
+from support import wait_for
 from support.clock import VirtualClock
 
 from p3dx_rt.arcos import commands as C
@@ -17,6 +18,11 @@ from p3dx_rt.drivers.fake import Conn, FakeRobot, FakeRobotServer, register, unr
 from p3dx_rt.drivers.transports import PortSpec, Transport, open_transport
 
 pytestmark = pytest.mark.timeout(30)
+
+
+async def _drained(client: ArcosClient, robot: FakeRobot) -> None:
+    """With the robot's SIPs paused: wait until the client has read every SIP it sent."""
+    await wait_for(lambda: client.stats_.sips >= robot.sips_sent, timeout=2)
 
 
 @pytest.fixture
@@ -282,7 +288,7 @@ async def test_link_loss_after_three_sip_cycles_injected_clock(robot: FakeRobot)
         await client.connect()
         await client.wait_for(lambda s: True, 1.0)
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)  # let any SIP in flight arrive
+        await _drained(client, robot)  # every SIP in flight has arrived
         t_last = client._last_sip_t  # noqa: SLF001 - the reference instant
         clock.t = t_last + 0.299
         client.check_timers()
@@ -304,7 +310,7 @@ async def test_link_loss_cycles_configurable(robot: FakeRobot) -> None:
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
         t_last = client._last_sip_t  # noqa: SLF001
         clock.t = t_last + 0.45
         client.check_timers()
@@ -428,7 +434,7 @@ async def test_checksum_valid_forged_sip_is_refused_and_a_real_jump_is_absorbed(
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
     deliver = client.transport._deliver  # type: ignore[union-attr]  # noqa: SLF001
 
     def sip(x: int, y: int = 0, th: int = 0) -> None:
@@ -467,7 +473,7 @@ async def test_plausibility_check_can_be_switched_off(robot: FakeRobot) -> None:
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
     client.transport._deliver(encode_sip(Sip(type=SIP_MOVING, xpos=2000, battery=130, flags=1)))  # type: ignore[union-attr]  # noqa: SLF001,E501
     assert client.latest.x == pytest.approx(2.0) and client.stats_.implausible_sips == 0
     await client.disconnect()
@@ -488,7 +494,7 @@ async def test_absurd_sips_fault_the_link_once_with_one_warning_and_a_reconnect_
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
     deliver = client.transport._deliver  # type: ignore[union-attr]  # noqa: SLF001
     before = client.latest
     lost: list[ArcosConnectionError] = []
@@ -521,7 +527,7 @@ async def test_an_absurd_first_sip_is_refused_and_a_lone_one_does_not_fault(robo
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
     deliver = client.transport._deliver  # type: ignore[union-attr]  # noqa: SLF001
     assert client._plaus is not None  # noqa: SLF001
     client._plaus.forget()  # noqa: SLF001 - as if this were the first SIP
@@ -546,7 +552,7 @@ async def test_a_byte_flood_ends_the_link_once_and_stops_parsing(robot: FakeRobo
     async with asyncio.timeout(5):
         await client.connect()
         robot.faults.sips_paused = True
-        await asyncio.sleep(0.25)
+        await _drained(client, robot)  # every SIP in flight has arrived
     deliver = client.transport._deliver  # type: ignore[union-attr]  # noqa: SLF001
     junk = bytes(range(256)) * 16  # 4 KB, FA FB headers included
     for _ in range(3):  # 12 KB per second for 3 s: under the limit

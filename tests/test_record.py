@@ -218,6 +218,7 @@ def _start_recorder(publisher: Publisher, path: Path, *extra: str) -> subprocess
 def test_sigkilled_recorder_leaves_a_file_readable_up_to_its_last_chunk(publisher, tmp_path):
     path = tmp_path / "killed.mcap"
     proc = _start_recorder(publisher, path)
+
     def chunked() -> int:
         """Messages in the file's complete chunks so far (0 while there is no readable chunk)."""
         try:

@@ -48,6 +48,7 @@ async def test_killed_or_frozen_client_stops_the_robot(service, sig, limit):
     try:
         await wait_for(lambda: svc.state is S.RUNNING or proc.poll() is not None, timeout=15)
         assert svc.state is S.RUNNING, proc.communicate(timeout=5)
+
         def vels() -> list[int | None]:
             return [c.int_arg for _, c in list(robot.received_commands) if c.cmd == Cmd.VEL]
 
