@@ -89,11 +89,11 @@ async def test_a_spoofing_session_cannot_keep_a_frozen_owner_alive(svc_ep):
 
 
 async def test_the_owners_token_loss_stops_even_while_a_spoofer_holds_the_bare_name(svc_ep):
-    svc, robot, ep, name, _ = svc_ep
+    svc, robot, ep, name, bridge = svc_ep
     with remotes(ep, name, "bob", "bob") as (owner, spoof):
         await started(svc, owner)
         tok = spoof.session.liveliness().declare_token(f"p3dx/{name}/clients/bob")
-        await asyncio.sleep(0.2)
+        await wait_for(lambda: len(bridge.tokens.get("bob", ())) >= 2, timeout=5)  # the bridge sees both
         t0 = time.monotonic()
         await asyncio.to_thread(owner.withdraw_token)
         await wait_for(lambda: first_zero_after(robot, t0) is not None, timeout=1.0)
@@ -106,21 +106,21 @@ async def test_a_second_claim_on_a_live_owner_name_is_refused_and_names_it(svc_e
     svc, robot, ep, name, bridge = svc_ep
     with remotes(ep, name, "carol", "carol") as (first, second):
         first.declare_token()
-        await asyncio.sleep(0.2)
+        await wait_for(lambda: "carol" in bridge.owners, timeout=5)
         await asyncio.to_thread(first.simple, "arm")  # arm too needs the name uncontested
         assert svc.state is S.READY
         second.declare_token()
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: len(bridge.tokens.get("carol", ())) >= 2, timeout=5)
         rep = await asyncio.to_thread(second.start_trajectory, CIRCLE)
         assert rep is not None and not rep.ok and "carol" in rep.reason and "another live session" in rep.reason
         assert svc.state is S.READY and bridge.counters["claims_refused"] == 1
         second.withdraw_token()
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: len(bridge.tokens.get("carol", ())) == 1, timeout=5)
         await started(svc, first)
         # while carol drives, teleop from anyone without her lease is refused and names her
         with remotes(ep, name, "dave") as (other,):
             other.declare_token()
-            await asyncio.sleep(0.2)
+            await wait_for(lambda: "dave" in bridge.owners, timeout=5)
             rep = await asyncio.to_thread(other.teleop, 0.5, 0.0)
             assert rep is not None and not rep.ok and "carol" in rep.reason, rep
             st = await asyncio.to_thread(other.status)

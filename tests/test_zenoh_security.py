@@ -59,6 +59,12 @@ def replies(session: zenoh.Session, selector: str) -> list[bytes]:
     return [r.ok.payload.to_bytes() for r in session.get(selector, timeout=1.0) if r.ok is not None]
 
 
+def routed(client: zenoh.Session) -> bool:
+    """The router has `RobotSide`'s declarations: a status query from `client` reaches it (a
+    session's declarations travel in order, so its earlier subscriber is known there too)."""
+    return replies(client, "p3dx/r1/status") == [b"ok:p3dx/r1/status"]
+
+
 def wait_until(pred, timeout: float = 2.0) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -85,7 +91,7 @@ def parties(usrpwd_router):
     operator = open_as("operator", ep)
     viewer = open_as("viewer", ep)
     side = RobotSide(robot)
-    time.sleep(0.3)  # declarations propagate through the router
+    assert wait_until(lambda: routed(operator), timeout=5)  # declarations propagate through the router
     yield side, operator, viewer
     for s in (operator, viewer, robot):
         s.close()
@@ -112,10 +118,14 @@ def test_viewer_reads_telemetry_state_and_status(parties):
         viewer.declare_subscriber("p3dx/r1/state", lambda s: got["viewer"].append(s.payload.to_bytes())),
         operator.declare_subscriber("p3dx/r1/telemetry", lambda s: got["operator"].append(s.payload.to_bytes())),
     ]
-    time.sleep(0.3)
-    side.publish("telemetry", b"tel-1")
-    side.publish("state", b"state-1")
-    assert wait_until(lambda: {b"tel-1", b"state-1"} <= set(got["viewer"]) and b"tel-1" in got["operator"])
+
+    def arrived() -> bool:
+        """Published until the new subscribers' declarations have reached the router."""
+        side.publish("telemetry", b"tel-1")
+        side.publish("state", b"state-1")
+        return {b"tel-1", b"state-1"} <= set(got["viewer"]) and b"tel-1" in got["operator"]
+
+    assert wait_until(arrived)
     assert replies(viewer, "p3dx/r1/status") == [b"ok:p3dx/r1/status"]
     alive = [str(r.ok.key_expr) for r in viewer.liveliness().get("p3dx/*/alive", timeout=1.0) if r.ok]
     assert alive == ["p3dx/r1/alive"]
@@ -141,9 +151,13 @@ def test_only_operators_may_declare_owner_tokens(parties):
     side, operator, viewer = parties
     tok_v = viewer.liveliness().declare_token("p3dx/r1/clients/viewer-1")
     tok_o = operator.liveliness().declare_token("p3dx/r1/clients/operator-1")
-    time.sleep(0.3)
-    seen = [str(r.ok.key_expr) for r in side.s.liveliness().get("p3dx/r1/clients/**", timeout=1.0) if r.ok]
-    assert seen == ["p3dx/r1/clients/operator-1"]
+
+    def seen() -> list[str]:
+        return [str(r.ok.key_expr) for r in side.s.liveliness().get("p3dx/r1/clients/**", timeout=1.0) if r.ok]
+
+    # the viewer's token was declared first: had the ACL let it through, it would be there by now
+    assert wait_until(lambda: "p3dx/r1/clients/operator-1" in seen())
+    assert seen() == ["p3dx/r1/clients/operator-1"]
     tok_v.undeclare()
     tok_o.undeclare()
 
@@ -209,7 +223,7 @@ def test_mutual_tls_with_acl_by_common_name(tmp_path):
         robot, operator, viewer = open_tls("robot"), open_tls("operator"), open_tls("viewer")
         try:
             side = RobotSide(robot)
-            time.sleep(0.3)
+            assert wait_until(lambda: routed(operator), timeout=5)
             viewer.put("p3dx/r1/cmd/estop", b"viewer")
             operator.put("p3dx/r1/cmd/estop", b"operator")
             assert wait_until(lambda: ("p3dx/r1/cmd/estop", b"operator") in side.received())

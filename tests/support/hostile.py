@@ -366,7 +366,8 @@ async def zenoh_phase(
             assert svc.state is S.READY
             session = await asyncio.to_thread(zenoh.open, zc.client_config([zf.endpoint]))
             token = session.liveliness().declare_token(f"p3dx/{zf.robot_id}/clients/{OWNER}")
-            await asyncio.sleep(0.3)  # the bridge has seen the token: only validation is left
+            # the bridge has seen the token: only validation is left
+            assert await wait_until(lambda: OWNER in zf.bridge.owners, 5.0), "the bridge never saw the token"
             n_cmd = len(rig.robot.received_commands)
             hist0 = len(svc.safety.history)
             ok0 = zf.bridge.counters["commands_ok"]
