@@ -229,7 +229,7 @@ async def test_estop_by_put_and_by_query_and_reset_rules(rig):
     await c.query("cmd/arm", cmd())
     ok, _ = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
     assert ok
-    await asyncio.sleep(0.5)
+    await wait_for(lambda: any(arg for _, arg in rig.velocity_args()), timeout=3)  # motion on the wire
     c.put("cmd/estop", b"\x00garbage, not even JSON")  # any put engages it
     await wait_for(lambda: rig.svc.state is S.ESTOP, timeout=1.0)
     assert "E_STOP" in rig.names()
@@ -257,7 +257,7 @@ async def test_owner_token_lost_stops_the_robot(rig):
     await c.query("cmd/arm", cmd())
     ok, _ = await c.query("cmd/trajectory", cmd(owner="op1", trajectory=CIRCLE))
     assert ok and rig.svc.state is S.RUNNING
-    await asyncio.sleep(0.3)
+    await wait_for(lambda: any(arg for _, arg in rig.velocity_args()), timeout=3)  # motion on the wire
     t_drop = time.monotonic()
     await asyncio.to_thread(c.token.undeclare)
     await wait_for(lambda: rig.svc.state is not S.RUNNING, timeout=1.0)
