@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support import wait_for
 
 from p3dx_rt.arcos.commands import Cmd
 from p3dx_rt.drivers.fake import FakeRobot, FakeRobotConfig, FakeRobotServer
@@ -84,7 +85,8 @@ async def test_sigterm_stops_the_robot_and_exits_zero(tmp_path: Path, transport:
         stderr = (await proc.stderr.read()).decode()
         assert rc == 0, stderr
         assert elapsed <= 1.0, elapsed
-        await asyncio.sleep(0.1)
+        # the fake reads the last bytes on its own time: wait until the CLOSE is in
+        await wait_for(lambda: any(c.cmd == Cmd.CLOSE for _, c in list(robot.received_commands)[n_before:]), 2)
         after = [(c.cmd, c.int_arg) for _, c in list(robot.received_commands)[n_before:] if c.cmd != Cmd.PULSE]
         # the shutdown sequence, in order, as the last commands on the wire
         tail = [c for c in after if c[0] in (Cmd.VEL, Cmd.RVEL, Cmd.ENABLE, Cmd.CLOSE)]
