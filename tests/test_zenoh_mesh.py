@@ -248,7 +248,7 @@ def test_mesh_acl_viewer_cannot_send_the_fleet_estop_operator_can(tmp_path):
                 "--speed",
                 "0.2",
                 "--length",
-                "0.3",
+                "0.1",
                 "--quiet",
             ],
             capture_output=True,
