@@ -302,6 +302,9 @@ async def test_teleop_after_a_stop_raises_with_the_cause(zs: ZenohService) -> No
             with pytest.raises(MotionStopped) as exc:
                 await t.send(0.1, 0.0)
             assert exc.value.outcome == "estopped" and "bob-panel" in exc.value.cause
+        # a reset is refused until the robot has stood still for rest_hold_s: on a loaded machine
+        # the estop can land after it began to move (the refusal is test_zenoh_bridge's to check)
+        await wait_for(lambda: zs.svc.safety.at_rest(), timeout=5)
         await bob.reset()
 
 
