@@ -47,7 +47,7 @@ async def drive_and_check(client: Any, robot: Any) -> dict[str, float]:
     n0 = client.stats_.sips
     t0 = asyncio.get_running_loop().time()
     client.set_velocity(300, 0)
-    await asyncio.sleep(2.5)
+    await asyncio.sleep(1.6)  # the 1 s ramp to 300 mm/s, then cruising
     st = client.latest
     assert st is not None
     dt = st.t - start.t
@@ -58,7 +58,7 @@ async def drive_and_check(client: Any, robot: Any) -> dict[str, float]:
     assert st.v == pytest.approx(0.3, abs=0.01)
     assert abs(st.x - robot.pose[0]) < 0.04  # the client's odometry is the robot's
     client.set_velocity(0, 25)
-    await asyncio.sleep(1.5)
+    await asyncio.sleep(1.0)  # the ramp to 25 deg/s: about 22 deg
     st2 = client.latest
     assert st2.theta > st.theta + math.radians(10)  # + RVEL = counter-clockwise
     elapsed = asyncio.get_running_loop().time() - t0
