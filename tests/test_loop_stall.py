@@ -112,10 +112,10 @@ async def _stalled_run(
             await wait_for(lambda: 0 < sched.deadline - svc.clock() <= before, timeout=3, step=0.001)
         svc.start_trajectory(LINE)
         time.sleep(stall_s)  # the loop is blocked: SIPs queue in the socket
-        # over when it FAULTs, or when the loop has run 3 ticks since and the last one ended the
-        # streak of misses: a stall's misses and stale verdicts all come before that
+        # over when it FAULTs, or when the loop has ticked twice since and is out of any streak of
+        # misses (a healthy tick ends one): the stall's misses and stale verdicts all come before
         loop, ticks0 = svc.stats, svc.stats.ticks
-        await wait_for(lambda: faults or (loop.ticks >= ticks0 + 3 and loop.consecutive_misses == 0), timeout=5)
+        await wait_for(lambda: faults or (loop.ticks >= ticks0 + 2 and loop.consecutive_misses == 0), timeout=5)
         st = svc.status()
         return {
             "faults": faults,
