@@ -133,17 +133,23 @@ def test_viewer_reads_telemetry_state_and_status(parties):
         s.undeclare()
 
 
-def test_only_the_robot_may_publish_telemetry(parties):
+def test_only_the_robot_may_publish_telemetry(usrpwd_router, parties):
     side, operator, viewer = parties
     got: list[bytes] = []
     sub = side.s.declare_subscriber("p3dx/r1/telemetry", lambda s: got.append(s.payload.to_bytes()))
-    time.sleep(0.3)
+    # the subscriber is routed once a probe from a second robot session arrives through the router
+    # (the robot's own puts reach its own subscriber inside the session)
+    prober = open_as("robot", usrpwd_router.endpoint)
+    try:
+        assert wait_until(lambda: prober.put("p3dx/r1/telemetry", b"probe") or b"probe" in got, timeout=5)
+    finally:
+        prober.close()
     viewer.put("p3dx/r1/telemetry", b"forged-by-viewer")
     operator.put("p3dx/r1/telemetry", b"forged-by-operator")
     side.publish("telemetry", b"genuine")
     assert wait_until(lambda: b"genuine" in got)
     time.sleep(0.2)
-    assert got == [b"genuine"]
+    assert [g for g in got if g != b"probe"] == [b"genuine"]
     sub.undeclare()
 
 
