@@ -214,7 +214,7 @@ def test_fake_robot_servo_lag_grows_with_payload(tmp_path: Path) -> None:
     for mass in (12.0, 16.0):
         path = tmp_path / f"fake{mass}.jsonl"
         # 20 s of simulated driving: the intervals already stand apart by more than their widths
-        # (tau 0.021 +- 0.002 s against 0.036 +- 0.005 s); 30 s cost twice the CPU for no more
+        # (tau 0.021 +- 0.002 s against 0.036 +- 0.005 s); a longer run costs CPU, not certainty
         run_virtual(functools.partial(_drive_fake, mass, 1, path, 20.0))
         fits[mass] = ci.identify(ci.load(path))
         assert fits[mass].v.gain == pytest.approx(1.0, abs=0.02)

@@ -161,8 +161,8 @@ def test_only_operators_may_declare_owner_tokens(parties):
     def seen() -> list[str]:
         return [str(r.ok.key_expr) for r in side.s.liveliness().get("p3dx/r1/clients/**", timeout=1.0) if r.ok]
 
-    # the viewer's token was declared first: had the ACL let it through, it would be there by now
     assert wait_until(lambda: "p3dx/r1/clients/operator-1" in seen())
+    time.sleep(0.2)  # two sessions' tokens travel apart: a window for the viewer's, were it let through
     assert seen() == ["p3dx/r1/clients/operator-1"]
     tok_v.undeclare()
     tok_o.undeclare()
