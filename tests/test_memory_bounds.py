@@ -81,7 +81,7 @@ async def test_a_running_service_keeps_its_reference_cache_bounded() -> None:
             svc = r.svc
             svc.arm()
             svc.start_trajectory(dict(CIRCLE))
-            traj = svc._traj
+            traj = svc.current_trajectory()
             assert traj is not None
             k0 = svc.stats.ticks
             worst = 0
@@ -92,7 +92,7 @@ async def test_a_running_service_keeps_its_reference_cache_bounded() -> None:
                 return svc.stats.ticks >= k0 + 2 * PREFETCH_BATCH
 
             await wait_for(enough, timeout=15, step=0.02)
-            assert svc.state is ServiceState.RUNNING and svc._traj is traj
+            assert svc.state is ServiceState.RUNNING and svc.current_trajectory() is traj
             assert worst <= BOUND, f"{worst} cached samples after {svc.stats.ticks - k0} ticks"
         finally:
             await r.close()

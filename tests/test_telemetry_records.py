@@ -19,7 +19,7 @@ from p3dx_rt.loopstats import TickStats
 from p3dx_rt.payloads import odom_payload, telemetry_payload
 from p3dx_rt.records import TelemetryRecord, odom_fields
 from p3dx_rt.reference import RefSample
-from p3dx_rt.services.runtime.service_core import _default_controller
+from p3dx_rt.services.runtime.robot_service import _default_controller
 from p3dx_rt.services.runtime.telemetry import Telemetry, state_dict
 from p3dx_rt.state import RobotState
 

@@ -21,7 +21,7 @@ from support.clock import VirtualClock
 from p3dx_rt.loopstats import LoopStats
 from p3dx_rt.mapping import quantise_pair
 from p3dx_rt.safety import SafetySupervisor, ServiceState
-from p3dx_rt.services.runtime.service_core import _default_controller
+from p3dx_rt.services.runtime.robot_service import _default_controller
 from p3dx_rt.services.runtime.stepping import FALLBACK_TICKS
 from p3dx_rt.services.runtime.telemetry import Telemetry
 from p3dx_rt.services.runtime.ticking import IO_TURN_S, Ticker

@@ -75,7 +75,7 @@ async def _run(svc: RobotService, robot: FakeRobot, spec: dict[str, Any]) -> dic
     await until(lambda: robot.motors_enabled, timeout=2)
     t0 = now()
     reply = svc.start_trajectory(spec)
-    await until(lambda: svc._traj is not None and svc._traj.planned, timeout=2)
+    await until(lambda: (tr := svc.current_trajectory()) is not None and tr.planned, timeout=2)
     dur = svc.status()["trajectory"]["duration_s"]  # as re-planned from the robot's pose
     await until(lambda: svc.state is S.READY and "STOPPING" in states, timeout=dur + 10.0, step=0.05)
     t_ready = now() - t0

@@ -1,52 +1,166 @@
-"""The command API: `submit(request) -> Reply` (the seam, `services/runtime/api.py`) and the in-process methods.
+"""The commands part: `Commands.submit(request) -> Reply` (the seam, api.py) and the in-process commands.
 
 Front-ends call only `submit`: it consults the authority rules (`p3dx_rt.authority`) with the
 request's principal, then the safety supervisor through the methods below, which in-process callers
 (tests, the service itself) may also call directly as the trusted local principal.
+
+`Commands` is an object `RobotService` holds (`service.commands`), built from the safety
+supervisor, the authority, the collision guard, a clock and a `CommandHost`: the narrow Protocol
+below through which it reads the link's state and writes to the wire. It owns the `Motion` it
+decides over (the trajectory, the controller and mapper that track it, who drives), so
+tests/test_commands_part.py drives it with a scripted host on virtual time, without a service.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import os
 import secrets
 from collections.abc import Callable
-from typing import TYPE_CHECKING, cast
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol, cast
 
-from p3dx_rt.authority import LOCAL, AuthorityRefused, Front, Principal, Refusal
-from p3dx_rt.collision import Reason
-from p3dx_rt.safety import CommandRejected, ServiceState
+from p3dx_rt.authority import LOCAL, Authority, AuthorityRefused, Front, Principal, Refusal
+from p3dx_rt.collision import CollisionGuard, Reason
+from p3dx_rt.safety import CommandRejected, SafetySupervisor, ServiceState
 from p3dx_rt.services.runtime import api
-from p3dx_rt.services.runtime.service_core import ServiceCore
-from p3dx_rt.services.runtime.telemetry import _jsonable
 from p3dx_rt.services.runtime.trajectory_prep import _Trajectory, prepare_trajectory
 
 if TYPE_CHECKING:
-    import asyncio
-
+    from p3dx_rt.config import ServiceConfig
+    from p3dx_rt.control_step import Controller
+    from p3dx_rt.mapping import VelocityMapper
     from p3dx_rt.reference import Trajectory
     from p3dx_rt.services.runtime.api import JSON
+    from p3dx_rt.services.runtime.robot_link import RobotLink
+    from p3dx_rt.state import RobotState
 
+__all__ = ["CommandHost", "Commands", "ControllerFactory", "Motion", "default_controller"]
 
-log = logging.getLogger("p3dx_rt.service")
 S = ServiceState
 
+#: builds the controller and its velocity mapper (None: a torque plant, no velocity interface)
+ControllerFactory = Callable[["ServiceConfig"], "tuple[Controller, VelocityMapper | None]"]
 
-class CommandAPI(ServiceCore):
-    """Mixin of `RobotService`: what operators (CLI, Zenoh bridge, tests) call."""
 
-    # ================================================================= the seam
+def default_controller(config: ServiceConfig) -> tuple[Controller, VelocityMapper | None]:
+    """The configured controller preset at the loop's period, plus its velocity mapper."""
+    from p3dx_rt.controller import PRESETS, ControllerConfig, SlidingModeController
+    from p3dx_rt.mapping import MappingConfig, VelocityMapper
+
+    T = config.loop.period_s
+    base = PRESETS[config.controller_preset]
+    # keep the preset's dimensionless error-dynamics gains delta*T when T changes
+    overrides: JSON = {"T": T}
+    for key in ("delta1", "delta2"):
+        overrides[key] = base[key] * base["T"] / T
+    ccfg = ControllerConfig.preset(config.controller_preset, **overrides)
+    params = config.robot_params()  # nominal P3-DX with the config's [robot] / [servo]
+    ctl = SlidingModeController(ccfg, params)
+    lim = config.limits
+    mcfg = MappingConfig(mode=ccfg.mapping, v_max_m_s=lim.max_speed_m_s, omega_max_deg_s=lim.max_turn_rate_deg_s)
+    mapper = VelocityMapper(mcfg, T=T, alpha_n=ctl.alpha_n, pi_n=ctl.pi_n)
+    return ctl, mapper
+
+
+class CommandHost(Protocol):
+    """What the commands read and do through their owner (`RobotService`); none of it may block."""
+
+    #: the freshest state (None: none since the link came up); an odometry reset replaces it
+    latest: RobotState | None
+
+    @property
+    def client(self) -> RobotLink | None: ...  # the attached link (None: not connected)
+    @property
+    def last_write_t(self) -> float | None: ...  # when a velocity last reached the wire (None: never)
+
+    def write_velocity(self, v: float, w: float) -> None: ...  # a gated command, now
+    def write_zero(self) -> None: ...  # zero velocity now (and the limiter reset)
+    def write_estop(self) -> None: ...  # E_STOP bytes now, linked or not
+    def send_enable(self, on: bool) -> None: ...  # the motors' ENABLE
+    def event(self, kind: str, payload: JSON) -> None: ...  # to the event listeners
+    def schedule_check(self) -> None: ...  # a deadline may have moved: re-arm the safety timer
+    def new_motion(self) -> None: ...  # the tick forgets the last motion's per-motion state
+    def tick_index(self) -> int: ...  # the scheduler's k now (0 before the first tick)
+
+
+@dataclass(slots=True)
+class Motion:
+    """What the commands decide over: the trajectory, its controller and mapper, who drives."""
+
+    traj: _Trajectory | None = None
+    controller: Controller | None = None
+    mapper: VelocityMapper | None = None
+    by: Principal | None = None  # the principal that started the running motion
+
+
+class Commands:
+    """Operators' commands (CLI, Zenoh bridge, ROS 2, tests): authority first, then safety, then the wire."""
+
+    def __init__(
+        self,
+        host: CommandHost,
+        *,
+        config: ServiceConfig,
+        safety: SafetySupervisor,
+        authority: Authority,
+        collision: CollisionGuard,
+        clock: Callable[[], float],
+        controller_factory: ControllerFactory = default_controller,
+    ) -> None:
+        self._host = host
+        self._config = config
+        self.T = config.loop.period_s
+        self.safety = safety
+        self.authority = authority
+        self.collision = collision
+        self.clock = clock
+        self._controller_factory = controller_factory
+        self.motion = Motion()
+
+    # ================================================================= the motion (the ticker reads it)
     @property
     def state(self) -> ServiceState:
         return self.safety.state
 
+    def current_trajectory(self) -> _Trajectory | None:
+        return self.motion.traj
+
+    def end_trajectory(self) -> None:
+        self.motion.traj = None
+
+    def current_controller(self) -> tuple[Controller | None, VelocityMapper | None]:
+        m = self.motion
+        return m.controller, m.mapper
+
+    def ensure_controller(self) -> None:
+        """Build the controller (and import what it needs) if it does not exist yet."""
+        m = self.motion
+        if m.controller is None:
+            m.controller, m.mapper = self._controller_factory(self._config)
+
+    def reset_motion(self) -> None:
+        """A new motion starts from a clean controller, mapper, limiter and step."""
+        m = self.motion
+        m.traj = None
+        self._host.new_motion()
+        if m.controller is not None:
+            m.controller.reset()
+        if m.mapper is not None:
+            m.mapper.reset()
+        self.safety.limiter.reset()
+
     def motion_owner(self) -> Principal | None:
         """The principal driving the robot now (None when nothing runs)."""
         if self.safety.state is not S.RUNNING or self.safety.motion is None:
-            self._motion_by = None
-        return self._motion_by
+            self.motion.by = None
+        return self.motion.by
 
+    def trajectory_status(self) -> JSON | None:
+        """The running trajectory as status shows it (None: none runs)."""
+        traj = self.motion.traj
+        return None if traj is None else {"type": str(traj.type), "owner": traj.owner, "duration_s": traj.duration}
+
+    # ================================================================= the seam
     def submit(self, request: api.Request) -> api.Reply:
         """The one way a front-end commands the robot: authority first, then the safety rules."""
         name = api.command_name(request)
@@ -55,7 +169,7 @@ class CommandAPI(ServiceCore):
             result = self._dispatch(request)
         except AuthorityRefused as exc:
             self.safety.counters.rejected += 1
-            self._event(
+            self._host.event(
                 "rejected",
                 {
                     "command": name,
@@ -70,7 +184,8 @@ class CommandAPI(ServiceCore):
             return api.Reply(False, name, self.state, {}, exc.reason, "safety", exc.code, exc.owner)
         return api.Reply(True, name, self.state, result)
 
-    def _owner_name(self, p: Principal) -> str | None:
+    @staticmethod
+    def _owner_name(p: Principal) -> str | None:
         """The name the safety supervisor's lease shows: a Zenoh owner's own name, else the key.
 
         None for the in-process caller: its motion needs no lease (nobody remote holds it)."""
@@ -109,12 +224,12 @@ class CommandAPI(ServiceCore):
                 timeout_s=r.timeout_s,
             )
             if owner is None:
-                self._motion_by = p
+                self.motion.by = p
             return res
         if isinstance(r, api.StartTrajectory):
             auth.check_motion("start_trajectory", p, running_key, holder=owner)
             res = self.start_trajectory(r.spec, owner=self._owner_name(p))
-            self._motion_by = p
+            self.motion.by = p
             return res
         if isinstance(r, api.Heartbeat):
             return self.heartbeat(self._owner_name(p) or "", r.lease)
@@ -126,44 +241,21 @@ class CommandAPI(ServiceCore):
             return self.owner_lost(self._owner_name(p) or "", r.lease)
         raise CommandRejected(f"unknown request {type(r).__name__}", code=Refusal.INVALID)
 
-    # ================================================================= in-process API
-
-    def add_listener(self, kind: str, callback: Callable[[JSON], None]) -> Callable[[], None]:
-        """Subscribe to telemetry / odom / state / event; returns an unsubscribe function."""
-        return self.telemetry.add_listener(kind, callback)
-
-    def subscribe_state(self, callback: Callable[[api.StateChange], None]) -> Callable[[], None]:
-        """Typed state changes (the seam's side of the `state` listener)."""
-
-        def on(d: JSON) -> None:
-            sc = api.StateChange.from_dict(d)
-            if sc is not None:
-                callback(sc)
-
-        return self.add_listener("state", on)
-
-    def subscribe_events(self, callback: Callable[[api.ServiceEvent], None]) -> Callable[[], None]:
-        """Typed events: stops with their cause, e-stops and resets with who, refusals with the rule."""
-        return self.add_listener("event", lambda d: callback(api.ServiceEvent.from_dict(d)))
-
-    def request_shutdown(self) -> None:
-        """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
-        self._shutdown.set()
-
+    # ================================================================= the commands (trusted local caller)
     def arm(self) -> JSON:
         st = self.state
         res = self.safety.arm()
         if st is not S.READY:
-            self._send_enable(True)
-        self._reset_motion()
+            self._host.send_enable(True)
+        self.reset_motion()
         return res
 
     def disarm(self) -> JSON:
         was = self.state
         res = self.safety.disarm()
         if was is S.READY:
-            self._write_zero()
-            self._send_enable(False)
+            self._host.write_zero()
+            self._host.send_enable(False)
         return res
 
     def start_trajectory(self, spec: object, owner: str | None = None) -> JSON:
@@ -180,7 +272,7 @@ class CommandAPI(ServiceCore):
             raise sup.reject("start_trajectory", e.reason, code=e.code) from None
         except (ValueError, TypeError) as e:
             raise sup.reject("start_trajectory", f"invalid trajectory: {e}", code=Refusal.INVALID) from None
-        st = self.latest
+        st = self._host.latest
         if st is not None:
             sx, sy, _ = prep.start
             dist = math.hypot(sx - st.x, sy - st.y)
@@ -192,24 +284,23 @@ class CommandAPI(ServiceCore):
                     "(safety.max_start_distance_m)",
                     code=Refusal.INVALID,
                 )
-        blocked = self._first_segment_blocked(prep.built)
+        blocked = self._first_segment_blocked(prep.built, st)
         if blocked is not None:
             raise sup.reject("start_trajectory", blocked, code=Refusal.BLOCKED)
-        if self._controller is None:
-            self._controller, self._mapper = self._controller_factory(self.config)
-        self._reset_motion()
-        k0 = self.scheduler.k if self.scheduler is not None else 0
+        self.ensure_controller()
+        self.reset_motion()
+        k0 = self._host.tick_index()
         token = secrets.token_hex(16) if owner is not None else None
         res = sup.start_trajectory(owner, token)
-        self._traj = _Trajectory(prep.spec, prep.built, k0, owner)
-        self._schedule_check()
+        traj = self.motion.traj = _Trajectory(prep.spec, prep.built, k0, owner)
+        self._host.schedule_check()
         plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
-        motion_s = cast("float | None", plan["duration_s"]) if plan else self._traj.duration
+        motion_s = cast("float | None", plan["duration_s"]) if plan else traj.duration
         # the run ends when the robot is seen at rest: the last tick, then `rest_hold_s` of still SIPs
         settle_s = sup.limits.rest_hold_s + self.T
         res.update(
             {
-                "trajectory": str(self._traj.type),
+                "trajectory": str(traj.type),
                 "duration_s": None if motion_s is None else motion_s + settle_s,
                 "motion_s": motion_s,
                 "settle_s": settle_s,
@@ -220,13 +311,13 @@ class CommandAPI(ServiceCore):
         )
         return res
 
-    def _first_segment_blocked(self, built: Trajectory) -> str | None:
+    def _first_segment_blocked(self, built: Trajectory, st: RobotState | None) -> str | None:
         """Why the collision guard would hold the trajectory at its start (None: it would not).
 
         Refused here, the operator learns the obstacle at once instead of from a tracking error
         a second later while the guard holds the robot still.
         """
-        guard, st = self.collision, self.latest
+        guard = self.collision
         if st is None or not guard.config.enabled:
             return None
         which = 0
@@ -276,36 +367,38 @@ class CommandAPI(ServiceCore):
         if starting and owner is not None:
             res["lease"] = token
             res["lease_s"] = sup.timeouts.teleop_setpoint_s if timeout_s is None else timeout_s
-        self._traj = None
+        self.motion.traj = None
         # write at once (setpoint latency), through the same gate and limiter as the tick
-        now = self.clock()
-        dt = self.T if self._last_cmd_t is None else min(self.T, max(0.0, now - self._last_cmd_t))
-        v, w = self.safety.gate(v_m_s, omega_rad_s, dt)
-        self._write_velocity(v, w)
-        self._schedule_check()
+        last = self._host.last_write_t
+        dt = self.T if last is None else min(self.T, max(0.0, self.clock() - last))
+        v, w = sup.gate(v_m_s, omega_rad_s, dt)
+        self._host.write_velocity(v, w)
+        self._host.schedule_check()
         return res
 
     def stop(self, cause: str = "operator stop", *, principal: Principal = LOCAL) -> JSON:
         """Zero velocity, latched until an explicit arm (a stream that keeps publishing is refused)."""
         res = self.safety.stop(cause, by=principal.describe())
-        self._write_zero()
+        self._host.write_zero()
         return res
 
     def estop(self, source: str = "local", *, principal: Principal = LOCAL) -> JSON:
         """E_STOP on the wire first (synchronously), then latch. Works in every state."""
-        self._write_estop()
+        self._host.write_estop()
         self.authority.on_estop(principal, source, self.clock())
         res = self.safety.estop(source, by=principal.describe())
-        self._traj = None
+        self.motion.traj = None
         return res
 
     def reset(self, *, principal: Principal = LOCAL) -> JSON:
         res = self.safety.reset()
         rec = self.authority.on_reset(principal, self.clock())
-        self._traj = None
-        self._write_zero()
-        self._send_enable(False)
-        self._event("reset", {"by": rec["by"], "latched_by": rec["latched_by"], "latch_source": rec["latch_source"]})
+        self.motion.traj = None
+        self._host.write_zero()
+        self._host.send_enable(False)
+        self._host.event(
+            "reset", {"by": rec["by"], "latched_by": rec["latched_by"], "latch_source": rec["latch_source"]}
+        )
         res["by"] = rec["by"]
         res["latched_by"] = rec["latched_by"]
         return res
@@ -313,9 +406,9 @@ class CommandAPI(ServiceCore):
     def odometry_reset(self) -> JSON:
         """The robot's present pose becomes (0, 0, 0): refused while moving or commanded to move."""
         sup = self.safety
-        if sup.state in (ServiceState.RUNNING, ServiceState.STOPPING):
+        if sup.state in (S.RUNNING, S.STOPPING):
             raise sup.reject("odometry_reset", f"cannot reset the odometry in {sup.state.value} (stop first)")
-        client = self.client
+        client = self._host.client
         if client is None or not sup.linked:
             raise sup.reject("odometry_reset", "robot not connected")
         if not sup.at_rest():
@@ -326,14 +419,15 @@ class CommandAPI(ServiceCore):
             old = client.reset_odometry()
         except Exception as exc:  # noqa: BLE001 - the driver says why (no state yet)
             raise sup.reject("odometry_reset", str(exc)) from None
-        self.latest = client.latest
+        self._host.latest = client.latest
         self.collision.forget()  # its readings are placed by odometry: they belonged to the old frame
-        self._event("odometry_reset", {"previous_pose": {"x": old[0], "y": old[1], "theta": old[2]}})
-        return {"state": sup.state.value, "previous_pose": {"x": old[0], "y": old[1], "theta": old[2]}}
+        pose = {"x": old[0], "y": old[1], "theta": old[2]}
+        self._host.event("odometry_reset", {"previous_pose": pose})
+        return {"state": sup.state.value, "previous_pose": dict(pose)}
 
     def heartbeat(self, owner: str, lease: str | None = None) -> JSON:
         res = self.safety.heartbeat(owner, lease)
-        self._schedule_check()
+        self._host.schedule_check()
         return res
 
     def owner_lost(self, owner: str, lease: str | None = None) -> JSON:
@@ -343,83 +437,9 @@ class CommandAPI(ServiceCore):
         """The lease holder hands the robot back (stop, not latched)."""
         res = self.safety.release(lease)
         if res.get("released"):
-            self._write_zero()
+            self._host.write_zero()
         return res
-
-    def status(self) -> JSON:
-        st = self.latest
-        now = self.clock()
-        traj = self._traj
-        client = self.client
-        return {
-            "robot_id": self.config.robot_id,
-            "state": self.state.value,
-            "t": now,
-            "uptime_s": now - self._started_at,
-            "pid": os.getpid(),
-            "safety": self.safety.status(),
-            "owner": self.safety.owner_status(),
-            "authority": {
-                **self.authority.status(),
-                "motion_by": None if (mb := self.motion_owner()) is None else mb.as_dict(),
-            },
-            "battery_v": None if st is None else st.battery_v,
-            "failure": self.failure,
-            "loop": {
-                "period_s": self.T,
-                "phase_lock": self.config.loop.phase_lock,
-                "event_loop": _loop_kind(self._loop),
-                **self.stats.summary(),
-                "compute_timeouts": self.compute_timeouts,
-                "compute_errors": self.compute_errors,
-                "inline_steps": self.inline_steps,
-                "guard_corrections": self.guard_corrections,
-                "worker_steps": self.worker_steps,
-            },
-            "connection": {
-                "port": self.config.port,
-                "linked": self.safety.linked,
-                "connects": self.connects,
-                "connect_failures": self.connect_failures,
-                "identity": _jsonable(client.identity) if client is not None else None,
-                "sip_age_s": None if st is None else now - st.t,
-            },
-            "pose": None if st is None else {"x": st.x, "y": st.y, "theta": st.theta},
-            "trajectory": None
-            if traj is None
-            else {"type": str(traj.type), "owner": traj.owner, "duration_s": traj.duration},
-            "commands": {
-                "written": self.commands_written,
-                "write_errors": self.write_errors,
-                "estop_writes": self.estop_writes,
-                "last": list(self.last_command),
-            },
-            "history": [t.as_dict() for t in self.safety.history[-20:]],
-            "systemd": {
-                "enabled": self.notifier.enabled,
-                "sent": self.notifier.sent,
-                "watchdog_s": self.notifier.watchdog_s,
-            },
-            "listener_errors": self.listener_errors,
-            "config": self.config.summary(),
-            **{name: _part(fn) for name, fn in self.status_parts.items()},
-        }
 
 
 #: a first segment allowed less than this (m/s) counts as blocked at the start
 _BLOCKED_M_S = 0.02
-
-
-def _part(fn: Callable[[], JSON]) -> JSON:
-    """A front-end's own part of the status (its refusals); its failure must not break status."""
-    try:
-        return fn()
-    except Exception as exc:  # noqa: BLE001
-        return {"error": repr(exc)}
-
-
-def _loop_kind(loop: asyncio.AbstractEventLoop | None) -> str | None:
-    """Which event loop the service runs on ("uvloop" / "asyncio"), as status tells the operator."""
-    if loop is None:
-        return None
-    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"

@@ -2,10 +2,12 @@
 
 `RobotService` holds its parts, each an object with its own tests: the `Ticker` (ticking.py: the
 tick task, the step, the safety timer), the `Telemetry` (telemetry.py: listeners, events, the
-per-tick record) and the `LinkSupervisor` (link_supervisor.py: connect and reconnect). It answers
-their callbacks (it is the ticker's `TickHost`); the command methods are the `CommandAPI` mixin
-(commands.py) over the declarations of service_core.py. This file holds what ties them together:
-construction, `run()` and the shutdown, SIP intake, state changes and the wire writes.
+per-tick record), the `LinkSupervisor` (link_supervisor.py: connect and reconnect) and the
+`Commands` (commands.py: `submit`, the commands, the motion they decide over). It answers their
+callbacks (it is the ticker's `TickHost` and the commands' `CommandHost`); its public command and
+listener names are `ServiceFront`'s delegates (front.py) and `status()` is status.py's. This file
+holds what ties them together: construction, `run()` and the shutdown, SIP intake, state changes
+and the wire writes.
 
 Concurrency model (docs/service.md has the full story)
 - One event loop owns all state. SIPs arrive as transport callbacks (`_on_sip`); commands arrive as
@@ -26,14 +28,13 @@ import gc
 import logging
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from p3dx_rt.authority import Authority, Principal, ResetPolicy
+from p3dx_rt.authority import Authority, ResetPolicy
 from p3dx_rt.collision import CollisionGuard
 from p3dx_rt.config import ServiceConfig
-from p3dx_rt.control_step import Controller
 from p3dx_rt.loopstats import LoopStats
-from p3dx_rt.mapping import VelocityMapper, quantise_pair
+from p3dx_rt.mapping import quantise_pair
 from p3dx_rt.safety import (
     CommandRejected,
     SafetySupervisor,
@@ -41,16 +42,16 @@ from p3dx_rt.safety import (
     Transition,
 )
 from p3dx_rt.schedule import TickScheduler
-from p3dx_rt.services.runtime.commands import CommandAPI
+from p3dx_rt.services.runtime.commands import Commands, ControllerFactory, default_controller
+from p3dx_rt.services.runtime.front import ServiceFront
 from p3dx_rt.services.runtime.link_supervisor import LinkCallbacks, LinkSupervisor, arcos_link_factory, describe_error
 from p3dx_rt.services.runtime.loop_tools import tune_process
 from p3dx_rt.services.runtime.robot_link import RobotLink
-from p3dx_rt.services.runtime.service_core import ControllerFactory, _default_controller
+from p3dx_rt.services.runtime.status import service_status
 from p3dx_rt.services.runtime.telemetry import LISTENER_KINDS, Telemetry
 from p3dx_rt.services.runtime.ticking import Notifier, Ticker
 from p3dx_rt.services.runtime.trajectory_prep import (
     PreparedTrajectory,
-    _Trajectory,
     check_feasible,
     prepare_trajectory,
 )
@@ -81,7 +82,11 @@ class ServiceFailure(RuntimeError):
     """The service cannot go on (a permanent link error, a crashed task): the process must exit non-zero."""
 
 
-class RobotService(CommandAPI):
+#: the default controller factory under the name the tests and benches import
+_default_controller = default_controller
+
+
+class RobotService(ServiceFront):
     """Loop + safety + driver + controller + systemd notify for one robot.
 
     Commands (`arm`, `disarm`, `start_trajectory`, `teleop`, `stop`, `estop`, `reset`, `heartbeat`,
@@ -101,7 +106,6 @@ class RobotService(CommandAPI):
         self.config = config
         self.clock = clock
         self.T = config.loop.period_s
-        self._controller_factory = controller_factory or _default_controller
         if notifier is None:
             from p3dx_rt.services.runtime.sdnotify import SdNotifier
 
@@ -124,7 +128,6 @@ class RobotService(CommandAPI):
             collision=self.collision,
         )
         self.authority = Authority(ResetPolicy(config.safety.reset_by))
-        self._motion_by: Principal | None = None
         self.status_parts: dict[str, Callable[[], JSON]] = {}  # front-ends' parts of status()
         self.stats = LoopStats(
             warn_s=config.warn_s,
@@ -138,12 +141,9 @@ class RobotService(CommandAPI):
         self.write_errors = 0
         self.estop_writes = 0
         self.last_command: tuple[int, int] = (0, 0)
-        self._traj: _Trajectory | None = None
-        self._controller: Controller | None = None
-        self._mapper: VelocityMapper | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._shutdown = asyncio.Event()
-        self._last_cmd_t: float | None = None
+        self.last_write_t: float | None = None  # when a velocity last reached the wire
         self._started_at = clock()
         self.guard_corrections = 0  # commands lowered after the write by the same SIP's sonar readings
         self._wire: tuple[float, float] = (0.0, 0.0)  # the last gated command written (m/s, rad/s)
@@ -154,6 +154,15 @@ class RobotService(CommandAPI):
             factory = arcos_link_factory(config, clock)
         else:
             factory = functools.partial(client_factory, config.port, clock=clock)
+        self.commands = Commands(
+            self,
+            config=config,
+            safety=self.safety,
+            authority=self.authority,
+            collision=self.collision,
+            clock=clock,
+            controller_factory=controller_factory or default_controller,
+        )
         self.link = LinkSupervisor(factory, self._link_callbacks(), config.reconnect, clock=clock)
         self.ticker = Ticker(
             self,
@@ -196,20 +205,6 @@ class RobotService(CommandAPI):
     def compute_errors(self) -> int:
         return self.ticker.step.compute_errors
 
-    @property
-    def listener_errors(self) -> int:
-        return self.telemetry.listener_errors
-
-    @property
-    def last_telemetry(self) -> JSON | None:
-        """The newest tick's telemetry dict (None before the first tick anyone listened to)."""
-        rec = self.telemetry.last
-        return None if rec is None else rec.as_dict()
-
-    def add_record_listener(self, kind: str, callback: Callable[[Any], None]) -> Callable[[], None]:
-        """Typed records: `TelemetryRecord` per tick ("telemetry"), `RobotState` per SIP ("odom")."""
-        return self.telemetry.add_record_listener(kind, callback)
-
     def interrupt_step(self) -> bool:
         """Thread-safe: abort an inline step in progress (call it before handing `estop()` to the loop)."""
         return self.ticker.interrupt_step()
@@ -221,30 +216,31 @@ class RobotService(CommandAPI):
             loop.call_soon_threadsafe(self.estop, source)
         self.interrupt_step()  # after queueing: the loop runs estop() as soon as the step is aborted
 
-    # ================================================================= the ticker's host
-    def current_trajectory(self) -> _Trajectory | None:
-        return self._traj
-
-    def end_trajectory(self) -> None:
-        self._traj = None
-
-    def current_controller(self) -> tuple[Controller | None, VelocityMapper | None]:
-        return self._controller, self._mapper
-
     def tasks_alive(self) -> bool:
         return self.failure is None and all(not t.done() for t in self._tasks)
 
-    def _schedule_check(self) -> None:
+    def schedule_check(self) -> None:
         self.ticker.schedule_check()
 
-    def _event(self, kind: str, payload: JSON) -> None:
+    def event(self, kind: str, payload: JSON) -> None:
         self.telemetry.event(kind, payload)
+
+    def new_motion(self) -> None:
+        self.ticker.step.quarantine_left = 0  # a new motion does not inherit a hung-controller count
+
+    def tick_index(self) -> int:
+        sched = self.ticker.scheduler
+        return sched.k if sched is not None else 0
+
+    def request_shutdown(self) -> None:
+        """Ask `run()` to stop the robot and return (safe to call from a signal handler on the loop)."""
+        self._shutdown.set()
 
     # ================================================================= state changes
     def _on_transition(self, tr: Transition) -> None:
         log.info("state %s -> %s (%s)", tr.old.value, tr.new.value, tr.reason)
         if tr.old is S.RUNNING and tr.new is not S.RUNNING:
-            self._traj = None
+            self.commands.motion.traj = None
             if tr.new is not S.ESTOP:
                 self._write_zero()  # now, not at the next tick
         self.telemetry.publish("state", tr.as_dict())
@@ -254,7 +250,7 @@ class RobotService(CommandAPI):
     def _on_safety_event(self, kind: str, payload: JSON) -> None:
         if kind in ("fault", "estop", "warning"):
             log.warning("%s: %s", kind, payload)
-        self._event(kind, payload)
+        self.event(kind, payload)
 
     # ================================================================= run
     async def run(self) -> None:
@@ -263,8 +259,7 @@ class RobotService(CommandAPI):
         for warning in self.config.warnings():
             log.warning("%s", warning)
         # build the controller (and import numpy/pydantic models) now, not inside the first command
-        if self._controller is None:
-            self._controller, self._mapper = self._controller_factory(self.config)
+        self.commands.ensure_controller()
         import p3dx_rt.drivers.client  # noqa: F401 - import everything before the first tick
         import p3dx_rt.mapping  # noqa: F401 - (the write path)
         import p3dx_rt.trajectories  # noqa: F401
@@ -305,7 +300,7 @@ class RobotService(CommandAPI):
         with contextlib.suppress(Exception):
             self._write_zero()
         with contextlib.suppress(Exception):
-            self._event("service_failure", {"reason": why})
+            self.event("service_failure", {"reason": why})
         self._shutdown.set()
 
     async def _shutdown_sequence(self, conn: asyncio.Task[None], tick: asyncio.Task[None]) -> None:
@@ -383,7 +378,7 @@ class RobotService(CommandAPI):
         if retry_in_s is None:
             self.fail(f"cannot connect to {self.config.port}: {why} (permanent; not retrying)")
             return
-        self._event("connect_failed", {"error": why, "retry_in_s": retry_in_s})
+        self.event("connect_failed", {"error": why, "retry_in_s": retry_in_s})
         log.warning("connect to %s failed: %s (retry in %.2f s)", self.config.port, why, retry_in_s)
 
     def _link_lost(self, why: str) -> None:
@@ -455,13 +450,13 @@ class RobotService(CommandAPI):
         self.commands_written += 1
         self._wire = (v, w)
         self.last_command = cmd
-        self._last_cmd_t = self.clock()
+        self.last_write_t = self.clock()
 
     def _write_zero(self) -> None:
         self.safety.limiter.reset()
         self._write_velocity(0.0, 0.0)
 
-    # the ticker's names for the same two (`TickHost`): no extra hop on the hot path
+    # the hosts' names for the wire writes (`TickHost`, `CommandHost`): no extra hop on the hot path
     write_velocity = _write_velocity
     write_zero = _write_zero
 
@@ -486,11 +481,10 @@ class RobotService(CommandAPI):
             self.write_errors += 1
             log.warning("ENABLE %d write failed: %r", int(on), exc)
 
-    def _reset_motion(self) -> None:
-        self._traj = None
-        self.ticker.step.quarantine_left = 0  # a new motion does not inherit a hung-controller count
-        if self._controller is not None:
-            self._controller.reset()
-        if self._mapper is not None:
-            self._mapper.reset()
-        self.safety.limiter.reset()
+    write_estop = _write_estop
+    send_enable = _send_enable
+
+    # ================================================================= status
+    def status(self) -> JSON:
+        """Every part's state for the operator (`status` on the seam; the schema is `ServiceStatus`)."""
+        return service_status(self, started_at=self._started_at, loop=self._loop)
