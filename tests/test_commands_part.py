@@ -407,4 +407,3 @@ def test_odometry_reset_needs_a_link_rest_and_no_motion(rig: Rig) -> None:
     assert ok.result["previous_pose"] == {"x": 1.5, "y": -0.5, "theta": 0.25}
     assert rig.host.latest is client.latest  # the new frame's state, before the next SIP
     assert rig.host.events[-1][0] == "odometry_reset"
-
