@@ -19,6 +19,16 @@ Rules (each has a row in tests/test_contract.py):
   default policy `latcher`, the principal that latched the e-stop (by identity); an e-stop that no
   live principal latched (a bare put, the fleet e-stop, the STOP button) may be reset by any live
   principal. Under the policy `operator`, any live principal may reset any e-stop.
+
+Identity is the name, not the session. A Zenoh principal's `ident` is its owner name (the token's
+tag is only in `detail`); a ROS 2 principal's is its node (session zid / node id), unique per run.
+Two live Zenoh sessions never share a name: the front refuses the second one's arm, reset and
+motion from rest (`name_taken`), because only the front sees the tokens. A second session of a
+name is therefore the same operator coming back (the CLI opens one session per command: `client
+estop` and then `client reset` are two tags), and it may reset the e-stop its name latched. It
+cannot feed a motion the first session runs: the stream's lease is the capability, and the safety
+supervisor refuses any other (`lease_mismatch`) whatever these rules decided.
+tests/test_commands_part.py holds both.
 """
 
 from __future__ import annotations

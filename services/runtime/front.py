@@ -116,7 +116,8 @@ class ServiceFront:
         self.commands.motion.traj = None
 
     def current_controller(self) -> tuple[Controller | None, VelocityMapper | None]:
-        return self.commands.current_controller()
+        m = self.commands.motion  # read here, not through a second call: the step asks every tick
+        return m.controller, m.mapper
 
     def _reset_motion(self) -> None:
         self.commands.reset_motion()
