@@ -113,7 +113,7 @@ class ServiceFront:
         return self.commands.motion.traj
 
     def end_trajectory(self) -> None:
-        self.commands.motion.traj = None
+        self.commands.end_trajectory()
 
     def current_controller(self) -> tuple[Controller | None, VelocityMapper | None]:
         m = self.commands.motion  # read here, not through a second call: the step asks every tick

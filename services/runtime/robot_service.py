@@ -240,7 +240,7 @@ class RobotService(ServiceFront):
     def _on_transition(self, tr: Transition) -> None:
         log.info("state %s -> %s (%s)", tr.old.value, tr.new.value, tr.reason)
         if tr.old is S.RUNNING and tr.new is not S.RUNNING:
-            self.commands.motion.traj = None
+            self.commands.end_trajectory()
             if tr.new is not S.ESTOP:
                 self._write_zero()  # now, not at the next tick
         self.telemetry.publish("state", tr.as_dict())
