@@ -5,6 +5,9 @@ and ENABLEs are recorded, and there is no link (a scripted client only where odo
 one). The safety supervisor, the authority, the collision guard and the trajectory preparation are
 the real ones; time is a `VirtualClock`. Every refusal is checked to change nothing: no write, no
 ENABLE, the same state, the same motion.
+
+The last test is the Zenoh front's half of the identity rule (a real service and real sessions on
+loopback): what the authority compares is the name, and the front keeps a name to one live session.
 """
 
 from __future__ import annotations
@@ -12,9 +15,12 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from support import service_config
+from support import service_config, wait_for
 from support.clock import VirtualClock
+from support.zenoh_service import zenoh_service
 
+import p3dx_rt
+from p3dx_rt import RobotRefused
 from p3dx_rt.authority import LOCAL, Authority, Front, Principal, Refusal, ResetPolicy, anonymous
 from p3dx_rt.collision import CollisionGuard
 from p3dx_rt.safety import SafetySupervisor, ServiceState, Transition
@@ -407,3 +413,28 @@ def test_odometry_reset_needs_a_link_rest_and_no_motion(rig: Rig) -> None:
     assert ok.result["previous_pose"] == {"x": 1.5, "y": -0.5, "theta": 0.25}
     assert rig.host.latest is client.latest  # the new frame's state, before the next SIP
     assert rig.host.events[-1][0] == "odometry_reset"
+
+
+# ---------------------------------------------------------------- the front's half of the identity rule
+
+
+async def test_over_zenoh_a_second_live_session_of_a_name_cannot_reset_until_the_first_is_gone() -> None:
+    """What the authority leaves to the Zenoh front (p3dx_rt/authority.py): while alice's first session
+    lives, a second session under her name is refused (`name_taken`) and the e-stop stays; once the
+    first session's token is gone, the second one is alice coming back and may reset it."""
+    async with zenoh_service("cmdpart", lease_s=0.6) as zs:
+        svc, tokens = zs.svc, zs.bridge.tokens
+        async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as second:
+            async with p3dx_rt.connect(robot=zs.name, connect=zs.ep, owner="alice") as first:
+                await wait_for(lambda: len(tokens.get("alice", ())) == 2, timeout=5)
+                assert await first.estop("panel") == "ESTOP"
+                latch = svc.authority.latch
+                assert latch is not None and latch.by.ident == "alice" and not latch.by.anonymous
+                await wait_for(svc.safety.at_rest, timeout=5)
+                with pytest.raises(RobotRefused) as taken:
+                    await second.reset()
+                assert (taken.value.code, taken.value.owner) == ("name_taken", "alice")
+                assert svc.state is S.ESTOP and svc.safety.estop_latched
+            await wait_for(lambda: len(tokens.get("alice", ())) == 1, timeout=5)
+            await second.reset()
+            assert svc.state is S.IDLE
