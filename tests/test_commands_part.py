@@ -247,6 +247,22 @@ def test_a_second_principal_cannot_take_or_feed_a_running_motion(rig: Rig) -> No
     assert rig.commands.motion_owner() == ALICE and rig.safety.state is S.RUNNING
 
 
+@pytest.mark.parametrize("kind", ["teleop", "trajectory"])
+def test_a_motion_started_in_process_belongs_to_the_local_caller(rig: Rig, kind: str) -> None:
+    """The in-process methods act as the local principal (the demo room drives `teleop` directly):
+    a remote principal can neither feed nor take over the stream they started."""
+    rig.armed(ALICE)
+    if kind == "teleop":
+        rig.commands.teleop(0.2, 0.0)
+    else:
+        rig.commands.start_trajectory(dict(LINE))
+    assert rig.commands.motion_owner() == LOCAL
+    before = rig.host.wire()
+    r = rig.teleop(ALICE, 0.5)
+    assert not r.ok and r.code is Refusal.NOT_OWNER and r.owner == "local:local", r
+    assert rig.host.wire()[:3] == before[:3] and rig.commands.motion_owner() == LOCAL
+
+
 def test_a_second_session_of_the_same_name_cannot_feed_the_motion_without_its_lease(rig: Rig) -> None:
     """The authority compares names (ident): alice's second session passes it, and the stream's
     lease stops it. The Zenoh front refuses such a session before (`name_taken`): the core holds too."""

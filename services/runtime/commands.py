@@ -223,7 +223,7 @@ class Commands:
                 latch_on_timeout=r.latch_on_timeout,
                 timeout_s=r.timeout_s,
             )
-            if owner is None:
+            if owner is None:  # this request started the stream
                 self.motion.by = p
             return res
         if isinstance(r, api.StartTrajectory):
@@ -293,6 +293,7 @@ class Commands:
         token = secrets.token_hex(16) if owner is not None else None
         res = sup.start_trajectory(owner, token)
         traj = self.motion.traj = _Trajectory(prep.spec, prep.built, k0, owner)
+        self.motion.by = LOCAL  # called directly, the caller is the local principal; `submit` names its own
         self._host.schedule_check()
         plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
         motion_s = cast("float | None", plan["duration_s"]) if plan else traj.duration
@@ -364,9 +365,11 @@ class Commands:
         res = sup.teleop(
             v_m_s, omega_rad_s, owner, token, source=source, latch_on_timeout=latch_on_timeout, timeout_s=timeout_s
         )
-        if starting and owner is not None:
-            res["lease"] = token
-            res["lease_s"] = sup.timeouts.teleop_setpoint_s if timeout_s is None else timeout_s
+        if starting:
+            self.motion.by = LOCAL  # as in start_trajectory: `submit` names its own principal after
+            if owner is not None:
+                res["lease"] = token
+                res["lease_s"] = sup.timeouts.teleop_setpoint_s if timeout_s is None else timeout_s
         self.motion.traj = None
         # write at once (setpoint latency), through the same gate and limiter as the tick
         last = self._host.last_write_t
