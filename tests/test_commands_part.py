@@ -250,7 +250,8 @@ def test_a_second_principal_cannot_take_or_feed_a_running_motion(rig: Rig) -> No
 @pytest.mark.parametrize("kind", ["teleop", "trajectory"])
 def test_a_motion_started_in_process_belongs_to_the_local_caller(rig: Rig, kind: str) -> None:
     """The in-process methods act as the local principal (the demo room drives `teleop` directly):
-    a remote principal can neither feed nor take over the stream they started."""
+    a remote principal can neither feed nor take over the lease-less stream they started. (Named
+    with an owner, the motion is that owner's lease's: see the next test.)"""
     rig.armed(ALICE)
     if kind == "teleop":
         rig.commands.teleop(0.2, 0.0)
@@ -261,6 +262,16 @@ def test_a_motion_started_in_process_belongs_to_the_local_caller(rig: Rig, kind:
     r = rig.teleop(ALICE, 0.5)
     assert not r.ok and r.code is Refusal.NOT_OWNER and r.owner == "local:local", r
     assert rig.host.wire()[:3] == before[:3] and rig.commands.motion_owner() == LOCAL
+
+
+def test_an_in_process_motion_named_for_an_owner_is_held_by_its_lease(rig: Rig) -> None:
+    rig.armed(ALICE)
+    lease = rig.commands.teleop(0.2, 0.0, owner="op")["lease"]
+    assert isinstance(lease, str)
+    before = rig.host.wire()
+    r = rig.teleop(ALICE, 0.5)
+    assert not r.ok and r.code is Refusal.LEASE_MISMATCH and r.owner == "op", r
+    assert rig.host.wire()[:3] == before[:3]
 
 
 def test_a_second_session_of_the_same_name_cannot_feed_the_motion_without_its_lease(rig: Rig) -> None:

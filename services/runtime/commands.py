@@ -293,7 +293,8 @@ class Commands:
         token = secrets.token_hex(16) if owner is not None else None
         res = sup.start_trajectory(owner, token)
         traj = self.motion.traj = _Trajectory(prep.spec, prep.built, k0, owner)
-        self.motion.by = LOCAL  # called directly, the caller is the local principal; `submit` names its own
+        if owner is None:  # no lease guards it: the local caller holds it (`submit` names its own after)
+            self.motion.by = LOCAL
         self._host.schedule_check()
         plan = prep.plan_info(st)  # as the first tick plans it from the robot's pose
         motion_s = cast("float | None", plan["duration_s"]) if plan else traj.duration
@@ -365,11 +366,11 @@ class Commands:
         res = sup.teleop(
             v_m_s, omega_rad_s, owner, token, source=source, latch_on_timeout=latch_on_timeout, timeout_s=timeout_s
         )
-        if starting:
-            self.motion.by = LOCAL  # as in start_trajectory: `submit` names its own principal after
-            if owner is not None:
-                res["lease"] = token
-                res["lease_s"] = sup.timeouts.teleop_setpoint_s if timeout_s is None else timeout_s
+        if starting and owner is None:
+            self.motion.by = LOCAL  # as in start_trajectory: no lease guards the stream
+        if starting and owner is not None:
+            res["lease"] = token
+            res["lease_s"] = sup.timeouts.teleop_setpoint_s if timeout_s is None else timeout_s
         self.motion.traj = None
         # write at once (setpoint latency), through the same gate and limiter as the tick
         last = self._host.last_write_t
