@@ -12,7 +12,8 @@ given (the principal, the current motion owner) and never looks at a clock or a 
 
 Rules (each has a row in tests/test_contract.py):
 
-- motion (teleop, trajectory) needs a live principal; while a motion runs, only its owner may feed it;
+- motion (teleop, trajectory) needs a live principal; while a motion runs, only its owner may feed it
+  (a motion the in-process caller started without an owner name is the local principal's);
 - arm needs a live principal;
 - stop and e-stop are accepted from anyone; the e-stop remembers who latched it;
 - reset needs a live principal, the robot at rest (the safety supervisor checks that) and, under the
