@@ -23,6 +23,7 @@ The replay and calibrate rows (further down) drive their own front-ends (front-e
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 import time
 from collections.abc import AsyncIterator
@@ -382,9 +383,17 @@ async def _finish(proc: asyncio.subprocess.Process, timeout: float = 20) -> tupl
     try:
         _, err = await asyncio.wait_for(proc.communicate(), timeout=timeout)
     except TimeoutError:
+        alive = proc.returncode is None
         proc.kill()
         await proc.wait()
-        raise
+        said = b""
+        if proc.stderr is not None:  # a child that inherited the pipe may hold it open: read what is there
+            with contextlib.suppress(TimeoutError):
+                said = await asyncio.wait_for(proc.stderr.read(), timeout=2)
+        where = "calibrate itself" if alive else "a process holding its stderr (the service child)"
+        raise AssertionError(
+            f"not finished in {timeout} s: {where}; its stderr:\n{said.decode(errors='replace')}"
+        ) from None
     return int(proc.returncode or 0), err.decode()
 
 

@@ -130,3 +130,63 @@ def test_the_package_list_matches_the_folders() -> None:
             found.add(".".join([pkg, *rel]))
     missing = sorted(found - set(packages))
     assert missing == [], f"add to [tool.setuptools] packages in pyproject.toml: {missing}"
+
+
+def test_every_service_entry_point_leaves_without_finalization() -> None:
+    """A `python -m` module of services/ may hold Zenoh sessions: it ends through
+    `process_exit.leave`, never `sys.exit` (a Zenoh thread during finalization aborts or hangs it)."""
+    mains = []
+    for path in sorted((ROOT / "services").rglob("*.py")):
+        text = path.read_text()
+        if 'if __name__ == "__main__":' not in text:
+            continue
+        block = text.split('if __name__ == "__main__":', 1)[1]
+        mains.append(path.relative_to(ROOT).as_posix())
+        assert "leave(" in block or "entry()" in block, f"{path}: its __main__ block does not end through leave()"
+        assert "sys.exit" not in block, f"{path}: sys.exit in its __main__ block"
+    assert len(mains) >= 3, mains
+
+
+def test_the_calibrate_service_child_exits_at_once_when_its_parent_goes() -> None:
+    """The child `calibrate --port` starts: ready on its bridge, then its stdin closed (the parent
+    gone) ends it with 0, promptly, and it holds no pipe of the parent's after that."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    robot = subprocess.Popen(
+        [sys.executable, "-m", "p3dx_rt.services.cli", "fake-robot", "--listen", f"tcp://127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        with socket.socket() as s2:
+            s2.bind(("127.0.0.1", 0))
+            zport = s2.getsockname()[1]
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end:
+            with socket.socket() as c:
+                if c.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        child = subprocess.Popen(
+            [sys.executable, "-m", "p3dx_rt.services.remote.calib_service", "--port", f"tcp://127.0.0.1:{port}"]
+            + ["--robot-id", "t", "--listen", f"tcp/127.0.0.1:{zport}"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert child.stdout is not None and child.stdin is not None
+        assert child.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        child.stdin.close()
+        child.stdin = None  # closed by hand: communicate() only reads
+        _, err = child.communicate(timeout=15)
+        assert child.returncode == 0, err
+        assert time.monotonic() - t0 < 10, err
+    finally:
+        robot.terminate()
+        robot.wait(10)

@@ -469,7 +469,12 @@ async def test_a_held_reset_does_not_undo_a_stop_that_came_while_it_waited(rig: 
     assert rig.svc.state is S.ESTOP
 
 
-async def test_a_flood_of_tokenless_calls_holds_a_bounded_few_and_stops_still_pass(rig: Rig) -> None:
+async def test_a_flood_of_tokenless_calls_holds_a_bounded_few_and_stops_still_pass(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a grace the flood's arrival cannot outlast, even on a loaded machine: the first held calls
+    # released while the last still arrive would be held again and count twice
+    monkeypatch.setattr("p3dx_rt.services.ros2.node.TOKEN_GRACE_S", 3.0)
     peer = rig.peer
     await peer.call("enable_motors")
     late_client(peer, "enable_motors", 96)  # never declared

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import os
 import sys
 from collections.abc import Sequence
+
+from p3dx_rt.services.zenoh.process_exit import leave
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -105,20 +106,9 @@ def _quiet_stdout() -> None:
 
 
 def entry() -> None:
-    """The `p3dx-rt` executable: `main`, then leave without the interpreter's finalization.
-
-    Zenoh's own threads call into Python (subscriber callbacks, a query's replies); one that does
-    so while the interpreter finalizes aborts the whole process (SIGABRT, "FATAL: exception not
-    rethrown") after the command's work is done, so the exit code lies. Everything the command
-    wrote is flushed first; logging's handlers are closed as at a normal exit."""
-    code = main()
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe or stream: nothing left to write
-            pass
-    os._exit(code)
+    """The `p3dx-rt` executable: `main`, then leave without the interpreter's finalization
+    (`zenoh.process_exit` says why), with the command's own exit code."""
+    leave(main())
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
+from p3dx_rt.services.zenoh.process_exit import leave
+
 if TYPE_CHECKING:
     import zenoh
 
@@ -385,4 +387,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    leave(main())

@@ -22,6 +22,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from p3dx_rt.services.zenoh.process_exit import leave
+
 
 def open_router(
     config_path: str | None = None,
@@ -178,4 +180,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    leave(main())
