@@ -7,6 +7,7 @@ Blocking Zenoh calls of the test's client (get) run in threads: the service shar
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import secrets
@@ -339,7 +340,75 @@ async def test_telemetry_and_odom_are_built_only_while_someone_subscribes(rig):
 
 
 @pytest.mark.slow
+class Child:
+    """A child CLI the test ends itself: its stdout lines as they come, stderr kept for messages."""
+
+    def __init__(self, proc: asyncio.subprocess.Process) -> None:
+        self.proc = proc
+        self.lines: list[str] = []
+        self.err = b""
+        self.changed = asyncio.Event()
+        self._reading = asyncio.gather(self._read_out(), self._read_err())
+
+    @classmethod
+    async def start(cls, *argv: str) -> Child:
+        proc = await asyncio.create_subprocess_exec(
+            *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+        )
+        return cls(proc)
+
+    async def _read_out(self) -> None:
+        assert self.proc.stdout is not None
+        async for raw in self.proc.stdout:
+            self.lines.append(raw.decode(errors="replace").rstrip("\n"))
+            self.changed.set()
+        self.changed.set()
+
+    async def _read_err(self) -> None:
+        assert self.proc.stderr is not None
+        self.err = await self.proc.stderr.read()
+
+    async def wait_line(self, pred, timeout: float) -> str:
+        """The first stdout line matching `pred`; fails early (with what it said) if the child exits."""
+        end = time.monotonic() + timeout
+        while True:
+            hit = next((ln for ln in self.lines if pred(ln)), None)
+            if hit is not None:
+                return hit
+            if self.proc.stdout is not None and self.proc.stdout.at_eof():
+                raise AssertionError(f"child exited without that line: {self.lines} {self.err!r}")
+            if time.monotonic() > end:
+                raise AssertionError(f"no such line in {timeout} s: {self.lines}")
+            self.changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.changed.wait(), max(0.01, end - time.monotonic()))
+
+    async def end(self, sig: int, timeout: float = 15.0) -> int:
+        """Send `sig` (what an operator or systemd sends) and wait for the exit code."""
+        self.proc.send_signal(sig)
+        code = await asyncio.wait_for(self.proc.wait(), timeout)
+        await asyncio.wait_for(self._reading, timeout)
+        return code
+
+    async def kill(self) -> None:
+        if self.proc.returncode is None:
+            self.proc.kill()
+            await self.proc.wait()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self._reading, 5)
+
+
+def recorded_keys(path) -> list[str]:
+    """Last key segment of each complete JSONL line written so far (the last one may be half written)."""
+    if not path.exists():
+        return []
+    return [json.loads(ln)["key"].rsplit("/", 1)[-1] for ln in path.read_text().split("\n")[:-1] if ln]
+
+
 async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
+    """The recorder and the watcher are up and receiving before the line starts, and the test ends
+    them after it: a child that starts slowly under load only waits longer, it misses nothing."""
+    import signal
     import subprocess
     import sys
 
@@ -353,16 +422,26 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["state"] == "IDLE"
     rec = tmp_path / "r.jsonl"
-    recording = asyncio.create_task(run("record", str(rec), "--duration", "2.5"))
-    watching = asyncio.create_task(run("watch", "--duration", "2.5", "--every", "0.5"))
-    await asyncio.sleep(0.8)
-    out = await run("line", "--speed", "0.2", "--length", "0.3", "--quiet")
-    assert out.returncode == 0 and "line started" in out.stdout, out.stderr
-    rec_out, watch_out = await recording, await watching
-    assert rec_out.returncode == 0 and watch_out.returncode == 0
-    lines = watch_out.stdout.splitlines()
-    assert any(f"{rid}: t=" in ln and "RUNNING" in ln for ln in lines), lines  # plain lines: no TTY
-    keys = [json.loads(ln)["key"].rsplit("/", 1)[-1] for ln in rec.read_text().splitlines()]
+    recorder = await Child.start(*base, "record", str(rec), "--flush", "0.1")
+    watcher = await Child.start(*base, "watch", "--every", "0.25")
+    try:
+        # live: telemetry reached each child (its subscriptions are declared at the service)
+        await watcher.wait_line(lambda ln: ln.startswith(f"{rid}: t="), timeout=20)  # plain lines: no TTY
+        await recorder.wait_line(lambda ln: ln.startswith("recording "), timeout=20)
+        await wait_for(lambda: {"telemetry", "odom"} <= set(recorded_keys(rec)), timeout=20)
+        out = await run("line", "--speed", "0.2", "--length", "0.3", "--quiet")
+        assert out.returncode == 0 and "line started" in out.stdout, out.stderr
+        assert "trajectory finished" in out.stdout, out.stdout
+        # the line's state changes were published before its CLI saw the end; the file catches up
+        await wait_for(lambda: "state" in recorded_keys(rec), timeout=10)
+        rec_code, watch_code = await recorder.end(signal.SIGTERM), await watcher.end(signal.SIGINT)
+    finally:
+        await recorder.kill()
+        await watcher.kill()
+    assert rec_code == 0 and watch_code == 0, (recorder.err, watcher.err)
+    assert recorder.lines[-1].startswith("recorded "), recorder.lines
+    assert any(f"{rid}: t=" in ln and "RUNNING" in ln for ln in watcher.lines), watcher.lines
+    keys = recorded_keys(rec)
     assert {"telemetry", "odom", "state"} <= set(keys)
     # the plot reads the file, the MCAP recording listens: independent, so side by side
     plot, mcap = await asyncio.gather(
