@@ -13,6 +13,8 @@ import math
 import secrets
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -368,7 +370,7 @@ class Child:
         assert self.proc.stderr is not None
         self.err = await self.proc.stderr.read()
 
-    async def wait_line(self, pred, timeout: float) -> str:
+    async def wait_line(self, pred: Callable[[str], bool], timeout: float) -> str:
         """The first stdout line matching `pred`; fails early (with what it said) if the child exits."""
         end = time.monotonic() + timeout
         while True:
@@ -398,7 +400,7 @@ class Child:
             await asyncio.wait_for(self._reading, 5)
 
 
-def recorded_keys(path) -> list[str]:
+def recorded_keys(path: Path) -> list[str]:
     """Last key segment of each complete JSONL line written so far (the last one may be half written)."""
     if not path.exists():
         return []
