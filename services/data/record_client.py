@@ -186,7 +186,7 @@ def record(args: argparse.Namespace, remote: RemoteRobot, stop_exc: type[BaseExc
     try:
         while args.duration is None or time.monotonic() - t0 < args.duration:
             if "status" in keys and time.monotonic() >= next_status:
-                _record_status(remote, rec)
+                _record_status(remote, rec, stop_exc)
                 next_status = math.inf if args.status_every == 0 else time.monotonic() + args.status_every
             time.sleep(0.05)
     except (KeyboardInterrupt, stop_exc):
@@ -201,11 +201,14 @@ def record(args: argparse.Namespace, remote: RemoteRobot, stop_exc: type[BaseExc
     return OK
 
 
-def _record_status(remote: RemoteRobot, rec: Recorder) -> None:
+def _record_status(remote: RemoteRobot, rec: Recorder, stop_exc: type[BaseException]) -> None:
+    """One status query into the recording; a SIGTERM that lands during it still ends the recording."""
     try:
         for r in remote.session.get(f"{remote.prefix}/status", timeout=remote.timeout):
             if r.ok is not None:
                 rec.submit(f"{remote.prefix}/status", r.ok.payload.to_bytes())
+    except stop_exc:
+        raise
     except Exception:  # noqa: BLE001 - a missing status is not worth stopping the recording
         pass
 
