@@ -456,15 +456,16 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
     assert mcap.returncode == 0 and (tmp_path / "x.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n", mcap.stderr
 
 
-async def test_cli_record_ends_on_sigterm_that_lands_during_its_status_query(tmp_path):
-    """systemd stops a recorder with SIGTERM; one that arrives while the status query waits for its
-    answer ends the recording too (it was taken for a failed query and the recorder ran on)."""
+@pytest.mark.parametrize("sub", ["record", "watch"])
+async def test_cli_record_and_watch_end_on_sigterm_that_lands_during_a_status_query(tmp_path, sub):
+    """systemd stops a recorder or a watcher with SIGTERM; one that arrives while a status query waits
+    for its answer ends it too (it was taken for a failed query and the child ran on)."""
     import signal
     import sys
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     service = zenoh.open(zc.service_config([ep]))
-    held: list[zenoh.Query] = []  # unanswered: the recorder's get waits for its --timeout
+    held: list[zenoh.Query] = []  # unanswered: the child's get waits for its --timeout
     asked = threading.Event()
 
     def on_query(q: zenoh.Query) -> None:
@@ -472,22 +473,23 @@ async def test_cli_record_ends_on_sigterm_that_lands_during_its_status_query(tmp
         asked.set()
 
     queryable = service.declare_queryable("p3dx/slow1/status", on_query)
-    rec = tmp_path / "r.jsonl"
-    recorder = await Child.start(
+    argv = ["record", str(tmp_path / "r.jsonl")] if sub == "record" else ["watch", "--every", "0.2"]
+    child = await Child.start(
         sys.executable, "-m", "p3dx_rt.services.cli", "client", "--robot", "slow1", "--connect", ep,
-        "--timeout", "30", "record", str(rec),
+        "--timeout", "30", *argv,
     )  # fmt: skip
     try:
-        await recorder.wait_line(lambda ln: ln.startswith("recording "), timeout=20)
         await wait_for(asked.is_set, timeout=20)
         # within 20 s: the signal ended it, not the query's 30 s timeout
-        code = await recorder.end(signal.SIGTERM, timeout=20)
+        code = await child.end(signal.SIGTERM, timeout=20)
     finally:
-        await recorder.kill()
+        await child.kill()
         queryable.undeclare()
         held.clear()
         service.close()
-    assert code == 0 and recorder.lines[-1].startswith("recorded "), (recorder.lines, recorder.err)
+    assert code == 0, (child.lines, child.err)
+    if sub == "record":
+        assert child.lines[-1].startswith("recorded "), child.lines
 
 
 async def test_attach_opens_in_background_and_retries_until_the_router_is_up(tmp_path):

@@ -206,6 +206,17 @@ def _guard_flag(latest: _Latest, rid: str, tel: S.Telemetry) -> str:
     return "  guard=OFF" if off else ""
 
 
+def _note_guard(latest: _Latest, rid: str, robot: SyncRobot) -> None:
+    """Whether the robot's collision guard is switched off; a SIGTERM during the query still ends the watch."""
+    try:
+        if guard_disabled(robot.status_dict()):
+            latest.guard_off.add(rid)
+    except Interrupted:
+        raise
+    except Exception:  # noqa: BLE001 - not up yet: the dashboard waits for it
+        pass
+
+
 def watch(args: argparse.Namespace, robot: SyncRobot) -> int:
     """`robot`: the SDK's blocking robot (`connect_sync`); its session carries the subscriptions."""
     remote = robot.remote
@@ -215,13 +226,6 @@ def watch(args: argparse.Namespace, robot: SyncRobot) -> int:
     subs = [remote.session.declare_subscriber(f"{pre}/{k}", latest.on(k)) for k in ("telemetry", "state", "events")]
     if not one:
         subs.append(remote.session.liveliness().declare_subscriber("p3dx/*/alive", latest.on_alive, history=True))
-    else:
-        try:
-            if guard_disabled(robot.status_dict()):
-                latest.guard_off.add(args.robot)
-        except Exception:  # noqa: BLE001 - not up yet: the dashboard waits for it
-            pass
-    t0 = time.monotonic()
 
     noted: list[bool] = [False]
 
@@ -237,6 +241,9 @@ def watch(args: argparse.Namespace, robot: SyncRobot) -> int:
         return None
 
     try:
+        if one:
+            _note_guard(latest, args.robot, robot)
+        t0 = time.monotonic()
         if sys.stdout.isatty() and not args.plain:
             from rich.live import Live
 
