@@ -439,7 +439,7 @@ async def test_cli_status_watch_record_against_the_service(rig, tmp_path):
         assert "trajectory finished" in out.stdout, out.stdout
         # the line's state changes were published before its CLI saw the end; the file catches up
         await wait_for(lambda: "state" in recorded_keys(rec), timeout=10)
-        rec_code, watch_code = await recorder.end(signal.SIGTERM), await watcher.end(signal.SIGINT)
+        rec_code, watch_code = await asyncio.gather(recorder.end(signal.SIGTERM), watcher.end(signal.SIGINT))
     finally:
         await recorder.kill()
         await watcher.kill()
