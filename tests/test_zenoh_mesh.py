@@ -168,8 +168,9 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
             lambda s: states.append((time.monotonic(), json.loads(s.payload.to_bytes()).get("state"))),
         )
         stack.callback(sub.undeclare)
-        m.kill_router("a")  # SIGKILL: robot mesh-a loses its router
-        t_kill = time.monotonic()
+        # SIGKILL: robot mesh-a loses its router. t_kill is the instant the signal went out: the robot
+        # may stop before the kill call returns (it does under load), and that stop is the kill's
+        t_kill = m.kill_router("a")
         # it stops by the dead-man rules (its owner's token vanished with the route) ...
         stops = ("STOPPING", "READY", "FAULT")
 
@@ -182,7 +183,16 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
             hist = status(op, "mesh-a").get("service", {}).get("history", [])
             return next((h["t"] for h in hist if h["to"] in stops and h["t"] >= t_kill), None)
 
-        t_stop = wait_until(stopped_at, timeout=10)
+        try:
+            t_stop = wait_until(stopped_at, timeout=10)
+        except AssertionError:
+            st = status(op, "mesh-a")
+            raise AssertionError(
+                f"no stop seen within 10 s of the kill: states {[(round(t - t_kill, 3), s) for t, s in states]}; "
+                f"alive {alive_robots(op)}; status state {st.get('state')}; "
+                f"history {[(round(h['t'] - t_kill, 3), h['to'], h.get('reason')) for h in st.get('service', {}).get('history', [])]}; "
+                f"log {m.log_of('mesh-a')[-3000:]}"
+            ) from None
         assert t_stop - t_kill <= 1.5, t_stop - t_kill
         # ... reconnects through router b ...
         wait_until(lambda: "mesh-a" in alive_robots(op), timeout=5)

@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -140,12 +141,19 @@ class LocalMesh:
     def log_of(self, name: str) -> str:
         return (self.dir / f"{name}.log").read_text(errors="replace")
 
-    def kill_router(self, name: str) -> None:
-        """SIGKILL one router (its PID only)."""
+    def kill_router(self, name: str) -> float:
+        """SIGKILL one router (its PID only); returns `time.monotonic()` taken just before the signal.
+
+        Time what the kill causes from that instant, not from this call's return: the routers' peers
+        and clients see the link drop while this process is still waiting to reap the router, and
+        under load they may have reacted (a robot stopped) before the wait returns.
+        """
         proc = self.routers[name].proc
+        t_sent = time.monotonic()
         if proc is not None and proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             proc.wait(5)
+        return t_sent
 
     def close(self) -> None:
         for p in self.services.values():
