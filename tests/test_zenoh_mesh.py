@@ -187,11 +187,11 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
             t_stop = wait_until(stopped_at, timeout=10)
         except AssertionError:
             st = status(op, "mesh-a")
+            hist = [(round(h["t"] - t_kill, 3), h["to"], h["reason"]) for h in st.get("service", {}).get("history", [])]
             raise AssertionError(
-                f"no stop seen within 10 s of the kill: states {[(round(t - t_kill, 3), s) for t, s in states]}; "
-                f"alive {alive_robots(op)}; status state {st.get('state')}; "
-                f"history {[(round(h['t'] - t_kill, 3), h['to'], h.get('reason')) for h in st.get('service', {}).get('history', [])]}; "
-                f"log {m.log_of('mesh-a')[-3000:]}"
+                f"no stop seen within 10 s of the kill (times from the kill): "
+                f"states {[(round(t - t_kill, 3), s) for t, s in states]}; alive {alive_robots(op)}; "
+                f"state {st.get('state')}; history {hist}; log {m.log_of('mesh-a')[-3000:]}"
             ) from None
         assert t_stop - t_kill <= 1.5, t_stop - t_kill
         # ... reconnects through router b ...
