@@ -162,11 +162,15 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         )
         stack.callback(lambda: drive.poll() is None and (drive.send_signal(signal.SIGINT), drive.wait(10)))
         wait_until(lambda: status(op, "mesh-a").get("state") == "RUNNING", timeout=20)
-        states: list[tuple[float, str]] = []
-        sub = op.declare_subscriber(
-            "p3dx/mesh-a/state",
-            lambda s: states.append((time.monotonic(), json.loads(s.payload.to_bytes()).get("state"))),
-        )
+        # transitions (robot's time, from, to, reason) as published: the robot stamps them with the host's
+        # monotonic clock, as its status history does; the arrival time would add the failover's delay
+        states: list[tuple[float, str, str, str]] = []
+
+        def on_state(s: zenoh.Sample) -> None:
+            d = json.loads(s.payload.to_bytes())
+            states.append((d["t"], d.get("previous") or "", d["state"], d.get("reason") or ""))
+
+        sub = op.declare_subscriber("p3dx/mesh-a/state", on_state)
         stack.callback(sub.undeclare)
         # SIGKILL: robot mesh-a loses its router. t_kill is the instant the signal went out: the robot
         # may stop before the kill call returns (it does under load), and that stop is the kill's
@@ -174,26 +178,38 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         # it stops by the dead-man rules (its owner's token vanished with the route) ...
         stops = ("STOPPING", "READY", "FAULT")
 
-        def stopped_at() -> float | None:
-            # seen on the state topic, or (when the transitions all happened while the robot was cut
-            # off, so their messages were lost) in its own history once it is back; same host clock
-            seen = next((t for t, s in states if s in stops), None)
+        def stop_after_kill() -> tuple[float, str, str] | None:
+            """The robot's first move out of RUNNING at or after the kill: (t, to, reason).
+
+            Seen on the state topic, or (when the transitions all happened while the robot was cut
+            off, so their messages were lost) in its own history once it is back."""
+            seen = next(
+                ((t, to, r) for t, fr, to, r in states if fr == "RUNNING" and to in stops and t >= t_kill), None
+            )
             if seen is not None:
                 return seen
             hist = status(op, "mesh-a").get("service", {}).get("history", [])
-            return next((h["t"] for h in hist if h["to"] in stops and h["t"] >= t_kill), None)
+            return next(
+                (
+                    (h["t"], h["to"], h["reason"])
+                    for h in hist
+                    if h["from"] == "RUNNING" and h["to"] in stops and h["t"] >= t_kill
+                ),
+                None,
+            )
 
         try:
-            t_stop = wait_until(stopped_at, timeout=10)
+            t_stop, to, reason = wait_until(stop_after_kill, timeout=10)
         except AssertionError:
             st = status(op, "mesh-a")
             hist = [(round(h["t"] - t_kill, 3), h["to"], h["reason"]) for h in st.get("service", {}).get("history", [])]
             raise AssertionError(
                 f"no stop seen within 10 s of the kill (times from the kill): "
-                f"states {[(round(t - t_kill, 3), s) for t, s in states]}; alive {alive_robots(op)}; "
+                f"states {[(round(t - t_kill, 3), s, r) for t, _, s, r in states]}; alive {alive_robots(op)}; "
                 f"state {st.get('state')}; history {hist}; log {m.log_of('mesh-a')[-3000:]}"
             ) from None
-        assert t_stop - t_kill <= 1.5, t_stop - t_kill
+        assert t_stop - t_kill <= 1.5, (t_stop - t_kill, to, reason)
+        assert to == "FAULT" or reason.startswith(("trajectory owner lost", "trajectory lease expired")), (to, reason)
         # ... reconnects through router b ...
         wait_until(lambda: "mesh-a" in alive_robots(op), timeout=5)
         # ... and does not resume by itself, though the route is back and its client may retry
