@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -220,6 +221,35 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         # robots on the other routers never missed a tick
         for r, before in misses_before.items():
             assert status(op, r)["loop"].get("misses", 0) == before
+
+
+def test_kill_router_returns_the_instant_before_the_signal_so_its_effects_are_never_timed_before_it(tmp_path):
+    """What a router's death causes can reach its clients before `kill_router` has reaped it; the
+    instant it returns must come before any such effect, or a test drops the effect as "earlier"."""
+    with LocalMesh(tmp_path, ("a", "b")) as m, ExitStack() as stack:
+        near_a, near_b = m.session("operator", "a"), m.session("viewer", "b")
+        stack.callback(near_b.close)
+        stack.callback(near_a.close)
+        seen: list[tuple[float, zenoh.SampleKind]] = []
+        put, gone = threading.Event(), threading.Event()
+
+        def on_token(s: zenoh.Sample) -> None:
+            seen.append((time.monotonic(), s.kind))
+            (gone if s.kind == zenoh.SampleKind.DELETE else put).set()
+
+        watch = near_b.liveliness().declare_subscriber("mesh/probe/**", on_token)
+        stack.callback(watch.undeclare)
+        token = near_a.liveliness().declare_token("mesh/probe/a")
+        stack.callback(token.undeclare)
+        assert put.wait(20), "the token declared behind router a never reached router b's client"
+        before = time.monotonic()
+        t_sent = m.kill_router("a")
+        after = time.monotonic()
+        assert m.routers["a"].proc is not None and m.routers["a"].proc.poll() is not None
+        assert before <= t_sent <= after
+        assert gone.wait(20), f"router b's client never saw the token behind the dead router go: {seen}"
+        t_gone = next(t for t, k in seen if k == zenoh.SampleKind.DELETE)
+        assert t_sent <= t_gone, (t_sent, t_gone)
 
 
 @needs_openssl
