@@ -4,10 +4,12 @@ under a driving robot, and the mesh's ACL (a viewer cannot send the fleet e-stop
 
 from __future__ import annotations
 
+import contextlib
 import json
 import secrets
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -224,32 +226,30 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
 
 
 def test_kill_router_returns_the_instant_before_the_signal_so_its_effects_are_never_timed_before_it(tmp_path):
-    """What a router's death causes can reach its clients before `kill_router` has reaped it; the
-    instant it returns must come before any such effect, or a test drops the effect as "earlier"."""
-    with LocalMesh(tmp_path, ("a", "b")) as m, ExitStack() as stack:
-        near_a, near_b = m.session("operator", "a"), m.session("viewer", "b")
-        stack.callback(near_b.close)
-        stack.callback(near_a.close)
-        seen: list[tuple[float, zenoh.SampleKind]] = []
-        put, gone = threading.Event(), threading.Event()
+    """What a router's death causes can reach its peers before `kill_router` has reaped it; the
+    instant it returns must come before any such effect, or a test drops the effect as "earlier".
+    The effect watched here is the first one any peer sees: its TCP connection to the router ends."""
+    with LocalMesh(tmp_path, ("a",)) as m:
+        conn = socket.create_connection(("127.0.0.1", m.ports["a"]), timeout=30)
+        ended: list[float] = []
 
-        def on_token(s: zenoh.Sample) -> None:
-            seen.append((time.monotonic(), s.kind))
-            (gone if s.kind == zenoh.SampleKind.DELETE else put).set()
+        def watch() -> None:
+            with contextlib.suppress(OSError):
+                while conn.recv(4096):
+                    pass
+            ended.append(time.monotonic())
 
-        watch = near_b.liveliness().declare_subscriber("mesh/probe/**", on_token)
-        stack.callback(watch.undeclare)
-        token = near_a.liveliness().declare_token("mesh/probe/a")
-        stack.callback(token.undeclare)
-        assert put.wait(20), "the token declared behind router a never reached router b's client"
+        reader = threading.Thread(target=watch, daemon=True)
+        reader.start()
         before = time.monotonic()
         t_sent = m.kill_router("a")
         after = time.monotonic()
+        reader.join(30)
+        conn.close()
         assert m.routers["a"].proc is not None and m.routers["a"].proc.poll() is not None
         assert before <= t_sent <= after
-        assert gone.wait(20), f"router b's client never saw the token behind the dead router go: {seen}"
-        t_gone = next(t for t, k in seen if k == zenoh.SampleKind.DELETE)
-        assert t_sent <= t_gone, (t_sent, t_gone)
+        assert ended, "the connection to the killed router did not end"
+        assert t_sent <= ended[0], (t_sent, ended[0])
 
 
 @needs_openssl
