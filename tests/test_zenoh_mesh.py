@@ -4,12 +4,15 @@ under a driving robot, and the mesh's ACL (a viewer cannot send the fleet e-stop
 
 from __future__ import annotations
 
+import contextlib
 import json
 import secrets
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -162,28 +165,54 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         )
         stack.callback(lambda: drive.poll() is None and (drive.send_signal(signal.SIGINT), drive.wait(10)))
         wait_until(lambda: status(op, "mesh-a").get("state") == "RUNNING", timeout=20)
-        states: list[tuple[float, str]] = []
-        sub = op.declare_subscriber(
-            "p3dx/mesh-a/state",
-            lambda s: states.append((time.monotonic(), json.loads(s.payload.to_bytes()).get("state"))),
-        )
+        # transitions (robot's time, from, to, reason) as published: the robot stamps them with the host's
+        # monotonic clock, as its status history does; the arrival time would add the failover's delay
+        states: list[tuple[float, str, str, str]] = []
+
+        def on_state(s: zenoh.Sample) -> None:
+            d = json.loads(s.payload.to_bytes())
+            states.append((d["t"], d.get("previous") or "", d["state"], d.get("reason") or ""))
+
+        sub = op.declare_subscriber("p3dx/mesh-a/state", on_state)
         stack.callback(sub.undeclare)
-        m.kill_router("a")  # SIGKILL: robot mesh-a loses its router
-        t_kill = time.monotonic()
+        # SIGKILL: robot mesh-a loses its router. t_kill is the instant the signal went out: the robot
+        # may stop before the kill call returns (it does under load), and that stop is the kill's
+        t_kill = m.kill_router("a")
         # it stops by the dead-man rules (its owner's token vanished with the route) ...
         stops = ("STOPPING", "READY", "FAULT")
 
-        def stopped_at() -> float | None:
-            # seen on the state topic, or (when the transitions all happened while the robot was cut
-            # off, so their messages were lost) in its own history once it is back; same host clock
-            seen = next((t for t, s in states if s in stops), None)
+        def stop_after_kill() -> tuple[float, str, str] | None:
+            """The robot's first move out of RUNNING at or after the kill: (t, to, reason).
+
+            Seen on the state topic, or (when the transitions all happened while the robot was cut
+            off, so their messages were lost) in its own history once it is back."""
+            seen = next(
+                ((t, to, r) for t, fr, to, r in states if fr == "RUNNING" and to in stops and t >= t_kill), None
+            )
             if seen is not None:
                 return seen
             hist = status(op, "mesh-a").get("service", {}).get("history", [])
-            return next((h["t"] for h in hist if h["to"] in stops and h["t"] >= t_kill), None)
+            return next(
+                (
+                    (h["t"], h["to"], h["reason"])
+                    for h in hist
+                    if h["from"] == "RUNNING" and h["to"] in stops and h["t"] >= t_kill
+                ),
+                None,
+            )
 
-        t_stop = wait_until(stopped_at, timeout=10)
-        assert t_stop - t_kill <= 1.5, t_stop - t_kill
+        try:
+            t_stop, to, reason = wait_until(stop_after_kill, timeout=10)
+        except AssertionError:
+            st = status(op, "mesh-a")
+            hist = [(round(h["t"] - t_kill, 3), h["to"], h["reason"]) for h in st.get("service", {}).get("history", [])]
+            raise AssertionError(
+                f"no stop seen within 10 s of the kill (times from the kill): "
+                f"states {[(round(t - t_kill, 3), s, r) for t, _, s, r in states]}; alive {alive_robots(op)}; "
+                f"state {st.get('state')}; history {hist}; log {m.log_of('mesh-a')[-3000:]}"
+            ) from None
+        assert t_stop - t_kill <= 1.5, (t_stop - t_kill, to, reason)
+        assert to == "FAULT" or reason.startswith(("trajectory owner lost", "trajectory lease expired")), (to, reason)
         # ... reconnects through router b ...
         wait_until(lambda: "mesh-a" in alive_robots(op), timeout=5)
         # ... and does not resume by itself, though the route is back and its client may retry
@@ -194,6 +223,33 @@ def test_killing_a_router_stops_its_driving_robot_which_fails_over_and_stays_sto
         # robots on the other routers never missed a tick
         for r, before in misses_before.items():
             assert status(op, r)["loop"].get("misses", 0) == before
+
+
+def test_kill_router_returns_the_instant_before_the_signal_so_its_effects_are_never_timed_before_it(tmp_path):
+    """What a router's death causes can reach its peers before `kill_router` has reaped it; the
+    instant it returns must come before any such effect, or a test drops the effect as "earlier".
+    The effect watched here is the first one any peer sees: its TCP connection to the router ends."""
+    with LocalMesh(tmp_path, ("a",)) as m:
+        conn = socket.create_connection(("127.0.0.1", m.ports["a"]), timeout=30)
+        ended: list[float] = []
+
+        def watch() -> None:
+            with contextlib.suppress(OSError):
+                while conn.recv(4096):
+                    pass
+            ended.append(time.monotonic())
+
+        reader = threading.Thread(target=watch, daemon=True)
+        reader.start()
+        before = time.monotonic()
+        t_sent = m.kill_router("a")
+        after = time.monotonic()
+        reader.join(30)
+        conn.close()
+        assert m.routers["a"].proc is not None and m.routers["a"].proc.poll() is not None
+        assert before <= t_sent <= after
+        assert ended, "the connection to the killed router did not end"
+        assert t_sent <= ended[0], (t_sent, ended[0])
 
 
 @needs_openssl
