@@ -348,7 +348,14 @@ async def tcp_fake(**cfg: Any) -> AsyncIterator[tuple[fr.FakeRobot, str, fr.Fake
         await server.aclose()
 
 
-async def _calibrate(*argv: str, stdin: bytes | None = None) -> asyncio.subprocess.Process:
+def _sigint_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+async def _calibrate(
+    *argv: str, stdin: bytes | None = None, sigint_ignored: bool = False
+) -> asyncio.subprocess.Process:
+    """`sigint_ignored`: started as a shell starts a background job (SIGINT ignored, inherited)."""
     from support.zenoh_service import CLI
 
     proc = await asyncio.create_subprocess_exec(
@@ -359,6 +366,7 @@ async def _calibrate(*argv: str, stdin: bytes | None = None) -> asyncio.subproce
         stdin=asyncio.subprocess.PIPE,
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
+        preexec_fn=_sigint_ignored if sigint_ignored else None,
     )
     if stdin is not None:
         assert proc.stdin is not None
@@ -400,11 +408,17 @@ async def _finish(proc: asyncio.subprocess.Process, timeout: float = 20) -> tupl
 SQUARE = ["--size", "2", "--runs", "1", "--speed", "0.4", "--truth", "operator", "--yes"]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-async def test_calibrate_row_sigterm_or_sigint_stops_the_robot_through_the_service(sig):
+@pytest.mark.parametrize(
+    ("sig", "ignored"),
+    [(signal.SIGTERM, False), (signal.SIGINT, False), (signal.SIGINT, True)],
+    ids=["sigterm", "sigint", "sigint-started-in-background"],
+)
+async def test_calibrate_row_sigterm_or_sigint_stops_the_robot_through_the_service(sig, ignored):
+    """`ignored`: calibrate inherited SIGINT ignored, as from `p3dx-rt calibrate ... &` in a script:
+    `kill -INT` must still stop the robot."""
     async with tcp_fake() as (robot, url, _):
         t0 = time.monotonic()
-        proc = await _calibrate("--port", url, *SQUARE, stdin=b"\n")
+        proc = await _calibrate("--port", url, *SQUARE, stdin=b"\n", sigint_ignored=ignored)
         await wait_for(lambda: _moving(robot, t0), timeout=30)
         t_sig = time.monotonic()
         proc.send_signal(sig)

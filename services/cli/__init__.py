@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -105,9 +106,21 @@ def _quiet_stdout() -> None:
         pass
 
 
+def interruptible() -> None:
+    """Ctrl-C and `kill -INT` stop every command, however it was started.
+
+    A shell starts a background job (`cmd &` in a script, a test runner started that way) with
+    SIGINT ignored, and Python then never raises KeyboardInterrupt: a `client vel` or a
+    `calibrate` run would keep the robot moving through the signal meant to stop it. Stopping is
+    the safe direction, so an inherited "ignore" is replaced by Python's usual handler."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def entry() -> None:
-    """The `p3dx-rt` executable: `main`, then leave without the interpreter's finalization
-    (`zenoh.process_exit` says why), with the command's own exit code."""
+    """The `p3dx-rt` executable: SIGINT stops it (`interruptible`), `main`, then leave without
+    the interpreter's finalization (`zenoh.process_exit` says why), with the command's own code."""
+    interruptible()
     leave(main())
 
 
