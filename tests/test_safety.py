@@ -192,6 +192,25 @@ def test_estop_latches_and_reset_requires_rest_and_never_resumes() -> None:
     assert ("estop", {"source": "test", "state": "ESTOP"}) in evs
 
 
+def test_a_reset_while_standing_still_but_not_yet_long_enough_says_so() -> None:
+    """Right after a stop the robot reads v = 0 before it has stood for rest_hold_s: the refusal
+    must say how long it has stood and what it needs, not just print zeros."""
+    sup, clock, _, _ = connected()
+    sup.arm()
+    feed(sup, clock, v=0.4)
+    sup.estop("test")
+    feed(sup, clock, v=0.0)
+    feed(sup, clock, v=0.0)
+    with pytest.raises(CommandRejected) as refused:
+        sup.reset()
+    hold = sup.limits.rest_hold_s
+    assert "not at rest yet" in refused.value.reason and f"of the {hold:.2f} s" in refused.value.reason
+    assert "rest_hold_s" in refused.value.reason and sup.state is S.ESTOP
+    settle(sup, clock, hold + 0.1)
+    sup.reset()
+    assert not sup.estop_latched
+
+
 def test_estop_survives_link_loss_and_reconnect() -> None:
     sup, clock, trs, _ = connected()
     sup.estop("zenoh")

@@ -185,6 +185,7 @@ async def test_an_estop_says_who_sent_it(zs: ZenohService) -> None:
         with pytest.raises(RobotRefused) as latched:
             await alice.arm()
         assert (latched.value.code, latched.value.owner) == ("estop_latched", None)
+        await wait_for(zs.svc.safety.at_rest, timeout=5)  # a reset needs rest_hold_s of standing still
         await bob.reset()
 
 

@@ -296,6 +296,18 @@ class _SupervisorRules:
             return False
         return self.last_sip_t - self._rest_since >= self.limits.rest_hold_s
 
+    def not_at_rest(self) -> str:
+        """Why `at_rest` is false, in the operator's terms: still moving, or standing still but
+        not yet for `rest_hold_s` (a reset at once after a stop reads v = 0 and is refused)."""
+        motion = f"v={self.robot_v:.3f} m/s, omega={self.robot_omega:.3f} rad/s"
+        if self._rest_since is None or self.last_sip_t is None:
+            return f"robot not at rest ({motion})"
+        still, hold = self.last_sip_t - self._rest_since, self.limits.rest_hold_s
+        return (
+            f"robot not at rest yet ({motion}; standing still for {still:.2f} s of the {hold:.2f} s "
+            "that limits.rest_hold_s requires): try again in a moment"
+        )
+
     def _new_contact(self, bumpers: int) -> bool:
         """A contact the running motion did not start with, or one it now drives into."""
         m = self.motion
@@ -338,7 +350,11 @@ class _SupervisorRules:
             why.append(f"battery {f.battery_v:.1f} V below {mb:.1f} V")
         rest = self.at_rest() if held_rest else self.still_now()
         if not rest:
-            why.append(f"robot not at rest (v={self.robot_v:.3f} m/s, omega={self.robot_omega:.3f} rad/s)")
+            why.append(
+                self.not_at_rest()
+                if held_rest
+                else f"robot not at rest (v={self.robot_v:.3f} m/s, omega={self.robot_omega:.3f} rad/s)"
+            )
         return why
 
     # ------------------------------------------------------------------ periodic checks

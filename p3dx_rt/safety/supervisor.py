@@ -160,9 +160,7 @@ class SafetySupervisor(_SupervisorRules):
         if st is S.FAULT and not self.fault_cleared:
             raise self.reject("reset", f"fault not cleared: {self.fault_reason}")
         if not self.at_rest():
-            raise self.reject(
-                "reset", f"robot not at rest (v={self.robot_v:.3f} m/s, omega={self.robot_omega:.3f} rad/s)"
-            )
+            raise self.reject("reset", self.not_at_rest())
         self.estop_latched = False
         self.estop_source = None
         self.fault_reason = None

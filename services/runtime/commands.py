@@ -416,9 +416,7 @@ class Commands:
         if client is None or not sup.linked:
             raise sup.reject("odometry_reset", "robot not connected")
         if not sup.at_rest():
-            raise sup.reject(
-                "odometry_reset", f"robot not at rest (v={sup.robot_v:.3f} m/s, omega={sup.robot_omega:.3f} rad/s)"
-            )
+            raise sup.reject("odometry_reset", sup.not_at_rest())
         try:
             old = client.reset_odometry()
         except Exception as exc:  # noqa: BLE001 - the driver says why (no state yet)
