@@ -472,11 +472,13 @@ async def test_a_held_reset_does_not_undo_a_stop_that_came_while_it_waited(rig: 
 async def test_a_flood_of_tokenless_calls_holds_a_bounded_few_and_stops_still_pass(
     rig: Rig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # a grace the flood's arrival cannot outlast, even on a loaded machine: the first held calls
-    # released while the last still arrive would be held again and count twice
+    # a grace the flood's arrival cannot outlast, even on a loaded machine: a held call released
+    # while the last ones still arrive would make room for one more
     monkeypatch.setattr("p3dx_rt.services.ros2.node.TOKEN_GRACE_S", 3.0)
     peer = rig.peer
     await peer.call("enable_motors")
+    # that call may itself have waited for the peer's token (under load it overtakes it): count from here
+    held0, refused0 = (rig.node.counters[k] for k in ("service_calls_awaiting_token", "service_calls_refused"))
     late_client(peer, "enable_motors", 96)  # never declared
     req = peer.codec.serialize(
         peer.codec.msg("std_srvs/srv/Empty_Request", structure_needs_at_least_one_member=0),
@@ -487,9 +489,9 @@ async def test_a_flood_of_tokenless_calls_holds_a_bounded_few_and_stops_still_pa
         peer.session.get(key, payload=req, attachment=W.Attachment(i, time.time_ns(), gid).encode(), timeout=5.0)
         for i in range(12)
     ]
-    await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] >= 8, timeout=3)
-    await wait_for(lambda: rig.node.counters["service_calls_refused"] >= 4, timeout=3)  # past the bound: at once
-    assert rig.node.counters["service_calls_awaiting_token"] == 8
+    await wait_for(lambda: rig.node.counters["service_calls_awaiting_token"] - held0 >= 8, timeout=3)
+    await wait_for(lambda: rig.node.counters["service_calls_refused"] - refused0 >= 4, timeout=3)  # past the bound
+    assert rig.node.counters["service_calls_awaiting_token"] - held0 == 8
     resp, _ = await peer.call("estop")  # the held calls take no query slots
     assert resp.success and rig.svc.state is S.ESTOP
     replies = await asyncio.to_thread(lambda: [list(h) for h in flood])  # the grace ends: each is answered
