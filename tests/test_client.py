@@ -374,11 +374,12 @@ async def test_timer_task_wakes_when_something_is_due_not_twenty_times_a_second(
     async with asyncio.timeout(10):
         await client.connect()
         await client.enable_motors()
-        c0 = checks
+        c0, t0 = checks, asyncio.get_running_loop().time()
         for _ in range(15):
             client.set_velocity(100, 0)
             await asyncio.sleep(0.1)
-        assert checks - c0 <= 6  # 1.5 s; it was 30 with the 20 Hz poll
+        elapsed = asyncio.get_running_loop().time() - t0  # 1.5 s, longer on a loaded machine
+        assert checks - c0 <= elapsed / 0.4 + 3, (checks - c0, elapsed)  # a 20 Hz poll: 20 per second
         assert client.stats_.motion_refreshes == 0
         # the host goes quiet: the refresh still goes out before the keep-alive period ends
         refreshes = client.stats_.motion_refreshes
